@@ -1,0 +1,189 @@
+"""The ansatz as data: one gate list that the torch kernel, the test reference and exporters are built from.
+
+Conventions
+-----------
+* Qubit ``0`` is the most significant bit of a basis-state index (``|q0 q1 ... q_{n-1}>``), as in PennyLane.
+  Qiskit orders qubits the other way round; an exporter reverses the order.
+* A rotation ``R_P(theta) = exp(-i theta P / 2)`` for ``P`` in ``X, Y, Z``.
+* A gate either reads a trainable angle (``weight``: an index into the flattened ``weights`` tensor), an input
+  angle (``feature``: an index into the angle vector given to the circuit), or nothing (a fixed gate).
+* An observable is a Pauli-Z string, stored as the tuple of the wires it acts on (``(0, 1)`` is ``Z0 Z1``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+ROTATIONS = ("rx", "ry", "rz")
+FIXED_GATES = ("cz", "cx", "swap", "h", "x", "z")
+ENCODINGS = ("cyclic", "standard", "none")
+ENTANGLEMENTS = ("chain", "ring")
+
+
+@dataclass(frozen=True)
+class Gate:
+    """One gate of a circuit.
+
+    :param name: one of ``rx``, ``ry``, ``rz`` (rotations) or ``cz``, ``cx``, ``swap``, ``h``, ``x``, ``z`` (fixed)
+    :param wires: the qubits it acts on (control first for ``cx``)
+    :param weight: index into the flattened trainable weights, for a trainable rotation
+    :param feature: index into the input angle vector, for a data-encoding rotation
+    :param layer: the layer the gate belongs to (informational)
+    """
+
+    name: str
+    wires: tuple[int, ...]
+    weight: int | None = None
+    feature: int | None = None
+    layer: int = 0
+
+    def __post_init__(self) -> None:
+        if self.name in ROTATIONS:
+            if len(self.wires) != 1:
+                raise ValueError(f"Rotation {self.name} acts on one wire, got wires={self.wires}")
+            if (self.weight is None) == (self.feature is None):
+                raise ValueError(f"Rotation {self.name} on wire {self.wires[0]} needs exactly one of weight= or feature=")
+        elif self.name in FIXED_GATES:
+            n_wires = 1 if self.name in ("h", "x", "z") else 2
+            if len(self.wires) != n_wires or len(set(self.wires)) != n_wires:
+                raise ValueError(f"Gate {self.name} acts on {n_wires} distinct wire(s), got wires={self.wires}")
+            if self.weight is not None or self.feature is not None:
+                raise ValueError(f"Fixed gate {self.name} takes no angle")
+        else:
+            raise ValueError(f"Unknown gate {self.name!r}; use one of {ROTATIONS + FIXED_GATES}")
+
+
+@dataclass(frozen=True)
+class Circuit:
+    """A circuit as data.
+
+    :param n_qubits: number of qubits
+    :param gates: the gates in the order they act
+    :param observables: Pauli-Z strings read out, as tuples of wires
+    :param n_weights: size of the flattened trainable weight vector
+    :param n_features: size of the input angle vector
+    """
+
+    n_qubits: int
+    gates: tuple[Gate, ...]
+    observables: tuple[tuple[int, ...], ...]
+    n_weights: int
+    n_features: int
+    description: dict = field(default_factory=dict, compare=False)
+
+    def __post_init__(self) -> None:
+        for gate in self.gates:
+            if any(not 0 <= w < self.n_qubits for w in gate.wires):
+                raise ValueError(f"{gate} acts on a wire outside 0..{self.n_qubits - 1}")
+            if gate.weight is not None and not 0 <= gate.weight < self.n_weights:
+                raise ValueError(f"{gate} reads weight {gate.weight}, outside 0..{self.n_weights - 1}")
+            if gate.feature is not None and not 0 <= gate.feature < self.n_features:
+                raise ValueError(f"{gate} reads feature {gate.feature}, outside 0..{self.n_features - 1}")
+        for obs in self.observables:
+            if len(obs) == 0 or len(set(obs)) != len(obs) or any(not 0 <= w < self.n_qubits for w in obs):
+                raise ValueError(f"Observable {obs} must name distinct wires in 0..{self.n_qubits - 1}")
+
+    def feature_map(self) -> list[dict[int, int]]:
+        """For each encoding block, the map ``qubit -> feature`` it uploads (the re-uploading pattern)."""
+        blocks: list[dict[int, int]] = []
+        previous_was_feature = False
+        for gate in self.gates:
+            if gate.feature is not None:
+                if not previous_was_feature:
+                    blocks.append({})
+                blocks[-1][gate.wires[0]] = gate.feature
+            previous_was_feature = gate.feature is not None
+        return blocks
+
+
+def default_observables(n_qubits: int, n_outputs: int) -> tuple[tuple[int, ...], ...]:
+    """The readout rule: the qubits are cut into ``n_outputs`` consecutive groups and output ``a`` reads the product
+    of Z over group ``a``. Groups are as equal as possible, the first ``n_qubits % n_outputs`` one qubit larger.
+
+    4 qubits, 2 outputs: ``Z0Z1, Z2Z3`` (the paper); 6 qubits, 3 outputs: ``Z0Z1, Z2Z3, Z4Z5``; 4 qubits, 3 outputs:
+    ``Z0Z1, Z2, Z3``.
+    """
+    if not 1 <= n_outputs <= n_qubits:
+        raise ValueError(
+            f"The default readout needs 1 <= n_outputs <= n_qubits, got n_outputs={n_outputs}, n_qubits={n_qubits}; "
+            "pass observables= explicitly (Z-strings such as 'ZZII') for other shapes"
+        )
+    size, extra = divmod(n_qubits, n_outputs)
+    groups, start = [], 0
+    for a in range(n_outputs):
+        width = size + (1 if a < extra else 0)
+        groups.append(tuple(range(start, start + width)))
+        start += width
+    return tuple(groups)
+
+
+def parse_observables(observables: list | tuple, n_qubits: int) -> tuple[tuple[int, ...], ...]:
+    """Turn Z-strings (``"ZZII"``, character ``k`` is qubit ``k``) or wire tuples into wire tuples."""
+    parsed = []
+    for obs in observables:
+        if isinstance(obs, str):
+            text = obs.upper()
+            if len(text) != n_qubits or set(text) - {"Z", "I"}:
+                raise ValueError(
+                    f"Observable {obs!r} must be a string of {n_qubits} characters from 'Z' and 'I' (character k is qubit k)"
+                )
+            parsed.append(tuple(k for k, c in enumerate(text) if c == "Z"))
+        else:
+            parsed.append(tuple(int(w) for w in obs))
+    return tuple(parsed)
+
+
+def layer_feature_map(encoding: str, n_qubits: int, layer: int) -> list[int] | None:
+    """Feature index uploaded to each qubit in ``layer``, or ``None`` for a layer without encoding.
+
+    ``"standard"``: feature ``k`` to qubit ``k``; ``"cyclic"``: feature ``(k - layer) mod n`` to qubit ``k`` (the input
+    rolled by one position per layer); ``"none"``: layer 0 as standard, no encoding afterwards.
+    """
+    if encoding not in ENCODINGS:
+        raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
+    if encoding == "none" and layer > 0:
+        return None
+    if encoding == "cyclic":
+        return [(k - layer) % n_qubits for k in range(n_qubits)]
+    return list(range(n_qubits))
+
+
+def build_circuit(
+    n_qubits: int = 4,
+    n_layers: int = 5,
+    n_outputs: int = 2,
+    encoding: str = "cyclic",
+    entanglement: str = "chain",
+    observables: list | tuple | None = None,
+) -> Circuit:
+    """The paper's ansatz. Per layer ``l``: ``Rx(angle[f])`` on every qubit (the feature map of ``encoding``),
+    ``Ry(weights[l, k, 0])`` and ``Rz(weights[l, k, 1])`` on every qubit ``k``, then CZ on ``(0, 1), ..., (n-2, n-1)``
+    (plus ``(n-1, 0)`` for ``entanglement="ring"``). The flattened weight index of ``weights[l, k, j]`` is
+    ``(l * n_qubits + k) * 2 + j``.
+    """
+    if n_qubits < 1 or n_layers < 1:
+        raise ValueError(f"n_qubits and n_layers must be >= 1, got {n_qubits} and {n_layers}")
+    if entanglement not in ENTANGLEMENTS:
+        raise ValueError(f"entanglement must be one of {ENTANGLEMENTS}, got {entanglement!r}")
+    gates: list[Gate] = []
+    for layer in range(n_layers):
+        fmap = layer_feature_map(encoding, n_qubits, layer)
+        if fmap is not None:
+            gates += [Gate("rx", (k,), feature=fmap[k], layer=layer) for k in range(n_qubits)]
+        gates += [Gate("ry", (k,), weight=(layer * n_qubits + k) * 2, layer=layer) for k in range(n_qubits)]
+        gates += [Gate("rz", (k,), weight=(layer * n_qubits + k) * 2 + 1, layer=layer) for k in range(n_qubits)]
+        pairs = [(k, k + 1) for k in range(n_qubits - 1)]
+        if entanglement == "ring" and n_qubits > 2:
+            pairs.append((n_qubits - 1, 0))
+        gates += [Gate("cz", pair, layer=layer) for pair in pairs]
+    obs = default_observables(n_qubits, n_outputs) if observables is None else parse_observables(observables, n_qubits)
+    if len(obs) != n_outputs:
+        raise ValueError(f"Got {len(obs)} observables for n_outputs={n_outputs}; give one observable per output")
+    return Circuit(
+        n_qubits=n_qubits,
+        gates=tuple(gates),
+        observables=obs,
+        n_weights=n_layers * n_qubits * 2,
+        n_features=n_qubits,
+        description=dict(n_layers=n_layers, encoding=encoding, entanglement=entanglement),
+    )

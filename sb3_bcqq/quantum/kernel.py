@@ -1,0 +1,486 @@
+"""Gate list -> fused torch statevector kernel.
+
+The circuit is compiled into two kinds of steps acting on a ``(batch, 2**n)`` complex state:
+
+* an *encoding block* (data-dependent ``Rx`` gates on distinct qubits) is diagonal in the Hadamard basis:
+  ``prod_k Rx(x_k) = H^n diag(exp(-i/2 sum_k x_k z_k)) H^n``, one elementwise product with phases computed for all
+  blocks in one matmul;
+* a *variational block* (trainable rotations and fixed gates, independent of the data) is one ``2**n x 2**n``
+  unitary for the whole batch, built from per-qubit ``2 x 2`` products and a Kronecker product; the Hadamards of the
+  neighbouring encoding blocks are folded into it.
+
+The backward pass is written by hand (adjoint method): the gradient of each block unitary is reduced over the batch
+in one contraction, projected onto the per-qubit ``2 x 2`` factors of its Kronecker product (leave-one-out products),
+and carried to each rotation angle with ``dR(t)/dt = R(t + pi) / 2``.
+
+Trainable weights may carry leading batch dimensions (``(P, n_weights)``): the kernel then evaluates ``P`` parameter
+sets on the same inputs in one call (used by parameter-shift and SPSA), forward only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch as th
+
+from sb3_bcqq.quantum.circuit import ROTATIONS, Circuit
+
+# -i P for P = X, Y, Z: R_P(t) = cos(t/2) I + sin(t/2) (-i P)
+_MINUS_I_PAULI = {
+    "rx": np.array([[0, -1j], [-1j, 0]]),
+    "ry": np.array([[0, -1], [1, 0]], dtype=complex),
+    "rz": np.array([[-1j, 0], [0, 1j]]),
+}
+
+
+def _local_fixed(name: str) -> np.ndarray:
+    if name == "h":
+        return np.array([[1, 1], [1, -1]]) / math.sqrt(2)
+    if name == "x":
+        return np.array([[0, 1], [1, 0]], dtype=float)
+    if name == "z":
+        return np.diag([1.0, -1.0])
+    if name == "cz":
+        return np.diag([1.0, 1.0, 1.0, -1.0])
+    if name == "cx":
+        return np.array([[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]], dtype=float)
+    if name == "swap":
+        return np.array([[1, 0, 0, 0], [0, 0, 1, 0], [0, 1, 0, 0], [0, 0, 0, 1]], dtype=float)
+    raise ValueError(f"Unknown fixed gate {name!r}")
+
+
+def _embed(local: np.ndarray, wires: tuple[int, ...], n_qubits: int) -> np.ndarray:
+    """Full ``2**n x 2**n`` matrix of a gate acting on ``wires`` (qubit 0 most significant)."""
+    k = len(wires)
+    dim = 2**n_qubits
+    state = np.eye(dim, dtype=local.dtype).reshape([2] * n_qubits + [dim])
+    out = np.tensordot(local.reshape([2] * (2 * k)), state, axes=(list(range(k, 2 * k)), list(wires)))
+    out = np.moveaxis(out, list(range(k)), list(wires))
+    return out.reshape(dim, dim)
+
+
+def _z_signs(n_qubits: int) -> np.ndarray:
+    """``(2**n, n)`` matrix of Z eigenvalues: entry ``[b, k]`` is ``+1`` if bit ``k`` of ``b`` is 0, else ``-1``."""
+    b = np.arange(2**n_qubits)[:, None]
+    bits = (b >> (n_qubits - 1 - np.arange(n_qubits))[None, :]) & 1
+    return 1.0 - 2.0 * bits
+
+
+class _FixedItem:
+    """A run of fixed gates inside a variational block: one constant matrix."""
+
+    def __init__(self, matrix: np.ndarray):
+        self.matrix = matrix
+
+
+class _RotationItem:
+    """A run of trainable rotations: per qubit a sequence of depth ``r`` (shorter ones padded with identities)."""
+
+    def __init__(self, weight_index: np.ndarray, q: np.ndarray, pad: np.ndarray):
+        self.weight_index = weight_index  # (n_blocks, n, r) flattened weight index of each rotation
+        self.q = q  # (n, r, 2, 2): -i P of each rotation
+        self.pad = pad  # (n, r) True where the sequence is padded
+        self.has_pad = bool(pad.any())
+
+
+class _BlockGroup:
+    """Variational blocks of identical structure, built together."""
+
+    def __init__(self, blocks: list[int], items: list):
+        self.blocks = blocks  # indices of the dense steps this group builds
+        self.items = items  # _RotationItem | _FixedItem, in the order they act
+
+
+class CircuitKernel:
+    """Compiled statevector simulator of a :class:`~sb3_bcqq.quantum.circuit.Circuit`.
+
+    The kernel holds no parameters and no state: its constants follow the dtype and device of the tensors it is
+    called with (float32 -> complex64, float64 -> complex128).
+    :meth:`expectations` gives exact expectation values with a hand-written backward; :meth:`probabilities` the outcome
+    distribution (for shot sampling).
+
+    :param circuit: the gate list to compile
+    """
+
+    def __init__(self, circuit: Circuit):
+        self.circuit = circuit
+        n = circuit.n_qubits
+        self.n_qubits = n
+        self.dim = dim = 2**n
+        self.n_weights = circuit.n_weights
+        self.n_features = circuit.n_features
+        z = _z_signs(n)
+        hadamard = _embed(_local_fixed("h"), (0,), 1)
+        h_all = np.array([[1.0]])
+        for _ in range(n):
+            h_all = np.kron(h_all, hadamard)
+
+        # split the gate list into encoding blocks and variational blocks
+        segments: list[tuple[str, list]] = []
+        for gate in circuit.gates:
+            kind = "E" if gate.feature is not None else "V"
+            if not segments or segments[-1][0] != kind:
+                segments.append((kind, []))
+            segments[-1][1].append(gate)
+        if segments[-1][0] == "E":
+            raise ValueError("The circuit ends with an encoding block; add a gate after it (its readout is Z-diagonal)")
+
+        enc_phase = np.zeros((circuit.n_features, 0))
+        steps: list[tuple[str, int]] = []
+        blocks: list[list] = []
+        for kind, gates in segments:
+            if kind == "E":
+                wires = [g.wires[0] for g in gates]
+                if any(g.name != "rx" for g in gates) or len(set(wires)) != len(wires):
+                    raise ValueError(
+                        "An encoding block must be Rx gates on distinct qubits; separate repeated uploads with a trainable "
+                        f"or fixed gate (got {[(g.name, g.wires) for g in gates]})"
+                    )
+                block_phase = np.zeros((circuit.n_features, dim))
+                for g in gates:
+                    block_phase[g.feature] += z[:, g.wires[0]]
+                steps.append(("diag", enc_phase.shape[1] // dim))
+                enc_phase = np.concatenate([enc_phase, block_phase], axis=1)
+            else:
+                steps.append(("dense", len(blocks)))
+                blocks.append(gates)
+        self.n_encodings = enc_phase.shape[1] // dim
+        self.n_blocks = len(blocks)
+        self.steps = steps
+
+        pre = np.stack([np.eye(dim)] * len(blocks))
+        post = np.stack([np.eye(dim)] * len(blocks))
+        for i, (kind, v) in enumerate(steps):
+            if kind != "dense":
+                continue
+            if i > 0 and steps[i - 1][0] == "diag":
+                pre[v] = h_all
+            if i + 1 < len(steps) and steps[i + 1][0] == "diag":
+                post[v] = h_all
+        start = np.zeros(dim)
+        if steps[0][0] == "diag":
+            start[:] = 1.0 / math.sqrt(dim)
+        else:
+            start[0] = 1.0
+
+        # group the variational blocks by structure; a group is built for all its blocks at once
+        self.groups: list[_BlockGroup] = []
+        by_signature: dict = {}
+        for v, gates in enumerate(blocks):
+            signature = tuple((g.name, g.wires) for g in gates)
+            by_signature.setdefault(signature, []).append(v)
+        for members in by_signature.values():
+            items: list = []  # ("rot", [per-qubit list of gate positions]) | ("fixed", matrix)
+            for pos, g in enumerate(blocks[members[0]]):
+                if g.name in ROTATIONS:
+                    if not items or items[-1][0] != "rot":
+                        items.append(("rot", [[] for _ in range(n)]))
+                    items[-1][1][g.wires[0]].append(pos)
+                else:
+                    full = _embed(_local_fixed(g.name), g.wires, n)
+                    if items and items[-1][0] == "fixed":
+                        items[-1] = ("fixed", full @ items[-1][1])
+                    else:
+                        items.append(("fixed", full))
+            compiled = []
+            for kind, payload in items:
+                if kind == "fixed":
+                    compiled.append(_FixedItem(payload))
+                    continue
+                depth = max(len(seq) for seq in payload)
+                weight_index = np.zeros((len(members), n, depth), dtype=np.int64)
+                pad = np.ones((n, depth), dtype=bool)
+                q = np.zeros((n, depth, 2, 2), dtype=complex)
+                for k, seq in enumerate(payload):
+                    for j, pos in enumerate(seq):
+                        pad[k, j] = False
+                        q[k, j] = _MINUS_I_PAULI[blocks[members[0]][pos].name]
+                        for b, v in enumerate(members):
+                            weight_index[b, k, j] = blocks[v][pos].weight
+                compiled.append(_RotationItem(weight_index, q, pad))
+            self.groups.append(_BlockGroup(members, compiled))
+
+        # fold a trailing fixed item (the entangler) into the constant that follows the block
+        for group in self.groups:
+            if len(group.items) > 1 and isinstance(group.items[-1], _FixedItem):
+                fixed = group.items.pop().matrix
+                for v in group.blocks:
+                    post[v] = post[v] @ fixed
+        self._pre, self._post, self._start = pre, post, start
+        self._enc_half = 0.5 * enc_phase
+        self._obs = np.stack([np.prod(z[:, list(o)], axis=1) for o in circuit.observables], axis=1)
+        # gather index of a Kronecker product: K[r, c] = prod_k u_k.flatten()[kron[k, r*D + c] - 4k]
+        r_ = np.arange(dim)[:, None]
+        c_ = np.arange(dim)[None, :]
+        pair_pos = [((r_ >> (n - 1 - k)) & 1) * 2 + ((c_ >> (n - 1 - k)) & 1) for k in range(n)]
+        self._kron_index = np.stack([pair_pos[k] + 4 * k for k in range(n)]).reshape(n, dim * dim)
+        # pair layout: the D x D matrix as an n-mode tensor of 4-vectors (the flattened per-qubit factors)
+        flat_pos = sum(pair_pos[k] * 4 ** (n - 1 - k) for k in range(n)).reshape(-1)
+        self._pair_index = np.argsort(flat_pos)
+        self._runtimes: dict = {}
+
+    # ------------------------------------------------------------------ constants per dtype and device
+    def _runtime(self, dtype: th.dtype, device: th.device) -> dict:
+        """All constants as tensors of ``dtype`` (and its complex counterpart) on ``device``, made once.
+
+        Constants are kept in float64 and cast on first use: a float32 copy cast to float64 later would carry float32
+        rounding (``1/sqrt(8)`` for three qubits)."""
+        key = (dtype, device)
+        rt = self._runtimes.get(key)
+        if rt is not None:
+            return rt
+        cdtype = th.complex128 if dtype == th.float64 else th.complex64
+        real = lambda a: th.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype, device=device)  # noqa: E731
+        cplx = lambda a: th.as_tensor(np.asarray(a, dtype=np.complex128), dtype=cdtype, device=device)  # noqa: E731
+        index = lambda a: th.as_tensor(np.asarray(a, dtype=np.int64), device=device)  # noqa: E731
+        rot90 = np.array([[0.0, 1.0], [-1.0, 0.0]])  # [c, s] @ rot90 = [-s, c]: R(t + pi) = 2 dR/dt
+        groups = []
+        for group in self.groups:
+            items = []
+            for item in group.items:
+                if isinstance(item, _FixedItem):
+                    items.append(("fixed", cplx(item.matrix), cplx(item.matrix.conj().T)))
+                    continue
+                # R = c I + s (-iP) written as [c, s] @ basis, the 2 x 2 entries interleaved (re, im)
+                basis = np.zeros(item.q.shape[:2] + (2, 8))
+                eye = np.eye(2).reshape(4)
+                qflat = item.q.reshape(*item.q.shape[:2], 4)
+                basis[..., 0, 0::2] = eye
+                basis[..., 1, 0::2] = qflat.real
+                basis[..., 1, 1::2] = qflat.imag
+                basis_shift = rot90 @ basis
+                basis_shift[item.pad] = 0.0  # the derivative of a padded identity is 0
+                items.append(
+                    (
+                        "rot",
+                        index(item.weight_index),
+                        index(item.weight_index.reshape(-1)),
+                        real(basis),
+                        real(basis_shift),
+                        th.as_tensor(item.pad, device=device) if item.has_pad else None,
+                    )
+                )
+            groups.append((index(group.blocks), items))
+        rt = dict(
+            cdtype=cdtype,
+            enc=real(self._enc_half),
+            signs=real(self._obs),
+            start=cplx(self._start),
+            pre=cplx(self._pre),
+            post=cplx(self._post),
+            pre_h=cplx(np.conj(np.swapaxes(self._pre, -1, -2))),
+            post_h=cplx(np.conj(np.swapaxes(self._post, -1, -2))),
+            kron=index(self._kron_index),
+            pair=index(self._pair_index),
+            groups=groups,
+            single=len(self.groups) == 1 and self.groups[0].blocks == list(range(self.n_blocks)),
+        )
+        self._runtimes[key] = rt
+        return rt
+
+    # ------------------------------------------------------------------ forward
+    @staticmethod
+    def _rotations(cs: th.Tensor, basis: th.Tensor) -> th.Tensor:
+        """``(..., n, r, 2, 2)`` complex rotations from ``cs = [cos(t/2), sin(t/2)]`` of shape ``(..., n, r, 2)``."""
+        flat = (cs[..., None, :] @ basis)[..., 0, :]  # (..., n, r, 8)
+        return th.view_as_complex(flat.reshape(*flat.shape[:-1], 2, 2, 2))
+
+    def _build_group(self, rt: dict, gi: int, weights: th.Tensor, save: bool = False):
+        """Unitaries ``(..., n_blocks, D, D)`` of group ``gi`` for flattened weights ``(..., n_weights)``."""
+        _, items = rt["groups"][gi]
+        lead = (*weights.shape[:-1], len(self.groups[gi].blocks))
+        dim, n = self.dim, self.n_qubits
+        unitary = None
+        cache: list = []
+        for item in items:
+            if item[0] == "fixed":
+                unitary = item[1].expand(*lead, dim, dim) if unitary is None else item[1] @ unitary
+                cache.append(None)
+                continue
+            _, widx, _, basis, _, pad = item
+            half = 0.5 * weights[..., widx]  # (..., nb, n, r)
+            cs = th.stack([th.cos(half), th.sin(half)], dim=-1)
+            if pad is not None:
+                cs = cs.masked_fill(pad[..., None], 0.0).masked_fill(th.stack([pad, th.zeros_like(pad)], -1), 1.0)
+            rot = self._rotations(cs, basis)
+            prefix = [rot[..., 0, :, :]]  # prefix[j] = R_j ... R_0
+            for j in range(1, rot.shape[-3]):
+                prefix.append(rot[..., j, :, :] @ prefix[-1])
+            gathered = prefix[-1].reshape(*lead, n * 4)[..., rt["kron"]]  # (..., nb, n, D*D)
+            kron = gathered.prod(dim=-2).reshape(*lead, dim, dim)
+            if save:
+                cache.append((cs, rot, prefix, unitary, kron))
+            unitary = kron if unitary is None else kron @ unitary
+        return unitary, cache
+
+    def unitaries(self, weights: th.Tensor, save: bool = False):
+        """Dense steps ``(..., n_blocks, D, D)`` (block unitaries with the neighbouring Hadamards folded in) for
+        flattened weights ``(..., n_weights)``; with ``save`` also the per-group caches of the backward pass."""
+        rt = self._runtime(weights.dtype, weights.device)
+        caches = []
+        built = [None] * self.n_blocks
+        for gi, group in enumerate(self.groups):
+            block_u, cache = self._build_group(rt, gi, weights, save=save)
+            caches.append(cache)
+            if not rt["single"]:
+                for j, v in enumerate(group.blocks):
+                    built[v] = block_u[..., j, :, :]
+        stacked = block_u if rt["single"] else th.stack(built, dim=-3)
+        mats = rt["post"] @ stacked @ rt["pre"]
+        return (mats, caches) if save else mats
+
+    def phases(self, angles: th.Tensor) -> th.Tensor:
+        """Encoding diagonals ``(B, n_encodings, D)`` for input angles ``(B, n_features)``."""
+        half = angles @ self._runtime(angles.dtype, angles.device)["enc"]
+        half = half.view(angles.shape[0], self.n_encodings, self.dim)
+        return th.complex(th.cos(half), -th.sin(half))
+
+    def statevector(self, angles: th.Tensor, weights: th.Tensor, save: bool = False):
+        """Final state ``(..., B, D)`` for input angles ``(B, n_features)`` and weights ``(..., n_weights)``; with
+        ``save`` also the intermediates the backward pass needs."""
+        if angles.dim() != 2 or angles.shape[1] != self.n_features:
+            raise ValueError(f"Expected input angles of shape (batch, {self.n_features}), got {tuple(angles.shape)}")
+        if weights.shape[-1] != self.n_weights:
+            raise ValueError(f"Expected weights of shape (..., {self.n_weights}), got {tuple(weights.shape)}")
+        rt = self._runtime(weights.dtype, weights.device)
+        mats, caches = self.unitaries(weights, save=True) if save else (self.unitaries(weights), None)
+        diags = self.phases(angles).unbind(1) if self.n_encodings else ()
+        psi = rt["start"].expand(*weights.shape[:-1], angles.shape[0], self.dim)
+        mats_t = mats.mT.unbind(-3)
+        ins, outs = [], {}
+        for kind, i in self.steps:
+            if kind == "diag":
+                psi = diags[i] * psi
+                outs[i] = psi
+            else:
+                ins.append(psi)
+                psi = psi @ mats_t[i]
+        if not save:
+            return psi, None
+        return psi, (mats, diags, ins, outs, caches)
+
+    def probabilities(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
+        """Exact outcome probabilities ``(..., B, D)`` (no gradient)."""
+        with th.no_grad():
+            psi, _ = self.statevector(angles, weights)
+            return th.view_as_real(psi).square().sum(-1)
+
+    def signs(self, like: th.Tensor) -> th.Tensor:
+        """``(D, n_obs)`` eigenvalues of the observables on the basis states."""
+        return self._runtime(like.dtype, like.device)["signs"]
+
+    def expectations(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
+        """Exact expectation values ``(..., B, n_obs)``; differentiable (hand-written backward) for 1-D weights."""
+        if weights.dim() == 1 and th.is_grad_enabled() and (angles.requires_grad or weights.requires_grad):
+            return _ExactExpectation.apply(angles, weights, self)
+        with th.no_grad():
+            return self.probabilities(angles, weights) @ self.signs(weights)
+
+    # ------------------------------------------------------------------ backward
+    @staticmethod
+    def _outer(vectors: list[th.Tensor]) -> th.Tensor:
+        out = vectors[0]
+        for v in vectors[1:]:
+            out = (out[:, :, None] * v[:, None, :]).reshape(out.shape[0], -1)
+        return out
+
+    def _leave_one_out(self, t: th.Tensor, vectors: list[th.Tensor]) -> list[th.Tensor]:
+        """For ``t`` of shape ``(nb, 4**m)`` (m modes) and ``m`` vectors ``(nb, 4)``: the contraction of ``t`` with all
+        vectors but the k-th, for every k, by halving (about ``2 m`` batched mat-vecs)."""
+        m = len(vectors)
+        if m == 1:
+            return [t]
+        h = m // 2
+        left, right = vectors[:h], vectors[h:]
+        t3 = t.reshape(t.shape[0], 4**h, 4 ** (m - h))
+        t_left = (t3 @ self._outer(right)[:, :, None])[:, :, 0]
+        t_right = (self._outer(left)[:, None, :] @ t3)[:, 0, :]
+        return self._leave_one_out(t_left, left) + self._leave_one_out(t_right, right)
+
+    def _group_backward(self, rt: dict, gi: int, cache: list, grad_u: th.Tensor, grad_w: th.Tensor) -> None:
+        """Accumulate into ``grad_w`` the weight gradient of group ``gi`` given its unitaries' gradient ``grad_u``."""
+        _, items = rt["groups"][gi]
+        n = self.n_qubits
+        nb = grad_u.shape[0]
+        g_cur = grad_u  # gradient w.r.t. the product of the items up to the current one
+        for ii in range(len(items) - 1, -1, -1):
+            item = items[ii]
+            if item[0] == "fixed":
+                g_cur = item[2] @ g_cur
+                continue
+            _, _, widx_flat, _, basis_shift, _ = item
+            cs, rot, prefix, before, kron = cache[ii]
+            g_kron = g_cur if before is None else g_cur @ before.conj().mT
+            # project onto the per-qubit factors: g_u[k] = <dL/dK, u_0 x .. x E_ab x .. x u_{n-1}>, contracted in the
+            # pair layout where K is the outer product of the flattened factors
+            g_pair = g_kron.reshape(nb, -1)[:, rt["pair"]]
+            factors = prefix[-1].reshape(nb, n, 4).conj().unbind(1)
+            g_u = th.stack(self._leave_one_out(g_pair, list(factors)), dim=1).reshape(nb, n, 2, 2)
+            # through u = R_{r-1} ... R_0: du/dt_j = (R_{r-1} ... R_{j+1}) R'_j (R_{j-1} ... R_0), R' = R(t + pi) / 2
+            depth = rot.shape[-3]
+            shifted = self._rotations(cs, basis_shift)
+            d_us = []
+            left = None
+            for j in range(depth - 1, -1, -1):
+                d_u = shifted[..., j, :, :] if j == 0 else shifted[..., j, :, :] @ prefix[j - 1]
+                d_us.append(d_u if left is None else left @ d_u)
+                left = rot[..., j, :, :] if left is None else left @ rot[..., j, :, :]
+            d_u = th.stack(d_us[::-1], dim=2)  # (nb, n, r, 2, 2)
+            grad_theta = 0.5 * (th.view_as_real(d_u) * th.view_as_real(g_u)[:, :, None]).sum(dim=(-1, -2, -3))
+            grad_w.index_add_(0, widx_flat, grad_theta.reshape(-1))
+            if ii > 0:
+                g_cur = kron.conj().mT @ g_cur
+
+    def backward_pass(self, grad_out: th.Tensor, psi: th.Tensor, saved, weights: th.Tensor, need_angles: bool):
+        """Gradients ``(angles, weights)`` from the output gradient ``(B, n_obs)`` and the forward's intermediates."""
+        mats, diags, ins, outs, group_caches = saved
+        rt = self._runtime(weights.dtype, weights.device)
+        batch = psi.shape[0]
+        g = (2.0 * (grad_out @ rt["signs"].T)) * psi
+        gys = [None] * self.n_blocks
+        gph = [None] * self.n_encodings
+        mats_c = mats.conj_physical().unbind(0)
+        diags_c = [d.conj() for d in diags]
+        for pos in range(len(self.steps) - 1, -1, -1):
+            kind, i = self.steps[pos]
+            if kind == "diag":
+                if need_angles:
+                    gph[i] = 0.5 * (g.conj() * outs[i]).imag
+                g = g * diags_c[i]
+            else:
+                gys[i] = g
+                if pos > 0:
+                    g = g @ mats_c[i]
+        grad_angles = None
+        if need_angles:
+            if self.n_encodings:
+                grad_angles = 2.0 * (th.cat(gph, dim=1) @ rt["enc"].T)  # enc holds half the phases
+            else:
+                grad_angles = th.zeros(batch, self.n_features, dtype=psi.real.dtype, device=psi.device)
+        g_mats = th.stack(gys, dim=0).mT @ th.stack(ins, dim=0).conj()  # (n_blocks, D, D), reduced over the batch
+        g_blocks = rt["post_h"] @ g_mats @ rt["pre_h"]
+        grad_w = th.zeros_like(weights)
+        for gi in range(len(self.groups)):
+            g_group = g_blocks if rt["single"] else g_blocks[rt["groups"][gi][0]]
+            self._group_backward(rt, gi, group_caches[gi], g_group, grad_w)
+        return grad_angles, grad_w
+
+
+class _ExactExpectation(th.autograd.Function):
+    @staticmethod
+    def forward(ctx, angles, weights, kernel):
+        psi, saved = kernel.statevector(angles, weights, save=True)
+        ctx.kernel = kernel
+        ctx.saved = saved
+        ctx.save_for_backward(psi, weights)
+        return th.view_as_real(psi).square().sum(-1) @ kernel.signs(weights)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        psi, weights = ctx.saved_tensors
+        grad_angles, grad_w = ctx.kernel.backward_pass(
+            grad_out.contiguous(), psi, ctx.saved, weights, need_angles=ctx.needs_input_grad[0]
+        )
+        ctx.saved = None
+        return grad_angles, grad_w, None

@@ -1,0 +1,150 @@
+"""The ``VQC`` torch module: the paper's circuit with trainable output weights and a choice of gradient estimator."""
+
+from __future__ import annotations
+
+import math
+
+import torch as th
+from torch import nn
+
+from sb3_bcqq.quantum.circuit import Circuit, build_circuit
+from sb3_bcqq.quantum.estimators import parameter_shift_jacobian, sample_expectations, spsa_gradient
+from sb3_bcqq.quantum.kernel import CircuitKernel
+
+GRADIENT_METHODS = ("backprop", "parameter-shift", "spsa")
+OUTPUT_SCALINGS = ("per_output", "shared", "none")
+
+
+class VQC(nn.Module):
+    """Variational quantum circuit with data re-uploading, simulated exactly in torch.
+
+    ``vqc(angles)`` maps ``(B, n_qubits)`` rotation angles (radians) to ``(B, n_outputs)`` values
+    ``output_weights * <O_a>``. Per layer: ``Rx(angle)`` on every qubit (feature ``(k - l) mod n`` on qubit ``k`` for
+    ``"cyclic"``, feature ``k`` for ``"standard"``, layer 0 only for ``"none"``), ``Ry(weights[l, k, 0])`` and
+    ``Rz(weights[l, k, 1])`` on every qubit, CZ on the nearest-neighbour chain (or ring).
+
+    :param n_qubits: number of qubits (= number of input features)
+    :param n_layers: number of layers
+    :param n_outputs: number of outputs (actions)
+    :param encoding: ``"cyclic"``, ``"standard"`` or ``"none"`` re-uploading
+    :param entanglement: ``"chain"`` or ``"ring"`` of CZ gates
+    :param observables: Z-strings (``"ZZII"``, character k is qubit k) or wire tuples, one per output; ``None`` for
+        the default rule (:func:`~sb3_bcqq.quantum.circuit.default_observables`: Z0Z1, Z2Z3 for 4 qubits, 2 outputs)
+    :param output_scaling: ``"per_output"`` (one trainable weight per output, the paper's 40 + 2 = 42 parameters),
+        ``"shared"`` (one trainable scale, the authors' code: 41) or ``"none"``
+    :param shots: ``None`` for exact expectations, else the number of measurements per circuit
+    :param gradient_method: ``"backprop"`` (exact, autograd), ``"parameter-shift"`` or ``"spsa"``
+    :param spsa_epsilon: SPSA perturbation size
+    :param spsa_directions: number of random SPSA directions averaged per gradient
+    :param generator: random generator for shots and SPSA directions (``None``: torch's global one, seeded by SB3)
+    """
+
+    def __init__(
+        self,
+        n_qubits: int = 4,
+        n_layers: int = 5,
+        n_outputs: int = 2,
+        encoding: str = "cyclic",
+        entanglement: str = "chain",
+        observables: list | tuple | None = None,
+        output_scaling: str = "per_output",
+        shots: int | None = None,
+        gradient_method: str = "backprop",
+        spsa_epsilon: float = 0.1,
+        spsa_directions: int = 32,
+        generator: th.Generator | None = None,
+    ):
+        super().__init__()
+        if gradient_method not in GRADIENT_METHODS:
+            raise ValueError(f"gradient_method must be one of {GRADIENT_METHODS}, got {gradient_method!r}")
+        if output_scaling not in OUTPUT_SCALINGS:
+            raise ValueError(f"output_scaling must be one of {OUTPUT_SCALINGS}, got {output_scaling!r}")
+        if shots is not None and int(shots) < 1:
+            raise ValueError(f"shots must be None (exact) or a positive integer, got {shots}")
+        self.circuit: Circuit = build_circuit(n_qubits, n_layers, n_outputs, encoding, entanglement, observables)
+        self.kernel = CircuitKernel(self.circuit)
+        self.n_qubits, self.n_layers, self.n_outputs = n_qubits, n_layers, n_outputs
+        self.encoding, self.entanglement, self.output_scaling = encoding, entanglement, output_scaling
+        self.shots = None if shots is None else int(shots)
+        self.gradient_method = gradient_method
+        self.spsa_epsilon, self.spsa_directions = float(spsa_epsilon), int(spsa_directions)
+        self.generator = generator
+        self.weights = nn.Parameter(th.rand(n_layers, n_qubits, 2) * math.pi)
+        if output_scaling == "none":
+            self.output_weights = None
+        else:
+            self.output_weights = nn.Parameter(th.ones(n_outputs if output_scaling == "per_output" else 1))
+
+    def extra_repr(self) -> str:
+        return (
+            f"n_qubits={self.n_qubits}, n_layers={self.n_layers}, n_outputs={self.n_outputs}, encoding={self.encoding!r}, "
+            f"gradient_method={self.gradient_method!r}, shots={self.shots}"
+        )
+
+    # ------------------------------------------------------------------ evaluation
+    def estimate(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
+        """Raw ``<O_a>`` (no output weights, no gradient) for flattened ``weights`` ``(..., n_weights)``: exact, or
+        from ``shots`` samples."""
+        if self.shots is None:
+            with th.no_grad():
+                return self.kernel.expectations(angles, weights)
+        probs = self.kernel.probabilities(angles, weights)
+        return sample_expectations(probs, self.kernel.signs(weights), self.shots, self.generator)
+
+    def expectations(self, angles: th.Tensor) -> th.Tensor:
+        """``<O_a>`` ``(B, n_outputs)`` with the gradient of ``gradient_method`` (no output weights)."""
+        weights = self.weights.reshape(-1)
+        needs_grad = th.is_grad_enabled() and (weights.requires_grad or angles.requires_grad)
+        if not needs_grad:
+            return self.estimate(angles, weights)
+        if self.gradient_method == "backprop":
+            if self.shots is not None:
+                raise ValueError(
+                    "Backpropagation needs exact expectations; with shots use gradient_method='parameter-shift' or 'spsa'"
+                )
+            return self.kernel.expectations(angles, weights)
+        if angles.requires_grad:
+            raise ValueError(
+                f"gradient_method={self.gradient_method!r} differentiates the circuit weights only; detach the input "
+                "angles or use gradient_method='backprop'"
+            )
+        return _EstimatedExpectation.apply(angles, weights, self)
+
+    def forward(self, angles: th.Tensor) -> th.Tensor:
+        values = self.expectations(angles)
+        return values if self.output_weights is None else values * self.output_weights
+
+    def forward_batched(self, angles: th.Tensor, weights: th.Tensor, output_weights: th.Tensor | None = None) -> th.Tensor:
+        """Evaluate ``P`` parameter sets ``(P, n_weights)`` on the same inputs in one call: ``(P, B, n_outputs)``
+        (no gradient; used for SPSA on a loss)."""
+        values = self.estimate(angles, weights)
+        scale = self.output_weights if output_weights is None else output_weights
+        return values if scale is None else values * (scale if scale.dim() < 2 else scale[:, None, :])
+
+
+class _EstimatedExpectation(th.autograd.Function):
+    """Forward: the circuit's estimate; backward: parameter-shift or SPSA on the weights."""
+
+    @staticmethod
+    def forward(ctx, angles, weights, vqc):
+        ctx.vqc = vqc
+        ctx.save_for_backward(angles, weights)
+        return vqc.estimate(angles, weights)
+
+    @staticmethod
+    def backward(ctx, grad_out):
+        angles, weights = ctx.saved_tensors
+        vqc = ctx.vqc
+        if vqc.gradient_method == "parameter-shift":
+            jac = parameter_shift_jacobian(lambda w: vqc.estimate(angles, w), weights)  # (n_weights, B, n_obs)
+            grad_w = th.einsum("gbo,bo->g", jac, grad_out)
+        else:
+            # SPSA on the linearised loss sum(grad_out * <O>): its gradient is exactly the vector-Jacobian product
+            grad_w = spsa_gradient(
+                lambda w: (vqc.estimate(angles, w) * grad_out).sum(dim=(-1, -2)),
+                weights,
+                epsilon=vqc.spsa_epsilon,
+                n_directions=vqc.spsa_directions,
+                generator=vqc.generator,
+            )
+        return None, grad_w, None
