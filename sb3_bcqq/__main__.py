@@ -1,0 +1,3 @@
+from sb3_bcqq.cli import main
+
+main()

@@ -1,0 +1,350 @@
+"""BCQQ: discrete batch-constrained Q-learning (BCQ) on a fixed dataset, with MLP or VQC function approximators."""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Any, ClassVar, TypeVar
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+import torch.nn.functional as F
+from gymnasium import spaces
+from stable_baselines3.common import utils
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.vec_env import DummyVecEnv
+
+from sb3_bcqq.data.buffers import arrays_to_tensors, check_spaces, validate_buffer
+from sb3_bcqq.policies import BCQQPolicy, MlpPolicy, VQCNetwork, VQCPolicy, allowed_actions, constrained_argmax
+
+SelfBCQQ = TypeVar("SelfBCQQ", bound="BCQQ")
+
+LOSSES = ("mse", "huber")
+
+
+def bcq_target(
+    next_q_online: th.Tensor,
+    next_logits: th.Tensor,
+    next_q_target: th.Tensor,
+    rewards: th.Tensor,
+    terminated: th.Tensor,
+    gamma: float,
+    threshold: float,
+) -> tuple[th.Tensor, th.Tensor]:
+    """The batch-constrained Double-DQN target ``y = r + gamma (1 - terminated) Q_theta'(s', a')`` with
+    ``a' = argmax_{a in A~(s')} Q_theta(s', a)``; returns ``(y, mask of A~(s'))``. A time-limit truncation is not
+    a terminal: pass ``terminated = 0`` for it."""
+    mask = allowed_actions(next_logits, threshold)
+    next_actions = constrained_argmax(next_q_online, mask)
+    next_q = next_q_target.gather(1, next_actions[:, None])[:, 0]
+    return rewards + (1.0 - terminated) * gamma * next_q, mask
+
+
+class _OfflineEnv(gym.Env):
+    """Stands in for an environment when BCQQ has none: it carries the spaces, and refuses to be run."""
+
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space):
+        self.observation_space = observation_space
+        self.action_space = action_space
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        raise RuntimeError("BCQQ trains offline and has no environment; pass env= (or eval_env= to a callback) to run one")
+
+    def step(self, action):
+        raise RuntimeError("BCQQ trains offline and has no environment; pass env= (or eval_env= to a callback) to run one")
+
+
+class BCQQ(OffPolicyAlgorithm):
+    """Batch-Constrained (quantum) Q-learning: discrete BCQ trained on a fixed replay buffer, never touching an env.
+
+    BCQQ paper: https://arxiv.org/abs/2305.00905 (Periyasamy et al., cyclic data re-uploading VQCs);
+    discrete BCQ: https://arxiv.org/abs/1910.01708 (Fujimoto et al. 2019).
+
+    Each gradient step samples a mini-batch ``(s, a, r, s')`` and minimises
+    ``(r + gamma (1 - terminated) Q_theta'(s', a') - Q_theta(s, a))^2`` with the Double-DQN action
+    ``a' = argmax_{a in A~(s')} Q_theta(s', a)`` over the batch-constrained actions
+    ``A~(s) = {a : G(a|s) / max_b G(b|s) > threshold}``, plus the generator's cross-entropy ``-log G(a|s)``.
+    ``total_timesteps`` of :meth:`learn` counts gradient steps.
+
+    :param policy: ``"MlpPolicy"``, ``"VQCPolicy"`` or a :class:`~sb3_bcqq.policies.BCQQPolicy` subclass
+    :param env: an environment (used for its spaces and by evaluation callbacks only) or ``None`` when
+        ``replay_buffer`` is given
+    :param replay_buffer: the dataset, an SB3 ``ReplayBuffer`` (see :mod:`sb3_bcqq.data`); never altered
+    :param learning_rate: learning rate, constant or a schedule of the remaining progress
+    :param batch_size: mini-batch size (sampled with replacement: buffers smaller than a batch are fine)
+    :param gamma: discount factor
+    :param threshold: BCQ threshold tau in [0, 1]; 0 gives plain Double-DQN, 1 keeps only the generator's argmax
+    :param tau: target update coefficient (1 = hard copy)
+    :param target_update_interval: update the target every this many gradient steps
+    :param loss: Q loss, ``"mse"`` (the paper) or ``"huber"``
+    :param generator_l2: weight of the L2 penalty ``mean(logits^2)`` on the generator's logits (Fujimoto: 0.01)
+    :param flush_denormal: flush subnormal floats to zero during :meth:`learn` (restored to torch's default, off,
+        afterwards). Adam's moment estimates of parameters whose gradient is exactly zero (dead ReLU units) decay into
+        subnormal numbers within about 700 steps, which made each step 1.5x slower on CPU here.
+    :param tensorboard_log: the log location for tensorboard (if None, no logging)
+    :param policy_kwargs: additional arguments to be passed to the policy on creation
+    :param verbose: verbosity level: 0 no output, 1 info messages, 2 debug messages
+    :param seed: seed for the pseudo random generators (network initialisation and mini-batch sampling)
+    :param device: device (cpu, cuda, ...) on which the code should be run
+    :param _init_setup_model: whether or not to build the network at the creation of the instance
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": MlpPolicy, "VQCPolicy": VQCPolicy}
+    policy: BCQQPolicy
+
+    def __init__(
+        self,
+        policy: str | type[BCQQPolicy],
+        env: GymEnv | str | None,
+        replay_buffer: ReplayBuffer | None = None,
+        learning_rate: float | Schedule = 3e-4,
+        batch_size: int = 32,
+        gamma: float = 0.99,
+        threshold: float = 0.3,
+        tau: float = 0.005,
+        target_update_interval: int = 1,
+        loss: str = "mse",
+        generator_l2: float = 0.0,
+        flush_denormal: bool = True,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ):
+        if not 0.0 <= threshold <= 1.0:
+            raise ValueError(f"threshold must lie in [0, 1], got {threshold}")
+        if int(batch_size) < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if not 0.0 < tau <= 1.0:
+            raise ValueError(f"tau must lie in (0, 1], got {tau}")
+        if int(target_update_interval) < 1:
+            raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}")
+        if loss not in LOSSES:
+            raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+        if isinstance(env, str):
+            env = gym.make(env)
+        if env is not None:
+            check_spaces(env.observation_space, env.action_space)
+            if replay_buffer is not None and (
+                replay_buffer.observation_space.shape != env.observation_space.shape
+                or not isinstance(replay_buffer.action_space, spaces.Discrete)
+                or replay_buffer.action_space.n != env.action_space.n
+            ):
+                raise ValueError(
+                    f"The replay buffer's spaces ({replay_buffer.observation_space}, {replay_buffer.action_space}) do not "
+                    f"match the env's ({env.observation_space}, {env.action_space}); collect the data in this env"
+                )
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size=0,
+            learning_starts=0,
+            batch_size=int(batch_size),
+            tau=tau,
+            gamma=gamma,
+            train_freq=1,
+            gradient_steps=1,
+            policy_kwargs=policy_kwargs,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=(spaces.Discrete,),
+            support_multi_env=True,
+        )
+        self.threshold = float(threshold)
+        self.target_update_interval = int(target_update_interval)
+        self.loss = loss
+        self.generator_l2 = float(generator_l2)
+        self.flush_denormal = bool(flush_denormal)
+        self._data: dict[str, th.Tensor] | None = None
+        self._rng: np.random.Generator | None = None
+        if env is None and replay_buffer is not None:
+            check_spaces(replay_buffer.observation_space, replay_buffer.action_space)
+            self.observation_space = replay_buffer.observation_space
+            self.action_space = replay_buffer.action_space
+            self.n_envs = 1
+        elif env is None and _init_setup_model:
+            raise ValueError("BCQQ needs env= or replay_buffer= to know the observation and action spaces")
+        if _init_setup_model:
+            self._setup_model()
+        self.replay_buffer = replay_buffer
+
+    def _setup_model(self) -> None:
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
+        self.policy = self.policy.to(self.device)
+        self.policy.threshold = self.threshold
+        self._create_aliases()
+        if self.env is None:
+            self.env = DummyVecEnv([lambda: _OfflineEnv(self.observation_space, self.action_space)])
+            self.n_envs = 1
+        if self._rng is None:
+            self._rng = np.random.default_rng(self.seed)
+        self._convert_train_freq()
+
+    def _create_aliases(self) -> None:
+        self.q_net = self.policy.q_net
+        self.q_net_target = self.policy.q_net_target
+        self.generator = self.policy.generator
+        self._target_pairs = (list(self.q_net_target.parameters()), list(self.q_net.parameters()))
+
+    # ------------------------------------------------------------------ data
+    def _setup_data(self) -> None:
+        """Validate the buffer and keep its transitions as tensors for sampling; the buffer is left untouched."""
+        data = validate_buffer(self.replay_buffer, self.observation_space, self.action_space)
+        self._data = arrays_to_tensors(data, self.device)
+        self.policy.fit_scalings(data["obs"])
+
+    def _sample(self, batch_size: int) -> tuple[th.Tensor, ...]:
+        index = th.from_numpy(self._rng.integers(0, self._data["action"].shape[0], size=batch_size)).to(self.device)
+        d = self._data
+        return d["obs"][index], d["action"][index], d["reward"][index], d["next_obs"][index], d["terminated"][index]
+
+    # ------------------------------------------------------------------ training
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ):
+        """``BaseAlgorithm._setup_learn`` without resetting an env (there is none to run)."""
+        self.start_time = time.time_ns()
+        if self.ep_info_buffer is None or reset_num_timesteps:
+            self.ep_info_buffer = deque(maxlen=self._stats_window_size)
+            self.ep_success_buffer = deque(maxlen=self._stats_window_size)
+        if reset_num_timesteps:
+            self.num_timesteps = 0
+            self._episode_num = 0
+        else:
+            total_timesteps += self.num_timesteps
+        self._total_timesteps = total_timesteps
+        self._num_timesteps_at_start = self.num_timesteps
+        if not self._custom_logger:
+            self._logger = utils.configure_logger(self.verbose, self.tensorboard_log, tb_log_name, reset_num_timesteps)
+        callback = self._init_callback(callback, progress_bar)
+        return total_timesteps, callback
+
+    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
+        """Like SB3's, but keeps each parameter group's ``lr_scale`` (the VQC output weights' own rate)."""
+        lr = self.lr_schedule(self._current_progress_remaining)
+        self.logger.record("train/learning_rate", lr)
+        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
+            for group in optimizer.param_groups:
+                group["lr"] = lr * group.get("lr_scale", 1.0)
+
+    @staticmethod
+    def _with_next(net: th.nn.Module, obs: th.Tensor, next_obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """``net(s)`` with gradient and ``net(s')`` without. A VQC takes both in one batched call (its cost is per
+        call, and the rows of ``s'`` add nothing to its backward); an MLP's cost is per row, so ``s'`` goes alone."""
+        if isinstance(net, VQCNetwork):
+            both = net(th.cat([obs, next_obs], dim=0))
+            return both[: obs.shape[0]], both[obs.shape[0] :].detach()
+        with th.no_grad():
+            next_values = net(next_obs)
+        return net(obs), next_values
+
+    def train(self, gradient_steps: int, batch_size: int = 32) -> None:
+        if not self.policy.training:
+            self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        policy = self.policy
+        for _ in range(gradient_steps):
+            obs, actions, rewards, next_obs, terminated = self._sample(batch_size)
+            obs, next_obs = policy.features(obs), policy.features(next_obs)
+            q_values, next_q_online = self._with_next(policy.q_net, obs, next_obs)
+            logits, next_logits = self._with_next(policy.generator, obs, next_obs)
+            with th.no_grad():
+                target, mask = bcq_target(
+                    next_q_online, next_logits, policy.q_net_target(next_obs), rewards, terminated, self.gamma, self.threshold
+                )
+            q_taken = q_values.gather(1, actions[:, None])[:, 0]
+            if self.loss == "mse":
+                q_loss = F.mse_loss(q_taken, target)
+            else:
+                q_loss = F.smooth_l1_loss(q_taken, target)
+            generator_loss = F.cross_entropy(logits, actions)
+            if self.generator_l2 > 0:
+                generator_loss = generator_loss + self.generator_l2 * logits.square().mean()
+            policy.optimizer.zero_grad(set_to_none=True)
+            (q_loss + generator_loss).backward()
+            policy.optimizer.step()
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/q_loss", q_loss.item())
+        self.logger.record("train/generator_loss", generator_loss.item())
+        self.logger.record("train/q_mean", q_taken.mean().item())
+        self.logger.record("train/allowed_actions", mask.sum(dim=1, dtype=th.float32).mean().item())
+
+    def _on_step(self) -> None:
+        """Target update after each gradient step: polyak with ``tau`` (a hard copy for ``tau=1``)."""
+        if self.num_timesteps % self.target_update_interval == 0:
+            with th.no_grad():
+                target, online = self._target_pairs
+                if self.tau >= 1.0:
+                    th._foreach_copy_(target, online)
+                else:
+                    th._foreach_lerp_(target, online, self.tau)
+                for t_buf, o_buf in zip(self.q_net_target.buffers(), self.q_net.buffers()):
+                    t_buf.copy_(o_buf)
+
+    def learn(
+        self: SelfBCQQ,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1000,
+        tb_log_name: str = "BCQQ",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfBCQQ:
+        """Run ``total_timesteps`` gradient steps on the replay buffer (one callback ``on_step`` per step).
+
+        :param total_timesteps: number of gradient steps
+        :param callback: callback(s) called after every gradient step
+        :param log_interval: dump the logs every this many gradient steps (0: never)
+        :param tb_log_name: name of the run for tensorboard
+        :param reset_num_timesteps: whether to reset the step counter (``False`` continues a previous run)
+        :param progress_bar: display a progress bar (tqdm and rich)
+        """
+        self._setup_data()
+        if self.flush_denormal:
+            th.set_flush_denormal(True)
+        try:
+            return self._learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
+        finally:
+            if self.flush_denormal:
+                th.set_flush_denormal(False)
+
+    def _learn(self, total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar):
+        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        callback.on_training_start(locals(), globals())
+        while self.num_timesteps < total_timesteps:
+            self.train(gradient_steps=1, batch_size=self.batch_size)
+            self.num_timesteps += 1
+            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+            self._on_step()
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            if log_interval and self.num_timesteps % log_interval == 0:
+                self.dump_logs()
+        callback.on_training_end()
+        return self
+
+    # ------------------------------------------------------------------ save / load
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "q_net", "q_net_target", "generator", "_data", "_target_pairs"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer"], []

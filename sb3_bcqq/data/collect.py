@@ -1,0 +1,80 @@
+"""Collect exactly N transitions from a gymnasium environment with a behaviour policy."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.buffers import ReplayBuffer
+
+from sb3_bcqq.data.buffers import arrays_to_buffer, check_spaces
+
+
+def _behaviour(policy: Any, env: gym.Env) -> Callable[[np.ndarray], int] | None:
+    if policy is None or (isinstance(policy, str) and policy == "random"):
+        return None
+    if hasattr(policy, "predict"):  # an SB3 model
+        return lambda obs: int(np.asarray(policy.predict(obs, deterministic=True)[0]).reshape(-1)[0])
+    if callable(policy):
+        return lambda obs: int(policy(obs))
+    raise ValueError(f"policy must be 'random', a callable obs -> action or an SB3 model, got {policy!r}")
+
+
+def collect_transitions(
+    env: gym.Env | str,
+    n: int,
+    policy: Any = "random",
+    epsilon: float = 0.0,
+    seed: int | None = None,
+    device: str = "cpu",
+) -> ReplayBuffer:
+    """Run a behaviour policy and store exactly ``n`` transitions in an SB3 ``ReplayBuffer``.
+
+    Episodes run back to back (the first ``n`` transitions: a partial last episode is kept as it is). A time-limit
+    truncation is stored as a timeout (``handle_timeout_termination=True``), so training bootstraps through it.
+
+    :param env: a gymnasium environment or its id
+    :param n: number of transitions
+    :param policy: ``"random"`` (uniform), a callable ``obs -> action`` or an SB3 model (its deterministic action)
+    :param epsilon: probability of replacing the policy's action by a uniformly random one
+    :param seed: fixes the dataset (environment resets, random actions, epsilon draws)
+    :param device: device of the returned buffer
+    """
+    if n < 1:
+        raise ValueError(f"n must be >= 1 transitions, got {n}")
+    if not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon must lie in [0, 1], got {epsilon}")
+    own_env = isinstance(env, str)
+    env = gym.make(env) if own_env else env
+    try:
+        check_spaces(env.observation_space, env.action_space)
+        act = _behaviour(policy, env)
+        rng = np.random.default_rng(seed)
+        n_actions = int(env.action_space.n)
+        obs_shape = env.observation_space.shape
+        data = dict(
+            obs=np.empty((n, *obs_shape), dtype=np.float32),
+            next_obs=np.empty((n, *obs_shape), dtype=np.float32),
+            action=np.empty(n, dtype=np.int64),
+            reward=np.empty(n, dtype=np.float32),
+            terminated=np.zeros(n, dtype=bool),
+            truncated=np.zeros(n, dtype=bool),
+        )
+        obs, _ = env.reset(seed=None if seed is None else int(rng.integers(2**31)))
+        for i in range(n):
+            if act is None or rng.random() < epsilon:
+                action = int(rng.integers(n_actions))
+            else:
+                action = act(obs)
+            next_obs, reward, terminated, truncated, _ = env.step(action)
+            data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i] = obs, next_obs, action, reward
+            data["terminated"][i], data["truncated"][i] = terminated, truncated and not terminated
+            obs = next_obs
+            if terminated or truncated:
+                obs, _ = env.reset()
+        return arrays_to_buffer(data, env.observation_space, env.action_space, device=device)
+    finally:
+        if own_env:
+            env.close()

@@ -1,0 +1,22 @@
+"""Behaviour policies for the paper's datasets."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class CartPoleExpert:
+    """A CartPole-v1 expert: the linear state-feedback rule ``push right iff w . (x, x_dot, theta, theta_dot) > 0``
+    with ``w = (0.1, 0.5, 1.0, 0.5)``.
+
+    How it was made: a PD controller on the pole (``theta + 0.5 theta_dot``) balances the pole but lets the cart
+    drift out of bounds; adding small cart terms (``0.1 x + 0.5 x_dot``) keeps it centred. The weights were chosen by
+    hand and checked on seeded episodes (500 on seeds 0-9 and 100-149, see ``tests/test_data.py``). No training and
+    no randomness: ``expert(obs)`` is deterministic; the paper's noise comes from ``epsilon`` in
+    :func:`~sb3_bcqq.data.collect.collect_transitions`.
+    """
+
+    weights = np.array([0.1, 0.5, 1.0, 0.5])
+
+    def __call__(self, obs: np.ndarray) -> int:
+        return int(np.asarray(obs, dtype=np.float64).reshape(-1) @ self.weights > 0.0)
