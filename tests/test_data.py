@@ -1,0 +1,65 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sb3_bcqq import BCQQ, CartPoleExpert, collect_transitions, load_npz, save_npz
+from sb3_bcqq.data import buffer_arrays, n_transitions
+from sb3_bcqq.evaluation import evaluate_seeded
+
+
+def test_collect_exactly_n_and_seeded():
+    a = collect_transitions("CartPole-v1", 123, seed=5)
+    b = collect_transitions("CartPole-v1", 123, seed=5)
+    c = collect_transitions("CartPole-v1", 123, seed=6)
+    assert n_transitions(a) == 123
+    da, db, dc = buffer_arrays(a), buffer_arrays(b), buffer_arrays(c)
+    for key in da:
+        assert np.array_equal(da[key], db[key])
+    assert not np.array_equal(da["obs"], dc["obs"])
+    # consecutive rows chain s' -> s except across episode ends
+    cont = ~(da["terminated"] | da["truncated"])[:-1]
+    assert np.allclose(da["next_obs"][:-1][cont], da["obs"][1:][cont])
+
+
+def test_expert_scores_500_and_epsilon_noise():
+    expert = CartPoleExpert()
+    assert evaluate_seeded(expert, "CartPole-v1", 10, seed=0).tolist() == [500.0] * 10
+    rng = np.random.default_rng(0)
+    data = buffer_arrays(collect_transitions("CartPole-v1", 2000, policy=expert, epsilon=0.1, seed=0))
+    greedy = np.array([expert(o) for o in data["obs"]])
+    disagree = (greedy != data["action"]).mean()
+    assert 0.02 < disagree < 0.09  # epsilon 0.1, half of the random actions equal the expert's
+    clean = buffer_arrays(collect_transitions("CartPole-v1", 50, policy=expert, seed=0))
+    assert np.array_equal(clean["action"], [expert(o) for o in clean["obs"]])
+    assert rng is not None
+
+
+def test_sb3_model_as_behaviour_policy(cartpole_buffer):
+    model = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, policy_kwargs=dict(net_arch=[8]))
+    data = buffer_arrays(collect_transitions("CartPole-v1", 20, policy=model, seed=0))
+    assert np.array_equal(data["action"], model.predict(data["obs"])[0])
+
+
+def test_npz_round_trip(tmp_path, cartpole_buffer):
+    path = save_npz(cartpole_buffer, tmp_path / "data.npz")
+    loaded = load_npz(path)
+    original, back = buffer_arrays(cartpole_buffer), buffer_arrays(loaded)
+    for key in original:
+        assert np.array_equal(original[key], back[key])
+    with np.load(path) as f:
+        assert set(f.files) >= {"obs", "action", "reward", "next_obs", "terminated", "truncated", "n_actions"}
+        assert f["obs"].shape == (300, 4) and f["action"].dtype == np.int64
+    np.savez(tmp_path / "bad.npz", obs=np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="missing arrays"):
+        load_npz(tmp_path / "bad.npz")
+
+
+def test_collect_rejects_bad_input():
+    with pytest.raises(ValueError, match="discrete action space"):
+        collect_transitions("Pendulum-v1", 10)
+    with pytest.raises(ValueError, match="n must be"):
+        collect_transitions("CartPole-v1", 0)
+    with pytest.raises(ValueError, match="epsilon"):
+        collect_transitions("CartPole-v1", 5, epsilon=2.0)
+    with pytest.raises(ValueError, match="policy must be"):
+        collect_transitions(gym.make("CartPole-v1"), 5, policy=42)
