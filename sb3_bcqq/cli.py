@@ -91,7 +91,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     start = time.perf_counter()
     model = _train(buffer, args)
     seconds = time.perf_counter() - start
-    print(f"3/3 evaluating on 10 seeded episodes (seeds 1000..1009)")
+    print("3/3 evaluating on 10 seeded episodes (seeds 1000..1009)")
     trained = evaluate_seeded(model, env_id, 10, seed=1000)
     rng = np.random.default_rng(0)
     random_returns = evaluate_seeded(lambda o: int(rng.integers(2)), env_id, 10, seed=1000)

@@ -76,7 +76,7 @@ def test_learn_never_touches_env_and_logs(cartpole_buffer, tmp_path):
     assert model.num_timesteps == 50
     for key in ("train/q_loss", "train/generator_loss", "train/q_mean", "train/allowed_actions", "train/learning_rate"):
         assert key in values
-    assert 1.0 <= values["train/allowed_actions"] <= 2.0
+    assert values["train/allowed_actions"] >= 1.0 and values["train/allowed_actions"] <= 2.0
     model.learn(20, reset_num_timesteps=False, log_interval=10)
     assert model.num_timesteps == 70
     assert sorted(p.name for p in tmp_path.iterdir()) == ["BCQQ_1"]

@@ -24,14 +24,12 @@ def test_collect_exactly_n_and_seeded():
 def test_expert_scores_500_and_epsilon_noise():
     expert = CartPoleExpert()
     assert evaluate_seeded(expert, "CartPole-v1", 10, seed=0).tolist() == [500.0] * 10
-    rng = np.random.default_rng(0)
     data = buffer_arrays(collect_transitions("CartPole-v1", 2000, policy=expert, epsilon=0.1, seed=0))
     greedy = np.array([expert(o) for o in data["obs"]])
     disagree = (greedy != data["action"]).mean()
     assert 0.02 < disagree < 0.09  # epsilon 0.1, half of the random actions equal the expert's
     clean = buffer_arrays(collect_transitions("CartPole-v1", 50, policy=expert, seed=0))
     assert np.array_equal(clean["action"], [expert(o) for o in clean["obs"]])
-    assert rng is not None
 
 
 def test_sb3_model_as_behaviour_policy(cartpole_buffer):
