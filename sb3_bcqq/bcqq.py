@@ -288,7 +288,8 @@ class BCQQ(OffPolicyAlgorithm):
         self.logger.record("train/allowed_actions", mask.sum(dim=1, dtype=th.float32).mean().item())
 
     def _on_step(self) -> None:
-        """Target update after each gradient step: polyak with ``tau`` (a hard copy for ``tau=1``)."""
+        """Target update after each gradient step: polyak with ``tau`` (a hard copy for ``tau=1``). Buffers (fitted
+        angle scalings) are not copied: they are fitted identically on both networks and never change in training."""
         if self.num_timesteps % self.target_update_interval == 0:
             with th.no_grad():
                 target, online = self._target_pairs
@@ -296,8 +297,6 @@ class BCQQ(OffPolicyAlgorithm):
                     th._foreach_copy_(target, online)
                 else:
                     th._foreach_lerp_(target, online, self.tau)
-                for t_buf, o_buf in zip(self.q_net_target.buffers(), self.q_net.buffers()):
-                    t_buf.copy_(o_buf)
 
     def learn(
         self: SelfBCQQ,
