@@ -20,10 +20,12 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_bcqq.data.buffers import arrays_to_tensors, check_spaces, validate_buffer
 from sb3_bcqq.policies import BCQQPolicy, MlpPolicy, VQCNetwork, VQCPolicy, allowed_actions, constrained_argmax
+from sb3_bcqq.quantum.estimators import spsa_directions
 
 SelfBCQQ = TypeVar("SelfBCQQ", bound="BCQQ")
 
 LOSSES = ("mse", "huber")
+TARGET_ACTION_STATES = ("next", "current")
 
 
 def bcq_target(
@@ -82,6 +84,10 @@ class BCQQ(OffPolicyAlgorithm):
     :param target_update_interval: update the target every this many gradient steps
     :param loss: Q loss, ``"mse"`` (the paper) or ``"huber"``
     :param generator_l2: weight of the L2 penalty ``mean(logits^2)`` on the generator's logits (Fujimoto: 0.01)
+    :param target_action_state: ``"next"`` (BCQ: ``a'`` is chosen at ``s'``) or ``"current"`` (off by default: the
+        paper's authors' code chooses ``a'`` with Q and G at ``s`` and scores it with the target at ``s'``)
+    :param spsa_fixed_directions: off by default; ``True`` draws the SPSA directions once and reuses them at every
+        step, as the paper's authors' code did by accident (for the reproduction study only)
     :param flush_denormal: flush subnormal floats to zero during :meth:`learn` (restored to torch's default, off,
         afterwards). Adam's moment estimates of parameters whose gradient is exactly zero (dead ReLU units) decay into
         subnormal numbers within about 700 steps, which made each step 1.5x slower on CPU here.
@@ -110,6 +116,8 @@ class BCQQ(OffPolicyAlgorithm):
         loss: str = "mse",
         generator_l2: float = 0.0,
         flush_denormal: bool = True,
+        target_action_state: str = "next",
+        spsa_fixed_directions: bool = False,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
@@ -127,6 +135,8 @@ class BCQQ(OffPolicyAlgorithm):
             raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}")
         if loss not in LOSSES:
             raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
+        if target_action_state not in TARGET_ACTION_STATES:
+            raise ValueError(f"target_action_state must be one of {TARGET_ACTION_STATES}, got {target_action_state!r}")
         if isinstance(env, str):
             env = gym.make(env)
         if env is not None:
@@ -165,6 +175,10 @@ class BCQQ(OffPolicyAlgorithm):
         self.loss = loss
         self.generator_l2 = float(generator_l2)
         self.flush_denormal = bool(flush_denormal)
+        self.target_action_state = target_action_state
+        self.spsa_fixed_directions = bool(spsa_fixed_directions)
+        self._spsa_generator: th.Generator | None = None
+        self._frozen_directions: dict[int, th.Tensor] = {}
         self._data: dict[str, th.Tensor] | None = None
         self._rng: np.random.Generator | None = None
         if env is None and replay_buffer is not None:
@@ -190,6 +204,9 @@ class BCQQ(OffPolicyAlgorithm):
             self.n_envs = 1
         if self._rng is None:
             self._rng = np.random.default_rng(self.seed)
+        if self._spsa_generator is None:
+            seed = self.seed if self.seed is not None else int(np.random.SeedSequence().generate_state(1)[0])
+            self._spsa_generator = th.Generator(device=self.device).manual_seed(int(seed) + 1)
         self._convert_train_freq()
 
     def _create_aliases(self) -> None:
@@ -255,30 +272,122 @@ class BCQQ(OffPolicyAlgorithm):
             next_values = net(next_obs)
         return net(obs), next_values
 
+    @staticmethod
+    def _uses_spsa(net: th.nn.Module) -> bool:
+        return isinstance(net, VQCNetwork) and net.vqc.gradient_method == "spsa"
+
+    def _spsa_directions(self, net: VQCNetwork) -> th.Tensor:
+        """Rademacher directions ``(K, n_weights)`` for one SPSA step of ``net``: fresh at every step from the
+        model's seeded generator (or drawn once and reused with ``spsa_fixed_directions``, the authors' code)."""
+        vqc = net.vqc
+        if self.spsa_fixed_directions and id(net) in self._frozen_directions:
+            return self._frozen_directions[id(net)]
+        directions = spsa_directions(vqc.spsa_directions, vqc.weights.numel(), vqc.weights, self._spsa_generator)
+        if self.spsa_fixed_directions:
+            self._frozen_directions[id(net)] = directions
+        return directions
+
+    def _spsa_forward(
+        self, net: VQCNetwork, obs: th.Tensor, next_obs: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """Loss-level SPSA evaluation of a VQC network on one mini-batch.
+
+        Returns ``net(s)`` (differentiable in the output weights only), ``net(s')`` (no gradient), the values on ``s``
+        of the ``2K`` perturbed circuits ``w + eps d_k`` then ``w - eps d_k`` ``(2K, B, A)`` (output weights held at
+        their current value) and the directions ``(K, n_weights)``."""
+        vqc = net.vqc
+        weights = vqc.weights.detach().reshape(-1)
+        directions = self._spsa_directions(net)
+        eps = vqc.spsa_epsilon
+        perturbed_weights = th.cat([weights + eps * directions, weights - eps * directions], dim=0)
+        with th.no_grad():
+            angles = net.scaling(th.cat([obs, next_obs], dim=0))
+            raw = vqc.estimate(angles, weights)
+            perturbed = vqc.forward_batched(angles[: obs.shape[0]], perturbed_weights)
+        values = raw if vqc.output_weights is None else raw * vqc.output_weights
+        n = obs.shape[0]
+        return values[:n], values[n:].detach(), perturbed, directions
+
+    @staticmethod
+    def _set_spsa_grad(net: VQCNetwork, losses: th.Tensor, directions: th.Tensor) -> None:
+        """SPSA gradient ``mean_k (L(w + eps d_k) - L(w - eps d_k)) / (2 eps) d_k`` into ``weights.grad``."""
+        k = directions.shape[0]
+        slopes = (losses[:k] - losses[k:]) / (2.0 * net.vqc.spsa_epsilon)
+        grad = (slopes[:, None] * directions).mean(dim=0)
+        net.vqc.weights.grad = grad.reshape(net.vqc.weights.shape).to(net.vqc.weights.dtype)
+
+    def _td_target(
+        self,
+        q_values: th.Tensor,
+        logits: th.Tensor,
+        next_q_online: th.Tensor,
+        next_logits: th.Tensor,
+        next_obs: th.Tensor,
+        rewards: th.Tensor,
+        terminated: th.Tensor,
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """The fixed TD target of one step and the mask ``A~`` it used (no gradient). With
+        ``target_action_state="current"`` (the authors' code) ``a'`` is chosen by Q and G at ``s`` instead of ``s'``."""
+        with th.no_grad():
+            if self.target_action_state == "current":
+                next_q_online, next_logits = q_values.detach(), logits.detach()
+            return bcq_target(
+                next_q_online, next_logits, self.policy.q_net_target(next_obs), rewards, terminated, self.gamma, self.threshold
+            )
+
+    def _q_loss(self, q_taken: th.Tensor, target: th.Tensor) -> th.Tensor:
+        """Q loss over the last dimension (the batch), so that it also scores ``(2K, B)`` perturbed values."""
+        if self.loss == "mse":
+            return (q_taken - target).square().mean(dim=-1)
+        return F.smooth_l1_loss(q_taken, target.expand_as(q_taken), reduction="none").mean(dim=-1)
+
+    def _generator_loss(self, logits: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """Cross-entropy ``-log G(a|s)`` (plus the optional logit L2) over the batch, for ``(..., B, A)`` logits."""
+        log_probs = th.log_softmax(logits, dim=-1)
+        loss = -log_probs.gather(-1, actions.expand(*logits.shape[:-1])[..., None])[..., 0].mean(dim=-1)
+        if self.generator_l2 > 0:
+            loss = loss + self.generator_l2 * logits.square().mean(dim=(-1, -2))
+        return loss
+
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
+        """Gradient steps on mini-batches of the buffer.
+
+        Backprop and parameter-shift networks get the exact gradient of ``q_loss + generator_loss`` by autograd. An
+        ``"spsa"`` VQC gets a loss-level SPSA estimate instead: its circuit angles (Ry/Rz weights, never the output
+        weights) are perturbed along ``K`` fresh Rademacher directions, ``w +- eps d_k``, and its own loss term (the TD
+        loss for the Q-network, the cross-entropy for the generator) is evaluated on the same mini-batch for all
+        ``2K`` perturbations in one batched call. The TD target ``y`` is computed once per step from the unperturbed
+        online networks and the target network, and held fixed across the perturbations. The output weights get their
+        exact gradient (cheap: the loss is quadratic in them). The two losses share no parameters, so scoring each
+        network by its own term is SPSA on the sum with the other term's zero-mean noise left out.
+        """
         if not self.policy.training:
             self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         policy = self.policy
+        q_spsa, g_spsa = self._uses_spsa(policy.q_net), self._uses_spsa(policy.generator)
         for _ in range(gradient_steps):
             obs, actions, rewards, next_obs, terminated = self._sample(batch_size)
             obs, next_obs = policy.features(obs), policy.features(next_obs)
-            q_values, next_q_online = self._with_next(policy.q_net, obs, next_obs)
-            logits, next_logits = self._with_next(policy.generator, obs, next_obs)
-            with th.no_grad():
-                target, mask = bcq_target(
-                    next_q_online, next_logits, policy.q_net_target(next_obs), rewards, terminated, self.gamma, self.threshold
-                )
-            q_taken = q_values.gather(1, actions[:, None])[:, 0]
-            if self.loss == "mse":
-                q_loss = F.mse_loss(q_taken, target)
+            if q_spsa:
+                q_values, next_q_online, q_perturbed, q_dirs = self._spsa_forward(policy.q_net, obs, next_obs)
             else:
-                q_loss = F.smooth_l1_loss(q_taken, target)
-            generator_loss = F.cross_entropy(logits, actions)
-            if self.generator_l2 > 0:
-                generator_loss = generator_loss + self.generator_l2 * logits.square().mean()
+                q_values, next_q_online = self._with_next(policy.q_net, obs, next_obs)
+            if g_spsa:
+                logits, next_logits, g_perturbed, g_dirs = self._spsa_forward(policy.generator, obs, next_obs)
+            else:
+                logits, next_logits = self._with_next(policy.generator, obs, next_obs)
+            target, mask = self._td_target(q_values, logits, next_q_online, next_logits, next_obs, rewards, terminated)
+            q_taken = q_values.gather(1, actions[:, None])[:, 0]
+            q_loss = self._q_loss(q_taken, target)
+            generator_loss = self._generator_loss(logits, actions)
             policy.optimizer.zero_grad(set_to_none=True)
             (q_loss + generator_loss).backward()
+            if q_spsa:
+                index = actions[None, :, None].expand(q_perturbed.shape[0], -1, 1)
+                self._set_spsa_grad(policy.q_net, self._q_loss(q_perturbed.gather(2, index)[..., 0], target), q_dirs)
+            if g_spsa:
+                self._set_spsa_grad(policy.generator, self._generator_loss(g_perturbed, actions), g_dirs)
             policy.optimizer.step()
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -343,7 +452,7 @@ class BCQQ(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ save / load
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "q_net", "q_net_target", "generator", "_data", "_target_pairs"]
+        return [*super()._excluded_save_params(), "q_net", "q_net_target", "generator", "_data", "_target_pairs", "_spsa_generator", "_frozen_directions"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []

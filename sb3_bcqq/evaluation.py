@@ -17,27 +17,50 @@ def evaluate_seeded(
 ) -> np.ndarray:
     """Returns of ``n_episodes`` episodes, episode ``i`` reset with seed ``seed + i``.
 
+    For an environment id the episodes run side by side, one environment each, and a model's ``predict`` gets the
+    observations of all running episodes in one call (the result is the same as running them one after another; a
+    10-episode CartPole evaluation then costs about one episode's worth of network calls). A given env instance runs
+    the episodes one after another.
+
     :param model: anything with SB3's ``predict(obs, deterministic=True)`` (a BCQQ model, a policy) or a callable
-        ``obs -> action``
+        ``obs -> action`` (called on one observation at a time)
     :param env: environment or id (an id is made with ``max_episode_steps`` if given)
     :param n_episodes: number of episodes
     :param seed: seed of the first episode
     :param max_episode_steps: time limit for an env made from an id (``None``: the registered one)
     """
-    own = isinstance(env, str)
-    if own:
-        env = gym.make(env, max_episode_steps=max_episode_steps) if max_episode_steps else gym.make(env)
-    act = (lambda o: model.predict(o, deterministic=True)[0]) if hasattr(model, "predict") else model
-    returns = np.zeros(n_episodes)
-    try:
-        for i in range(n_episodes):
-            obs, _ = env.reset(seed=seed + i)
-            done = False
-            while not done:
-                obs, reward, terminated, truncated, _ = env.step(int(np.asarray(act(obs)).reshape(-1)[0]))
-                returns[i] += float(reward)
-                done = terminated or truncated
-    finally:
-        if own:
-            env.close()
+    if n_episodes < 1:
+        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    if hasattr(model, "predict"):
+        def act(obs: np.ndarray) -> np.ndarray:
+            return np.asarray(model.predict(obs, deterministic=True)[0]).reshape(-1)
+    else:
+        def act(obs: np.ndarray) -> np.ndarray:
+            return np.array([int(np.asarray(model(o)).reshape(-1)[0]) for o in obs])
+
+    if isinstance(env, str):
+        kwargs = dict(max_episode_steps=max_episode_steps) if max_episode_steps else {}
+        envs = [gym.make(env, **kwargs) for _ in range(n_episodes)]
+        try:
+            return _run_side_by_side(envs, act, seed)
+        finally:
+            for e in envs:
+                e.close()
+    return np.array([_run_side_by_side([env], act, seed + i)[0] for i in range(n_episodes)])
+
+
+def _run_side_by_side(envs: list[gym.Env], act, seed: int) -> np.ndarray:
+    """One episode in each env (env ``i`` reset with ``seed + i``), actions for all running episodes in one call."""
+    obs = [e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]
+    returns = np.zeros(len(envs))
+    running = list(range(len(envs)))
+    while running:
+        actions = act(np.stack([obs[i] for i in running]))
+        still = []
+        for i, action in zip(running, actions, strict=True):
+            obs[i], reward, terminated, truncated, _ = envs[i].step(int(action))
+            returns[i] += float(reward)
+            if not (terminated or truncated):
+                still.append(i)
+        running = still
     return returns

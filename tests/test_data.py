@@ -61,3 +61,14 @@ def test_collect_rejects_bad_input():
         collect_transitions("CartPole-v1", 5, epsilon=2.0)
     with pytest.raises(ValueError, match="policy must be"):
         collect_transitions(gym.make("CartPole-v1"), 5, policy=42)
+
+
+def test_side_by_side_evaluation_equals_one_after_another(cartpole_buffer):
+    model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, learning_rate=0.01, seed=0)
+    model.learn(100, log_interval=0)
+    side_by_side = evaluate_seeded(model, "CartPole-v1", 6, seed=50)
+    one_by_one = evaluate_seeded(model, gym.make("CartPole-v1"), 6, seed=50)
+    assert side_by_side.tolist() == one_by_one.tolist()
+    assert len(set(side_by_side.tolist())) > 1  # different seeds, different episodes
+    with pytest.raises(ValueError, match="n_episodes"):
+        evaluate_seeded(model, "CartPole-v1", 0)
