@@ -64,3 +64,52 @@ def _run_side_by_side(envs: list[gym.Env], act, seed: int) -> np.ndarray:
                 still.append(i)
         running = still
     return returns
+
+
+def greedy_action_fn(model: Any):
+    """A fast ``obs -> action`` for one observation: a BCQQ model's (or policy's) constrained greedy action computed
+    on the policy directly (no SB3 ``predict`` bookkeeping), or ``model.predict``/``model`` otherwise."""
+    policy = getattr(model, "policy", model)
+    if hasattr(policy, "_predict") and hasattr(policy, "features"):
+        import torch as th
+
+        device = next(policy.parameters()).device
+        policy.set_training_mode(False)
+
+        def act(obs: np.ndarray) -> int:
+            with th.no_grad():
+                return int(policy._predict(th.as_tensor(obs, dtype=th.float32, device=device)[None])[0])
+
+        return act
+    if hasattr(model, "predict"):
+        return lambda obs: int(np.asarray(model.predict(obs, deterministic=True)[0]).reshape(-1)[0])
+    return lambda obs: int(np.asarray(model(obs)).reshape(-1)[0])
+
+
+def run_until_failure(model: Any, env: str | gym.Env = "CartPole-v1", seed: int = 0, max_return: float = 100_000.0):
+    """The paper's globality test: one episode with the time limit lifted, until the episode terminates (the pole
+    falls) or the return reaches ``max_return``. Returns ``(return, steps, terminated)``.
+
+    :param model: a BCQQ model or policy, anything with ``predict``, or a callable ``obs -> action``
+    :param env: environment id (made without its time limit) or an environment (used as it is: lift its limit
+        yourself, e.g. ``gym.make(id, max_episode_steps=None).unwrapped``)
+    :param seed: reset seed
+    :param max_return: cap of the return
+    """
+    own = isinstance(env, str)
+    if own:
+        env = gym.make(env).unwrapped  # no TimeLimit: a 500-step truncation would end the test early
+    act = greedy_action_fn(model)
+    total, steps, terminated = 0.0, 0, False
+    try:
+        obs, _ = env.reset(seed=seed)
+        while total < max_return:
+            obs, reward, terminated, truncated, _ = env.step(act(obs))
+            total += float(reward)
+            steps += 1
+            if terminated or truncated:
+                break
+    finally:
+        if own:
+            env.close()
+    return total, steps, bool(terminated)

@@ -72,3 +72,35 @@ def test_side_by_side_evaluation_equals_one_after_another(cartpole_buffer):
     assert len(set(side_by_side.tolist())) > 1  # different seeds, different episodes
     with pytest.raises(ValueError, match="n_episodes"):
         evaluate_seeded(model, "CartPole-v1", 0)
+
+
+def test_noisy_expert_buffers_have_n_transitions_and_the_experts_epsilon():
+    from sb3_bcqq.data import noisy_expert_transitions
+
+    for n in (25, 50, 100):
+        data = buffer_arrays(noisy_expert_transitions(n, epsilon=0.1, seed=0))
+        assert n_transitions(noisy_expert_transitions(n, seed=0)) == n == len(data["action"])
+        assert np.array_equal(data["obs"], buffer_arrays(noisy_expert_transitions(100, seed=0))["obs"][:n])
+    # epsilon 0.1 with 2 actions: the recorded action differs from the expert's with probability 0.05
+    data = buffer_arrays(noisy_expert_transitions(20_000, epsilon=0.1, seed=1))
+    expert = CartPoleExpert()
+    differs = np.mean([expert(o) != a for o, a in zip(data["obs"], data["action"], strict=True)])
+    assert abs(differs - 0.05) < 4 * np.sqrt(0.05 * 0.95 / 20_000), differs
+    clean = buffer_arrays(noisy_expert_transitions(2_000, epsilon=0.0, seed=1))
+    assert all(expert(o) == a for o, a in zip(clean["obs"], clean["action"], strict=True))
+
+
+def test_globality_runner_stops_at_the_fall_or_the_cap_with_the_exact_return():
+    from sb3_bcqq.evaluation import run_until_failure
+
+    # always pushing left: the pole falls; the return is the number of steps until termination, counted by hand
+    env = gym.make("CartPole-v1")
+    env.reset(seed=3)
+    steps = 0
+    while True:
+        steps += 1
+        if env.step(0)[2]:
+            break
+    assert run_until_failure(lambda o: 0, "CartPole-v1", seed=3, max_return=100_000) == (float(steps), steps, True)
+    # the expert never drops the pole: the test runs past CartPole's 500-step limit and stops exactly at the cap
+    assert run_until_failure(CartPoleExpert(), "CartPole-v1", seed=0, max_return=2_000) == (2000.0, 2000, False)

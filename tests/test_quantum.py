@@ -220,3 +220,23 @@ def test_scalings_clip_instead_of_wrapping():
     th.testing.assert_close(minmax(th.tensor([[1.0, 0.0], [5.0, -9.0]])), th.tensor([[0.0, 0.0], [math.pi, -math.pi]]))
     with pytest.raises(ValueError, match="Unknown angle scaling"):
         make_scaling("tanh", 4)
+
+
+def test_cached_unitaries_follow_every_weight_change():
+    th.manual_seed(0)
+    vqc = VQC().double()
+    x = th.rand(6, 4, dtype=th.float64)
+
+    def uncached():
+        return vqc.kernel.expectations(x, vqc.weights.detach().reshape(-1)) * vqc.output_weights.detach()
+
+    with th.no_grad():
+        first = vqc(x)
+        th.testing.assert_close(first, uncached())
+        vqc.weights.data.add_(0.3)  # through .data: no version bump, still seen
+        th.testing.assert_close(vqc(x), uncached())
+        assert not th.allclose(vqc(x), first)
+    other = VQC().double()
+    vqc.load_state_dict(other.state_dict())
+    with th.no_grad():
+        th.testing.assert_close(vqc(x), other(x))

@@ -20,3 +20,12 @@ class CartPoleExpert:
 
     def __call__(self, obs: np.ndarray) -> int:
         return int(np.asarray(obs, dtype=np.float64).reshape(-1) @ self.weights > 0.0)
+
+
+def noisy_expert_transitions(n: int, epsilon: float = 0.1, seed: int = 0, env_id: str = "CartPole-v1"):
+    """The paper's noisy-expert buffers: the first ``n`` transitions of :class:`CartPoleExpert` acting in ``env_id``,
+    each action replaced by a uniformly random one with probability ``epsilon`` (partial trajectories: 25, 50 and
+    100 transitions are the start of one episode)."""
+    from sb3_bcqq.data.collect import collect_transitions
+
+    return collect_transitions(env_id, n, policy=CartPoleExpert(), epsilon=epsilon, seed=seed)

@@ -336,15 +336,18 @@ class CircuitKernel:
         half = half.view(angles.shape[0], self.n_encodings, self.dim)
         return th.complex(th.cos(half), -th.sin(half))
 
-    def statevector(self, angles: th.Tensor, weights: th.Tensor, save: bool = False):
+    def statevector(self, angles: th.Tensor, weights: th.Tensor, save: bool = False, mats: th.Tensor | None = None):
         """Final state ``(..., B, D)`` for input angles ``(B, n_features)`` and weights ``(..., n_weights)``; with
-        ``save`` also the intermediates the backward pass needs."""
+        ``save`` also the intermediates the backward pass needs; ``mats`` are ``unitaries(weights)`` if already made."""
         if angles.dim() != 2 or angles.shape[1] != self.n_features:
             raise ValueError(f"Expected input angles of shape (batch, {self.n_features}), got {tuple(angles.shape)}")
         if weights.shape[-1] != self.n_weights:
             raise ValueError(f"Expected weights of shape (..., {self.n_weights}), got {tuple(weights.shape)}")
         rt = self._runtime(weights.dtype, weights.device)
-        mats, caches = self.unitaries(weights, save=True) if save else (self.unitaries(weights), None)
+        if save:
+            mats, caches = self.unitaries(weights, save=True)
+        elif mats is None:
+            mats = self.unitaries(weights)
         diags = self.phases(angles).unbind(1) if self.n_encodings else ()
         psi = rt["start"].expand(*weights.shape[:-1], angles.shape[0], self.dim)
         mats_t = mats.mT.unbind(-3)
@@ -360,10 +363,10 @@ class CircuitKernel:
             return psi, None
         return psi, (mats, diags, ins, outs, caches)
 
-    def probabilities(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
-        """Exact outcome probabilities ``(..., B, D)`` (no gradient)."""
+    def probabilities(self, angles: th.Tensor, weights: th.Tensor, mats: th.Tensor | None = None) -> th.Tensor:
+        """Exact outcome probabilities ``(..., B, D)`` (no gradient); ``mats``: ``unitaries(weights)`` if made."""
         with th.no_grad():
-            psi, _ = self.statevector(angles, weights)
+            psi, _ = self.statevector(angles, weights, mats=mats)
             return th.view_as_real(psi).square().sum(-1)
 
     def signs(self, like: th.Tensor) -> th.Tensor:
@@ -371,7 +374,12 @@ class CircuitKernel:
         return self._runtime(like.dtype, like.device)["signs"]
 
     def expectations(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
-        """Exact expectation values ``(..., B, n_obs)``; differentiable (hand-written backward) for 1-D weights."""
+        """Exact expectation values ``(..., B, n_obs)``; differentiable (hand-written backward) for 1-D weights.
+        Under ``torch.func`` transforms (``vmap``, ``jacrev``, ...) plain autograd ops are used instead, so that per-sample
+        and per-parameter-set derivatives (the Fisher information) compose."""
+        if th._C._are_functorch_transforms_active():
+            psi, _ = self.statevector(angles, weights)
+            return th.view_as_real(psi).square().sum(-1) @ self.signs(weights)
         if weights.dim() == 1 and th.is_grad_enabled() and (angles.requires_grad or weights.requires_grad):
             return _ExactExpectation.apply(angles, weights, self)
         with th.no_grad():

@@ -85,11 +85,30 @@ class VQC(nn.Module):
     def estimate(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
         """Raw ``<O_a>`` (no output weights, no gradient) for flattened ``weights`` ``(..., n_weights)``: exact, or
         from ``shots`` samples."""
+        mats = self._cached_unitaries(weights)
         if self.shots is None:
             with th.no_grad():
-                return self.kernel.expectations(angles, weights)
-        probs = self.kernel.probabilities(angles, weights)
+                if mats is None:
+                    return self.kernel.expectations(angles, weights)
+                return self.kernel.probabilities(angles, weights, mats) @ self.kernel.signs(weights)
+        probs = self.kernel.probabilities(angles, weights, mats)
         return sample_expectations(probs, self.kernel.signs(weights), self.shots, self.generator)
+
+    def _cached_unitaries(self, weights: th.Tensor) -> th.Tensor | None:
+        """The block unitaries of the module's own current weights, rebuilt only when the weights change (an optimizer
+        step, a target update, ``load_state_dict``, any change): evaluation, acting and a frozen target pay for the
+        state evolution only. ``None`` for other weights (perturbed or shifted parameter sets)."""
+        own = self.weights
+        if th._C._are_functorch_transforms_active() or weights.dim() != 1 or weights.data_ptr() != own.data_ptr():
+            return None
+        cached = self.__dict__.get("_unitary_cache")
+        if cached is None or cached[0].dtype != weights.dtype or cached[0].device != weights.device or not th.equal(
+            cached[0], weights
+        ):  # compared by value: a change through .data does not bump the version counter
+            with th.no_grad():
+                cached = (weights.detach().clone(), self.kernel.unitaries(weights.detach()))
+            self.__dict__["_unitary_cache"] = cached
+        return cached[1]
 
     def expectations(self, angles: th.Tensor) -> th.Tensor:
         """``<O_a>`` ``(B, n_outputs)`` with the gradient of ``gradient_method`` (no output weights)."""

@@ -1,0 +1,28 @@
+"""Helpers shared by the experiment scripts: CSV files that several commands may append to, and resumption."""
+
+from __future__ import annotations
+
+import csv
+import fcntl
+import os
+from pathlib import Path
+
+
+def append_rows(path: Path, rows: list[dict]) -> None:
+    """Append ``rows`` to a CSV file (header on creation), under a file lock: several commands may share one file."""
+    if not rows:
+        return
+    with open(path, "a", newline="") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        new = fh.seek(0, os.SEEK_END) == 0
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        if new:
+            writer.writeheader()
+        writer.writerows(rows)
+
+
+def read_rows(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
