@@ -10,8 +10,10 @@ The circuit is compiled into two kinds of steps acting on a ``(batch, 2**n)`` co
   neighbouring encoding blocks are folded into it.
 
 The backward pass is written by hand (adjoint method): the gradient of each block unitary is reduced over the batch
-in one contraction, projected onto the per-qubit ``2 x 2`` factors of its Kronecker product (leave-one-out products),
-and carried to each rotation angle with ``dR(t)/dt = R(t + pi) / 2``.
+in one contraction, and each rotation angle's gradient is its inner product with the derivative of the block
+unitary. The forward pass builds those derivatives alongside the unitaries, all in one go: the Kronecker product of
+the per-qubit factors in which one factor is replaced by its derivative (``dR(t)/dt = R(t + pi) / 2``), one slot per
+angle, so that the whole backward is a fixed handful of batched ops.
 
 Trainable weights may carry leading batch dimensions (``(P, n_weights)``): the kernel then evaluates ``P`` parameter
 sets on the same inputs in one call (used by parameter-shift and SPSA), forward only.
@@ -210,14 +212,6 @@ class CircuitKernel:
         self._pre, self._post, self._start = pre, post, start
         self._enc_half = 0.5 * enc_phase
         self._obs = np.stack([np.prod(z[:, list(o)], axis=1) for o in circuit.observables], axis=1)
-        # gather index of a Kronecker product: K[r, c] = prod_k u_k.flatten()[kron[k, r*D + c] - 4k]
-        r_ = np.arange(dim)[:, None]
-        c_ = np.arange(dim)[None, :]
-        pair_pos = [((r_ >> (n - 1 - k)) & 1) * 2 + ((c_ >> (n - 1 - k)) & 1) for k in range(n)]
-        self._kron_index = np.stack([pair_pos[k] + 4 * k for k in range(n)]).reshape(n, dim * dim)
-        # pair layout: the D x D matrix as an n-mode tensor of 4-vectors (the flattened per-qubit factors)
-        flat_pos = sum(pair_pos[k] * 4 ** (n - 1 - k) for k in range(n)).reshape(-1)
-        self._pair_index = np.argsort(flat_pos)
         self._runtimes: dict = {}
 
     # ------------------------------------------------------------------ constants per dtype and device
@@ -234,7 +228,8 @@ class CircuitKernel:
         real = lambda a: th.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype, device=device)  # noqa: E731
         cplx = lambda a: th.as_tensor(np.asarray(a, dtype=np.complex128), dtype=cdtype, device=device)  # noqa: E731
         index = lambda a: th.as_tensor(np.asarray(a, dtype=np.int64), device=device)  # noqa: E731
-        rot90 = np.array([[0.0, 1.0], [-1.0, 0.0]])  # [c, s] @ rot90 = [-s, c]: R(t + pi) = 2 dR/dt
+        rot90 = np.array([[0.0, 1.0], [-1.0, 0.0]])  # [c, s] @ rot90 = [-s, c]: R(t + pi) = 2 dR/dt, so that
+        # [c, s] @ (0.5 rot90 @ basis) is dR/dt
         groups = []
         for group in self.groups:
             items = []
@@ -251,14 +246,19 @@ class CircuitKernel:
                 basis[..., 1, 1::2] = qflat.imag
                 basis_shift = rot90 @ basis
                 basis_shift[item.pad] = 0.0  # the derivative of a padded identity is 0
+                r = item.q.shape[1]
+                # slot k * r + j holds the Kronecker product with factor k replaced by its derivative in angle j
+                slot_qubit = np.repeat(np.arange(self.n_qubits), r)
+                slot_mask = slot_qubit[:, None] == np.arange(self.n_qubits)[None, :]
                 items.append(
                     (
                         "rot",
                         index(item.weight_index),
                         index(item.weight_index.reshape(-1)),
                         real(basis),
-                        real(basis_shift),
+                        real(0.5 * basis_shift),
                         th.as_tensor(item.pad, device=device) if item.has_pad else None,
+                        th.as_tensor(slot_mask[:, :, None, None], device=device),
                     )
                 )
             groups.append((index(group.blocks), items))
@@ -271,8 +271,6 @@ class CircuitKernel:
             post=cplx(self._post),
             pre_h=cplx(np.conj(np.swapaxes(self._pre, -1, -2))),
             post_h=cplx(np.conj(np.swapaxes(self._post, -1, -2))),
-            kron=index(self._kron_index),
-            pair=index(self._pair_index),
             groups=groups,
             single=len(self.groups) == 1 and self.groups[0].blocks == list(range(self.n_blocks)),
         )
@@ -286,11 +284,22 @@ class CircuitKernel:
         flat = (cs[..., None, :] @ basis)[..., 0, :]  # (..., n, r, 8)
         return th.view_as_complex(flat.reshape(*flat.shape[:-1], 2, 2, 2))
 
+    @staticmethod
+    def _kron(factors: th.Tensor) -> th.Tensor:
+        """Kronecker product ``(..., 2**n, 2**n)`` of ``(..., n, 2, 2)`` factors (qubit 0 most significant)."""
+        out = factors[..., 0, :, :]
+        for k in range(1, factors.shape[-3]):
+            f = factors[..., k, :, :]
+            rows, cols = out.shape[-2] * 2, out.shape[-1] * 2
+            out = (out[..., :, None, :, None] * f[..., None, :, None, :]).reshape(*out.shape[:-2], rows, cols)
+        return out
+
     def _build_group(self, rt: dict, gi: int, weights: th.Tensor, save: bool = False):
-        """Unitaries ``(..., n_blocks, D, D)`` of group ``gi`` for flattened weights ``(..., n_weights)``."""
+        """Unitaries ``(..., n_blocks, D, D)`` of group ``gi`` for flattened weights ``(..., n_weights)``; with ``save``
+        also, per item, the derivative unitaries ``(n_blocks, n r, D, D)`` and the running products (backward)."""
         _, items = rt["groups"][gi]
         lead = (*weights.shape[:-1], len(self.groups[gi].blocks))
-        dim, n = self.dim, self.n_qubits
+        dim = self.dim
         unitary = None
         cache: list = []
         for item in items:
@@ -298,20 +307,32 @@ class CircuitKernel:
                 unitary = item[1].expand(*lead, dim, dim) if unitary is None else item[1] @ unitary
                 cache.append(None)
                 continue
-            _, widx, _, basis, _, pad = item
+            _, widx, _, basis, basis_shift, pad, slot_mask = item
             half = 0.5 * weights[..., widx]  # (..., nb, n, r)
             cs = th.stack([th.cos(half), th.sin(half)], dim=-1)
             if pad is not None:
                 cs = cs.masked_fill(pad[..., None], 0.0).masked_fill(th.stack([pad, th.zeros_like(pad)], -1), 1.0)
-            rot = self._rotations(cs, basis)
+            rot = self._rotations(cs, basis)  # (..., nb, n, r, 2, 2)
+            depth = rot.shape[-3]
             prefix = [rot[..., 0, :, :]]  # prefix[j] = R_j ... R_0
-            for j in range(1, rot.shape[-3]):
+            for j in range(1, depth):
                 prefix.append(rot[..., j, :, :] @ prefix[-1])
-            gathered = prefix[-1].reshape(*lead, n * 4)[..., rt["kron"]]  # (..., nb, n, D*D)
-            kron = gathered.prod(dim=-2).reshape(*lead, dim, dim)
+            factors = prefix[-1]  # (..., nb, n, 2, 2)
+            kron = self._kron(factors)
             if save:
-                cache.append((cs, rot, prefix, unitary, kron))
+                # du/dt_j = (R_{r-1} ... R_{j+1}) R'_j (R_{j-1} ... R_0)
+                shifted = self._rotations(cs, basis_shift)
+                d_us, left = [], None
+                for j in range(depth - 1, -1, -1):
+                    d_u = shifted[..., j, :, :] if j == 0 else shifted[..., j, :, :] @ prefix[j - 1]
+                    d_us.append(d_u if left is None else left @ d_u)
+                    left = rot[..., j, :, :] if left is None else left @ rot[..., j, :, :]
+                d_u = th.stack(d_us[::-1], dim=-3).flatten(-4, -3)  # (nb, n r, 2, 2), slot k r + j
+                slots = th.where(slot_mask, d_u[..., :, None, :, :], factors[..., None, :, :, :])  # (nb, n r, n, 2, 2)
+            before = unitary
             unitary = kron if unitary is None else kron @ unitary
+            if save:
+                cache.append((self._kron(slots), before, unitary))
         return unitary, cache
 
     def unitaries(self, weights: th.Tensor, save: bool = False):
@@ -322,7 +343,7 @@ class CircuitKernel:
         built = [None] * self.n_blocks
         for gi, group in enumerate(self.groups):
             block_u, cache = self._build_group(rt, gi, weights, save=save)
-            caches.append(cache)
+            caches.append((cache, block_u))
             if not rt["single"]:
                 for j, v in enumerate(group.blocks):
                     built[v] = block_u[..., j, :, :]
@@ -386,59 +407,24 @@ class CircuitKernel:
             return self.probabilities(angles, weights) @ self.signs(weights)
 
     # ------------------------------------------------------------------ backward
-    @staticmethod
-    def _outer(vectors: list[th.Tensor]) -> th.Tensor:
-        out = vectors[0]
-        for v in vectors[1:]:
-            out = (out[:, :, None] * v[:, None, :]).reshape(out.shape[0], -1)
-        return out
-
-    def _leave_one_out(self, t: th.Tensor, vectors: list[th.Tensor]) -> list[th.Tensor]:
-        """For ``t`` of shape ``(nb, 4**m)`` (m modes) and ``m`` vectors ``(nb, 4)``: the contraction of ``t`` with all
-        vectors but the k-th, for every k, by halving (about ``2 m`` batched mat-vecs)."""
-        m = len(vectors)
-        if m == 1:
-            return [t]
-        h = m // 2
-        left, right = vectors[:h], vectors[h:]
-        t3 = t.reshape(t.shape[0], 4**h, 4 ** (m - h))
-        t_left = (t3 @ self._outer(right)[:, :, None])[:, :, 0]
-        t_right = (self._outer(left)[:, None, :] @ t3)[:, 0, :]
-        return self._leave_one_out(t_left, left) + self._leave_one_out(t_right, right)
-
-    def _group_backward(self, rt: dict, gi: int, cache: list, grad_u: th.Tensor, grad_w: th.Tensor) -> None:
-        """Accumulate into ``grad_w`` the weight gradient of group ``gi`` given its unitaries' gradient ``grad_u``."""
+    def _group_backward(self, rt: dict, gi: int, cache: list, unitary: th.Tensor, grad_u: th.Tensor, grad_w: th.Tensor):
+        """Accumulate into ``grad_w`` the weight gradient of group ``gi`` given its unitaries' gradient ``grad_u``
+        ``(nb, D, D)``: ``dL/dt = Re <grad_u, dU/dt>``. For a rotation item ``K_i`` inside a block ``U = S_i K_i P_i``
+        (``P_i`` the items before it, ``S_i = U (K_i P_i)^H`` those after) the gradient of ``K_i`` is
+        ``S_i^H grad_u P_i^H``; in the paper's circuit a block is one item and this is ``grad_u`` itself."""
         _, items = rt["groups"][gi]
-        n = self.n_qubits
-        nb = grad_u.shape[0]
-        g_cur = grad_u  # gradient w.r.t. the product of the items up to the current one
-        for ii in range(len(items) - 1, -1, -1):
-            item = items[ii]
+        last = len(items) - 1
+        for ii, item in enumerate(items):
             if item[0] == "fixed":
-                g_cur = item[2] @ g_cur
                 continue
-            _, _, widx_flat, _, basis_shift, _ = item
-            cs, rot, prefix, before, kron = cache[ii]
-            g_kron = g_cur if before is None else g_cur @ before.conj().mT
-            # project onto the per-qubit factors: g_u[k] = <dL/dK, u_0 x .. x E_ab x .. x u_{n-1}>, contracted in the
-            # pair layout where K is the outer product of the flattened factors
-            g_pair = g_kron.reshape(nb, -1)[:, rt["pair"]]
-            factors = prefix[-1].reshape(nb, n, 4).conj().unbind(1)
-            g_u = th.stack(self._leave_one_out(g_pair, list(factors)), dim=1).reshape(nb, n, 2, 2)
-            # through u = R_{r-1} ... R_0: du/dt_j = (R_{r-1} ... R_{j+1}) R'_j (R_{j-1} ... R_0), R' = R(t + pi) / 2
-            depth = rot.shape[-3]
-            shifted = self._rotations(cs, basis_shift)
-            d_us = []
-            left = None
-            for j in range(depth - 1, -1, -1):
-                d_u = shifted[..., j, :, :] if j == 0 else shifted[..., j, :, :] @ prefix[j - 1]
-                d_us.append(d_u if left is None else left @ d_u)
-                left = rot[..., j, :, :] if left is None else left @ rot[..., j, :, :]
-            d_u = th.stack(d_us[::-1], dim=2)  # (nb, n, r, 2, 2)
-            grad_theta = 0.5 * (th.view_as_real(d_u) * th.view_as_real(g_u)[:, :, None]).sum(dim=(-1, -2, -3))
-            grad_w.index_add_(0, widx_flat, grad_theta.reshape(-1))
-            if ii > 0:
-                g_cur = kron.conj().mT @ g_cur
+            d_kron, before, after = cache[ii]
+            g = grad_u
+            if ii < last:
+                g = (after @ unitary.conj().mT) @ g
+            if before is not None:
+                g = g @ before.conj().mT
+            grad_theta = (th.view_as_real(g)[:, None] * th.view_as_real(d_kron)).sum(dim=(-1, -2, -3))  # (nb, n r)
+            grad_w.index_add_(0, item[2], grad_theta.reshape(-1))
 
     def backward_pass(self, grad_out: th.Tensor, psi: th.Tensor, saved, weights: th.Tensor, need_angles: bool):
         """Gradients ``(angles, weights)`` from the output gradient ``(B, n_obs)`` and the forward's intermediates."""
@@ -471,7 +457,8 @@ class CircuitKernel:
         grad_w = th.zeros_like(weights)
         for gi in range(len(self.groups)):
             g_group = g_blocks if rt["single"] else g_blocks[rt["groups"][gi][0]]
-            self._group_backward(rt, gi, group_caches[gi], g_group, grad_w)
+            item_caches, unitary = group_caches[gi]
+            self._group_backward(rt, gi, item_caches, unitary, g_group, grad_w)
         return grad_angles, grad_w
 
 
