@@ -113,3 +113,19 @@ def run_until_failure(model: Any, env: str | gym.Env = "CartPole-v1", seed: int 
         if own:
             env.close()
     return total, steps, bool(terminated)
+
+
+def set_estimates(model: Any, **estimator) -> list:
+    """Set how every VQC of a BCQQ model's policy (Q-network, target, generator) estimates its values, e.g.
+    ``set_estimates(model, shots=1024)``, ``set_estimates(model, noise=NoiseModel(...), zne_scales=(1, 2, 3))`` or
+    ``set_estimates(model, backend_estimator=BackendEstimator(...))``; no arguments: exact again. Returns the VQCs.
+    See :meth:`~sb3_bcqq.quantum.vqc.VQC.set_estimator`."""
+    from sb3_bcqq.quantum.vqc import VQC
+
+    policy = getattr(model, "policy", model)
+    vqcs = [m for m in policy.modules() if isinstance(m, VQC)]
+    if not vqcs:
+        raise ValueError("The model has no VQC: estimates apply to quantum networks only")
+    for vqc in vqcs:
+        vqc.set_estimator(**estimator)
+    return vqcs

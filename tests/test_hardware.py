@@ -42,3 +42,61 @@ def test_missing_extra_names_what_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "qiskit", None)  # as if qiskit were not installed
     with pytest.raises(ImportError, match=r"qiskit is not installed.*sb3-bcqq\[hardware\]"):
         to_qiskit(VQC())
+
+
+def test_backend_estimator_on_aer_matches_exact_within_shot_noise_and_zne_helps_under_noise():
+    from qiskit_aer import AerSimulator
+    from qiskit_aer.noise import NoiseModel as AerNoise
+    from qiskit_aer.noise import depolarizing_error
+
+    from sb3_bcqq.hardware.backends import BackendEstimator
+
+    th.manual_seed(3)
+    vqc = VQC(n_layers=2).double()
+    angles = np.random.default_rng(0).uniform(-np.pi, np.pi, size=(6, 4))
+    weights = vqc.weights.detach().numpy()
+    exact = vqc.kernel.expectations(th.as_tensor(angles), vqc.weights.detach().reshape(-1)).numpy()
+    ideal = BackendEstimator(AerSimulator(seed_simulator=1), shots=20_000)
+    np.testing.assert_allclose(ideal.expectations(vqc, angles, weights), exact, atol=4 / np.sqrt(20_000))
+    noise = AerNoise()
+    noise.add_all_qubit_quantum_error(depolarizing_error(0.01, 1), ["rx", "ry", "rz", "sx", "x", "u", "h"])
+    noise.add_all_qubit_quantum_error(depolarizing_error(0.04, 2), ["cz", "cx"])
+    noisy_sim = AerSimulator(noise_model=noise, seed_simulator=2)
+    raw = BackendEstimator(noisy_sim, shots=50_000).expectations(vqc, angles, weights)
+    zne = BackendEstimator(noisy_sim, shots=50_000, zne_scales=(1, 3)).expectations(vqc, angles, weights)
+    assert np.abs(zne - exact).mean() < 0.6 * np.abs(raw - exact).mean(), (np.abs(zne - exact).mean(), np.abs(raw - exact).mean())
+    with pytest.raises(ValueError, match="odd integer"):
+        BackendEstimator(noisy_sim, zne_scales=(1, 2))
+
+
+def test_fake_device_without_the_runtime_extra_is_named(monkeypatch):
+    from sb3_bcqq.hardware.backends import fake_device
+
+    monkeypatch.setitem(sys.modules, "qiskit_ibm_runtime", None)
+    monkeypatch.setitem(sys.modules, "qiskit_ibm_runtime.fake_provider", None)
+    with pytest.raises(ImportError, match=r"qiskit_ibm_runtime.fake_provider is not installed.*sb3-bcqq\[hardware\]"):
+        fake_device("FakeMumbaiV2")
+
+
+def test_fake_device_noise_and_policy_estimates(cartpole_buffer):
+    from sb3_bcqq import BCQQ
+    from sb3_bcqq.evaluation import set_estimates
+    from sb3_bcqq.hardware.backends import BackendEstimator, noisy_simulator
+    from sb3_bcqq.quantum.noise import NoiseModel
+
+    model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0)
+    obs = th.as_tensor(np.random.default_rng(0).normal(size=(3, 4)), dtype=th.float32)
+    exact = model.policy.q_net(obs).detach()
+    set_estimates(model, backend_estimator=BackendEstimator(noisy_simulator("FakeMumbaiV2", seed=0), shots=4000))
+    with th.no_grad():
+        on_device = model.policy.q_net(obs)
+    assert 0 < (on_device - exact).abs().max() < 0.5  # device noise and shot noise, same circuit
+    set_estimates(model, noise=NoiseModel(depolarizing_1q=0.01, depolarizing_2q=0.02))
+    with th.no_grad():
+        simulated = model.policy.q_net(obs)
+    assert 0 < (simulated - exact).abs().max() < 0.5
+    set_estimates(model)
+    with th.no_grad():
+        th.testing.assert_close(model.policy.q_net(obs), exact)
+    with pytest.raises(ValueError, match="no VQC"):
+        set_estimates(BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer), shots=10)

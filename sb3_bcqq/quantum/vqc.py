@@ -10,6 +10,7 @@ from torch import nn
 from sb3_bcqq.quantum.circuit import Circuit, build_circuit
 from sb3_bcqq.quantum.estimators import parameter_shift_jacobian, sample_expectations, spsa_gradient
 from sb3_bcqq.quantum.kernel import CircuitKernel
+from sb3_bcqq.quantum.noise import DensityMatrixKernel, NoiseModel, richardson_extrapolate
 
 GRADIENT_METHODS = ("backprop", "parameter-shift", "spsa")
 OUTPUT_SCALINGS = ("per_output", "shared", "none")
@@ -37,6 +38,9 @@ class VQC(nn.Module):
     :param spsa_epsilon: SPSA perturbation size
     :param spsa_directions: number of random SPSA directions averaged per gradient
     :param generator: random generator for shots and SPSA directions (``None``: torch's global one, seeded by SB3)
+    :param noise: a :class:`~sb3_bcqq.quantum.noise.NoiseModel` to simulate with density matrices (``None``: ideal)
+    :param zne_scales: with ``noise``, estimate every value by zero-noise extrapolation over these noise scale
+        factors (e.g. ``(1, 2, 3)``; each scaled circuit sampled with ``shots`` when given)
     """
 
     def __init__(
@@ -53,6 +57,8 @@ class VQC(nn.Module):
         spsa_epsilon: float = 0.1,
         spsa_directions: int = 32,
         generator: th.Generator | None = None,
+        noise: NoiseModel | None = None,
+        zne_scales: tuple[float, ...] | None = None,
     ):
         super().__init__()
         if gradient_method not in GRADIENT_METHODS:
@@ -61,8 +67,14 @@ class VQC(nn.Module):
             raise ValueError(f"output_scaling must be one of {OUTPUT_SCALINGS}, got {output_scaling!r}")
         if shots is not None and int(shots) < 1:
             raise ValueError(f"shots must be None (exact) or a positive integer, got {shots}")
+        if zne_scales is not None and noise is None:
+            raise ValueError("zne_scales extrapolates noisy values to zero noise: give a noise= model as well")
         self.circuit: Circuit = build_circuit(n_qubits, n_layers, n_outputs, encoding, entanglement, observables)
         self.kernel = CircuitKernel(self.circuit)
+        self.noise = noise
+        self.zne_scales = None if zne_scales is None else tuple(float(c) for c in zne_scales)
+        self.noisy_kernel = None if noise is None else DensityMatrixKernel(self.circuit, noise)
+        self.backend_estimator = None
         self.n_qubits, self.n_layers, self.n_outputs = n_qubits, n_layers, n_outputs
         self.encoding, self.entanglement, self.output_scaling = encoding, entanglement, output_scaling
         self.shots = None if shots is None else int(shots)
@@ -75,6 +87,26 @@ class VQC(nn.Module):
         else:
             self.output_weights = nn.Parameter(th.ones(n_outputs if output_scaling == "per_output" else 1))
 
+    def set_estimator(
+        self,
+        shots: int | None = None,
+        noise: NoiseModel | None = None,
+        zne_scales: tuple[float, ...] | None = None,
+        backend_estimator=None,
+    ) -> None:
+        """Change how values are estimated (e.g. to evaluate a trained model realistically): exact (no arguments),
+        ``shots`` on this simulator, a ``noise`` model (with ``zne_scales`` for zero-noise extrapolation), or a
+        ``backend_estimator`` (:class:`~sb3_bcqq.hardware.backends.BackendEstimator`: a Qiskit backend)."""
+        if shots is not None and int(shots) < 1:
+            raise ValueError(f"shots must be None (exact) or a positive integer, got {shots}")
+        if zne_scales is not None and noise is None:
+            raise ValueError("zne_scales extrapolates noisy values to zero noise: give a noise= model as well")
+        self.shots = None if shots is None else int(shots)
+        self.noise = noise
+        self.zne_scales = None if zne_scales is None else tuple(float(c) for c in zne_scales)
+        self.noisy_kernel = None if noise is None else DensityMatrixKernel(self.circuit, noise)
+        self.backend_estimator = backend_estimator
+
     def extra_repr(self) -> str:
         return (
             f"n_qubits={self.n_qubits}, n_layers={self.n_layers}, n_outputs={self.n_outputs}, encoding={self.encoding!r}, "
@@ -85,6 +117,12 @@ class VQC(nn.Module):
     def estimate(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
         """Raw ``<O_a>`` (no output weights, no gradient) for flattened ``weights`` ``(..., n_weights)``: exact, or
         from ``shots`` samples."""
+        if self.backend_estimator is not None:
+            sets = weights.reshape(-1, weights.shape[-1])
+            out = th.stack([self.backend_estimator(self, angles, w) for w in sets])
+            return out.reshape(*weights.shape[:-1], *out.shape[1:])
+        if self.noisy_kernel is not None:
+            return self._noisy_estimate(angles, weights)
         mats = self._cached_unitaries(weights)
         if self.shots is None:
             with th.no_grad():
@@ -93,6 +131,25 @@ class VQC(nn.Module):
                 return self.kernel.probabilities(angles, weights, mats) @ self.kernel.signs(weights)
         probs = self.kernel.probabilities(angles, weights, mats)
         return sample_expectations(probs, self.kernel.signs(weights), self.shots, self.generator)
+
+    def _noisy_estimate(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
+        """Noisy ``<O>`` from density matrices, optionally sampled and zero-noise extrapolated (no gradient)."""
+        sets = weights.reshape(-1, weights.shape[-1])
+        signs = self.kernel.signs(weights)
+        scales = self.zne_scales or (1.0,)
+        rows = []
+        with th.no_grad():
+            for w in sets:
+                values = []
+                for c in scales:
+                    probs = self.noisy_kernel.probabilities(angles, w, self.noise.scaled(c))
+                    if self.shots is None:
+                        values.append(probs @ signs)
+                    else:
+                        values.append(sample_expectations(probs, signs, self.shots, self.generator))
+                rows.append(values[0] if self.zne_scales is None else richardson_extrapolate(scales, th.stack(values)))
+        out = th.stack(rows)
+        return out.reshape(*weights.shape[:-1], *out.shape[1:])
 
     def _cached_unitaries(self, weights: th.Tensor) -> th.Tensor | None:
         """The block unitaries of the module's own current weights, rebuilt only when the weights change (an optimizer
@@ -117,9 +174,12 @@ class VQC(nn.Module):
         if not needs_grad:
             return self.estimate(angles, weights)
         if self.gradient_method == "backprop":
-            if self.shots is not None:
+            if self.noisy_kernel is not None and self.shots is None and self.zne_scales is None:
+                return self.noisy_kernel.expectations(angles, weights)  # plain autograd through the noisy channel
+            if self.shots is not None or self.zne_scales is not None:
                 raise ValueError(
-                    "Backpropagation needs exact expectations; with shots use gradient_method='parameter-shift' or 'spsa'"
+                    "Backpropagation needs exact expectations; with shots or zne_scales use "
+                    "gradient_method='parameter-shift' or 'spsa'"
                 )
             return self.kernel.expectations(angles, weights)
         if angles.requires_grad:

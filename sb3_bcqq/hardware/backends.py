@@ -1,0 +1,139 @@
+"""VQC expectation values on Qiskit backends (Aer with a device noise model, IBM fake devices, real IBM devices), with
+optional zero-noise extrapolation by unitary folding + Richardson.
+
+Why our own folding and not mitiq: mitiq's ``execute_with_zne`` takes one circuit and one executor call per scale
+factor, through OpenQASM 2 conversions; a policy evaluation needs thousands of circuits, so we fold once per
+parametrised circuit, transpile once per scale factor and send all circuits of a batch in one ``backend.run``.
+Folding is global: ``U -> U (U^dagger U)^k`` for the odd scale factor ``c = 2 k + 1``; each folded circuit is
+transpiled at optimisation level 0 (so that ``U^dagger U`` is not cancelled) on the physical qubits the level-1
+transpilation chose for ``U``.
+
+A user with an IBM Quantum account passes a real backend the same way::
+
+    from qiskit_ibm_runtime import QiskitRuntimeService
+    backend = QiskitRuntimeService().backend("ibm_algiers")
+    estimator = BackendEstimator(backend, shots=1024)
+
+(not tested here: the tests and scripts use Aer and the fake devices).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+
+from sb3_bcqq.hardware.qiskit_export import require, to_qiskit
+from sb3_bcqq.quantum.noise import richardson_extrapolate
+
+FAKE_DEVICES = ("FakeMumbaiV2", "FakeKolkataV2", "FakeAlgiers")
+_RUNTIME_EXTRA = "pip install 'sb3-bcqq[hardware]' (or: pip install qiskit-ibm-runtime qiskit-aer)"
+
+
+def fake_device(name: str) -> Any:
+    """An IBM fake backend (the devices of the paper: ``FakeMumbaiV2``, ``FakeKolkataV2``, ``FakeAlgiers``)."""
+    provider = require("qiskit_ibm_runtime.fake_provider", _RUNTIME_EXTRA)
+    if not hasattr(provider, name):
+        raise ValueError(f"Unknown fake device {name!r}; the paper's are {FAKE_DEVICES}")
+    return getattr(provider, name)()
+
+
+def noisy_simulator(device: str | Any, seed: int | None = None) -> Any:
+    """``AerSimulator`` with the noise model, coupling map and basis gates of a (fake) device."""
+    aer = require("qiskit_aer", _RUNTIME_EXTRA)
+    backend = fake_device(device) if isinstance(device, str) else device
+    simulator = aer.AerSimulator.from_backend(backend)
+    if seed is not None:
+        simulator.set_options(seed_simulator=seed)
+    return simulator
+
+
+class BackendEstimator:
+    """Estimates a VQC's ``<O_a>`` for a batch of inputs on a Qiskit backend from measured counts.
+
+    :param backend: any backend with ``run(circuits, shots=...)`` (``AerSimulator``, a fake device, an IBM backend)
+    :param shots: measurements per circuit
+    :param zne_scales: odd folding factors for zero-noise extrapolation (e.g. ``(1, 3, 5)``), ``None`` for none
+    :param optimization_level: transpiler level of the unfolded circuit
+    :param seed: transpiler seed (layout), for reproducibility
+    """
+
+    def __init__(
+        self,
+        backend: Any,
+        shots: int = 1024,
+        zne_scales: tuple[int, ...] | None = None,
+        optimization_level: int = 1,
+        seed: int | None = 0,
+    ):
+        if shots < 1:
+            raise ValueError(f"shots must be a positive integer, got {shots}")
+        if zne_scales is not None and any(int(c) != c or c < 1 or int(c) % 2 == 0 for c in zne_scales):
+            raise ValueError(f"Unitary folding needs odd integer scale factors (1, 3, 5, ...), got {zne_scales}")
+        self.backend, self.shots, self.optimization_level, self.seed = backend, int(shots), optimization_level, seed
+        self.zne_scales = None if zne_scales is None else tuple(int(c) for c in zne_scales)
+        self._templates: dict = {}
+
+    def _fold(self, qc, scale: int):
+        folded = qc.copy()
+        for _ in range((scale - 1) // 2):
+            folded.compose(qc.inverse(), inplace=True)
+            folded.compose(qc, inplace=True)
+        return folded
+
+    def templates(self, vqc, weights: np.ndarray) -> list:
+        """Transpiled circuits (inputs still parameters), one per scale factor, cached per weights."""
+        key = (id(vqc), weights.tobytes())
+        if key not in self._templates:
+            qiskit = require("qiskit")
+            exported = to_qiskit(vqc, bind_weights=False, include_output_weights=False)
+            qc = exported.circuit.assign_parameters(dict(zip(exported.weights, weights, strict=True)))
+            measured = qc.copy()
+            measured.measure_all()
+            base = qiskit.transpile(measured, self.backend, optimization_level=self.optimization_level,
+                                    seed_transpiler=self.seed)
+            layout = base.layout.initial_index_layout(filter_ancillas=True) if base.layout is not None else None
+            out = []
+            for scale in self.zne_scales or (1,):
+                if scale == 1:
+                    out.append(base)
+                    continue
+                folded = self._fold(qc, scale)
+                folded.measure_all()
+                out.append(qiskit.transpile(folded, self.backend, optimization_level=0, initial_layout=layout,
+                                            seed_transpiler=self.seed))
+            if len(self._templates) > 64:
+                self._templates.clear()
+            self._templates[key] = (exported.inputs, out)
+        return self._templates[key]
+
+    def expectations(self, vqc, angles: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """``(B, n_outputs)`` estimates of ``<O_a>`` (no output weights) for input angles ``(B, n_features)``."""
+        angles = np.atleast_2d(np.asarray(angles, dtype=np.float64))
+        inputs, templates = self.templates(vqc, np.asarray(weights, dtype=np.float64).reshape(-1))
+        circuits = [t.assign_parameters(dict(zip(inputs, row, strict=True))) for t in templates for row in angles]
+        counts = self.backend.run(circuits, shots=self.shots).result().get_counts()
+        counts = [counts] if isinstance(counts, dict) else counts
+        n = vqc.circuit.n_qubits
+        values = np.array([[_parity(c, wires, n) for wires in vqc.circuit.observables] for c in counts])
+        values = values.reshape(len(templates), len(angles), -1)
+        if self.zne_scales is None:
+            return values[0]
+        return np.clip(richardson_extrapolate(self.zne_scales, values), -1.0, 1.0)
+
+    def __call__(self, vqc, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
+        """The hook :meth:`~sb3_bcqq.quantum.vqc.VQC.set_estimator` installs: tensors in, tensor out."""
+        values = self.expectations(vqc, angles.detach().double().cpu().numpy(), weights.detach().double().cpu().numpy())
+        return th.as_tensor(values, dtype=angles.dtype, device=angles.device)
+
+
+def _parity(counts: dict, wires: tuple[int, ...], n_qubits: int) -> float:
+    """``<Z...Z>`` on ``wires`` from Qiskit counts (bitstrings little-endian: qubit k is character ``-1 - k``)."""
+    total, value = 0, 0.0
+    for bits, c in counts.items():
+        bits = bits.replace(" ", "")[-n_qubits:]
+        parity = sum(bits[-1 - k] == "1" for k in wires) % 2
+        value += c * (1 - 2 * parity)
+        total += c
+    return value / total
