@@ -100,3 +100,17 @@ def test_fake_device_noise_and_policy_estimates(cartpole_buffer):
         th.testing.assert_close(model.policy.q_net(obs), exact)
     with pytest.raises(ValueError, match="no VQC"):
         set_estimates(BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer), shots=10)
+
+
+def test_device_simulator_on_active_qubits_equals_the_full_device_noise():
+    from qiskit_aer import AerSimulator
+
+    from sb3_bcqq.hardware.backends import BackendEstimator, fake_device, noisy_simulator
+
+    vqc = VQC(n_layers=2)
+    angles = np.random.default_rng(0).uniform(-np.pi, np.pi, size=(4, 4))
+    weights = vqc.weights.detach().numpy()
+    compact = BackendEstimator(noisy_simulator("FakeMumbaiV2", seed=5), shots=4000).expectations(vqc, angles, weights)
+    full_sim = AerSimulator.from_backend(fake_device("FakeMumbaiV2"), seed_simulator=5)
+    full = BackendEstimator(full_sim, shots=4000).expectations(vqc, angles, weights)
+    np.testing.assert_allclose(compact, full, atol=4 * 2 / np.sqrt(4000))

@@ -39,14 +39,85 @@ def fake_device(name: str) -> Any:
     return getattr(provider, name)()
 
 
-def noisy_simulator(device: str | Any, seed: int | None = None) -> Any:
-    """``AerSimulator`` with the noise model, coupling map and basis gates of a (fake) device."""
-    aer = require("qiskit_aer", _RUNTIME_EXTRA)
-    backend = fake_device(device) if isinstance(device, str) else device
-    simulator = aer.AerSimulator.from_backend(backend)
-    if seed is not None:
-        simulator.set_options(seed_simulator=seed)
-    return simulator
+class DeviceSimulator:
+    """A (fake) device's noise on Aer, run on the qubits a circuit uses only.
+
+    Circuits are transpiled for the full device (``transpile_target``: its coupling map, basis gates and noise-aware
+    layout); ``run`` then moves each circuit onto its active physical qubits and simulates it with the device's noise
+    model restricted to them (every gate, relaxation and readout error of those qubits is kept; errors of idle qubits
+    cannot act on the result). Same physics as ``AerSimulator.from_backend(device)``, without shipping the 27-qubit
+    noise model with every call (about 1 s per call here, against tens of milliseconds).
+
+    :param device: a backend with a ``target`` (an IBM fake device or a real one)
+    :param seed: Aer's sampling seed
+    """
+
+    def __init__(self, device: Any, seed: int | None = None):
+        aer = require("qiskit_aer", _RUNTIME_EXTRA)
+        self.transpile_target = device
+        self.noise_model = aer.noise.NoiseModel.from_backend(device)
+        self._noise_dict = self.noise_model.to_dict()
+        self._simulators: dict = {}
+        self.seed = seed
+        self._aer = aer
+
+    def _simulator(self, qubits: tuple[int, ...]):
+        if qubits not in self._simulators:
+            index = {q: i for i, q in enumerate(qubits)}
+            errors = []
+            for error in self._noise_dict["errors"]:
+                kept = [[index[q] for q in gq] for gq in error["gate_qubits"] if all(q in index for q in gq)]
+                if kept:
+                    errors.append({**error, "gate_qubits": kept})
+            noise = self._aer.noise.NoiseModel.from_dict({"errors": errors})
+            self._simulators[qubits] = self._aer.AerSimulator(noise_model=noise, seed_simulator=self.seed)
+        return self._simulators[qubits]
+
+    @staticmethod
+    def _compact(circuit) -> tuple[Any, tuple[int, ...]]:
+        from qiskit import QuantumCircuit
+
+        active = sorted({circuit.find_bit(q).index for inst in circuit.data for q in inst.qubits
+                         if inst.operation.name != "barrier"})
+        index = {q: i for i, q in enumerate(active)}
+        out = QuantumCircuit(len(active), circuit.num_clbits)
+        for inst in circuit.data:
+            qubits = [index[circuit.find_bit(q).index] for q in inst.qubits if circuit.find_bit(q).index in index]
+            if inst.operation.name == "barrier" and not qubits:
+                continue
+            out.append(inst.operation, qubits, [circuit.find_bit(c).index for c in inst.clbits])
+        return out, tuple(active)
+
+    def run(self, circuits: list, shots: int = 1024):
+        """Counts of transpiled circuits (one Aer call per distinct set of active qubits, usually one)."""
+        compact = [self._compact(c) for c in circuits]
+        groups: dict = {}
+        for i, (_, qubits) in enumerate(compact):
+            groups.setdefault(qubits, []).append(i)
+        counts: list = [None] * len(circuits)
+        for qubits, members in groups.items():
+            result = self._simulator(qubits).run([compact[i][0] for i in members], shots=shots).result()
+            for i, c in zip(members, result.get_counts() if len(members) > 1 else [result.get_counts()], strict=True):
+                counts[i] = c
+        return _Counts(counts)
+
+
+class _Counts:
+    """The part of a Qiskit job/result that :class:`BackendEstimator` reads."""
+
+    def __init__(self, counts: list):
+        self._counts = counts
+
+    def result(self):
+        return self
+
+    def get_counts(self):
+        return self._counts
+
+
+def noisy_simulator(device: str | Any, seed: int | None = None) -> DeviceSimulator:
+    """Aer with the noise model, coupling map and basis gates of a (fake) device (see :class:`DeviceSimulator`)."""
+    return DeviceSimulator(fake_device(device) if isinstance(device, str) else device, seed=seed)
 
 
 class BackendEstimator:
@@ -91,7 +162,8 @@ class BackendEstimator:
             qc = exported.circuit.assign_parameters(dict(zip(exported.weights, weights, strict=True)))
             measured = qc.copy()
             measured.measure_all()
-            base = qiskit.transpile(measured, self.backend, optimization_level=self.optimization_level,
+            target = getattr(self.backend, "transpile_target", self.backend)
+            base = qiskit.transpile(measured, target, optimization_level=self.optimization_level,
                                     seed_transpiler=self.seed)
             layout = base.layout.initial_index_layout(filter_ancillas=True) if base.layout is not None else None
             out = []
@@ -101,7 +173,7 @@ class BackendEstimator:
                     continue
                 folded = self._fold(qc, scale)
                 folded.measure_all()
-                out.append(qiskit.transpile(folded, self.backend, optimization_level=0, initial_layout=layout,
+                out.append(qiskit.transpile(folded, target, optimization_level=0, initial_layout=layout,
                                             seed_transpiler=self.seed))
             if len(self._templates) > 64:
                 self._templates.clear()
