@@ -7,4 +7,14 @@ from sb3_bcqq.quantum import VQC
 
 __version__ = "0.1.0"
 
-__all__ = ["BCQQ", "VQC", "BCQQPolicy", "CartPoleExpert", "MlpPolicy", "VQCPolicy", "collect_transitions", "load_npz", "save_npz"]
+__all__ = [
+    "BCQQ",
+    "VQC",
+    "BCQQPolicy",
+    "CartPoleExpert",
+    "MlpPolicy",
+    "VQCPolicy",
+    "collect_transitions",
+    "load_npz",
+    "save_npz",
+]

@@ -435,7 +435,9 @@ class BCQQ(OffPolicyAlgorithm):
                 th.set_flush_denormal(False)
 
     def _learn(self, total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar):
-        total_timesteps, callback = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
         callback.on_training_start(locals(), globals())
         while self.num_timesteps < total_timesteps:
             self.train(gradient_steps=1, batch_size=self.batch_size)
@@ -452,7 +454,16 @@ class BCQQ(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ save / load
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "q_net", "q_net_target", "generator", "_data", "_target_pairs", "_spsa_generator", "_frozen_directions"]
+        return [
+            *super()._excluded_save_params(),
+            "q_net",
+            "q_net_target",
+            "generator",
+            "_data",
+            "_target_pairs",
+            "_spsa_generator",
+            "_frozen_directions",
+        ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         return ["policy", "policy.optimizer"], []

@@ -38,7 +38,7 @@ def _behaviour(name: str, env_id: str):
     for cls in BaseAlgorithm.__subclasses__():
         try:
             return cls.load(name)
-        except Exception:  # noqa: BLE001 - try the next algorithm class
+        except Exception:
             continue
     raise SystemExit(f"error: --policy must be 'random', 'expert' or a loadable SB3 model .zip, got {name!r}")
 
@@ -62,8 +62,15 @@ def _train(buffer, args: argparse.Namespace) -> BCQQ:
     if args.amsgrad:
         policy_kwargs["optimizer_kwargs"] = dict(amsgrad=True)
     model = BCQQ(
-        args.policy, None, replay_buffer=buffer, learning_rate=args.lr, threshold=args.threshold, seed=args.seed,
-        device="cpu", policy_kwargs=policy_kwargs, verbose=0,
+        args.policy,
+        None,
+        replay_buffer=buffer,
+        learning_rate=args.lr,
+        threshold=args.threshold,
+        seed=args.seed,
+        device="cpu",
+        policy_kwargs=policy_kwargs,
+        verbose=0,
     )
     model.learn(args.steps, progress_bar=args.progress, log_interval=0)
     return model
@@ -78,8 +85,10 @@ def cmd_train(args: argparse.Namespace) -> None:
 def cmd_evaluate(args: argparse.Namespace) -> None:
     model = BCQQ.load(args.model, device="cpu")
     returns = evaluate_seeded(model, args.env, args.episodes, args.seed)
-    print(f"{args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1}): mean {returns.mean():.1f} "
-          f"+- {returns.std():.1f}, min {returns.min():.0f}, max {returns.max():.0f}")
+    print(
+        f"{args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1}): mean {returns.mean():.1f} "
+        f"+- {returns.std():.1f}, min {returns.min():.0f}, max {returns.max():.0f}"
+    )
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
@@ -87,7 +96,9 @@ def cmd_demo(args: argparse.Namespace) -> None:
     env_id = "CartPole-v1"
     print(f"1/3 collecting {args.n} random-policy transitions of {env_id} (seed {args.seed})")
     buffer = collect_transitions(env_id, args.n, "random", seed=args.seed)
-    print(f"2/3 training BCQQ {args.policy} for {args.steps} gradient steps (lr {args.lr}, batch 32, threshold {args.threshold})")
+    print(
+        f"2/3 training BCQQ {args.policy} for {args.steps} gradient steps (lr {args.lr}, batch 32, threshold {args.threshold})"
+    )
     start = time.perf_counter()
     model = _train(buffer, args)
     seconds = time.perf_counter() - start
@@ -101,7 +112,9 @@ def cmd_demo(args: argparse.Namespace) -> None:
     print("| agent | parameters | mean return (10 episodes) | min | max |")
     print("|---|---|---|---|---|")
     print(f"| random policy | - | {random_returns.mean():.1f} | {random_returns.min():.0f} | {random_returns.max():.0f} |")
-    print(f"| BCQQ {args.policy} | {params[0]}+{params[1]} | {trained.mean():.1f} | {trained.min():.0f} | {trained.max():.0f} |")
+    print(
+        f"| BCQQ {args.policy} | {params[0]}+{params[1]} | {trained.mean():.1f} | {trained.min():.0f} | {trained.max():.0f} |"
+    )
     print()
     print(f"trained in {seconds:.0f} s; model saved to {args.out} (reload with BCQQ.load('{args.out}'))")
 

@@ -32,9 +32,11 @@ def evaluate_seeded(
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     if hasattr(model, "predict"):
+
         def act(obs: np.ndarray) -> np.ndarray:
             return np.asarray(model.predict(obs, deterministic=True)[0]).reshape(-1)
     else:
+
         def act(obs: np.ndarray) -> np.ndarray:
             return np.array([int(np.asarray(model(o)).reshape(-1)[0]) for o in obs])
 

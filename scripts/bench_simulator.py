@@ -65,15 +65,18 @@ def main() -> None:
     vqc = VQC()
     mlp = th.nn.Sequential(th.nn.Linear(4, 256), th.nn.ReLU(), th.nn.Linear(256, 256), th.nn.ReLU(), th.nn.Linear(256, 2))
     print(f"torch {th.__version__}, 1 thread; forward + backward in ms")
-    print(f"{'batch':>6s} {'sb3-bcqq VQC':>13s} {'MLP 256x256':>12s} {'PL default.qubit':>17s} {'PL lightning':>13s} {'speed-up vs default.qubit':>26s}")
+    print(
+        f"{'batch':>6s} {'sb3-bcqq VQC':>13s} {'MLP 256x256':>12s} {'PL default.qubit':>17s} {'PL lightning':>13s} "
+        f"{'speed-up vs default.qubit':>26s}"
+    )
     for batch in (32, 1024):
         x = th.randn(batch, 4)
 
-        def ours():
+        def ours(x=x):
             vqc.zero_grad()
             vqc(x).sum().backward()
 
-        def classical():
+        def classical(x=x):
             mlp.zero_grad()
             mlp(x).sum().backward()
 

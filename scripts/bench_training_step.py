@@ -20,8 +20,9 @@ from sb3_bcqq.data import buffer_arrays
 
 
 def time_bcqq(buffer, steps: int, policy: str, policy_kwargs: dict, lr: float) -> float:
-    model = BCQQ(policy, None, replay_buffer=buffer, learning_rate=lr, batch_size=32, seed=0, device="cpu",
-                 policy_kwargs=policy_kwargs)
+    model = BCQQ(
+        policy, None, replay_buffer=buffer, learning_rate=lr, batch_size=32, seed=0, device="cpu", policy_kwargs=policy_kwargs
+    )
     model.learn(200, log_interval=0)
     start = time.perf_counter()
     model.learn(steps, log_interval=0, reset_num_timesteps=False)
@@ -57,12 +58,19 @@ def main() -> None:
         ("BCQQ VQCPolicy backprop (Adam)", time_bcqq(buffer, args.steps, "VQCPolicy", {}, 1e-2)),
         (
             "BCQQ VQCPolicy parameter-shift",
-            time_bcqq(buffer, max(args.steps // 10, 100), "VQCPolicy", dict(vqc_kwargs=dict(gradient_method="parameter-shift")), 1e-2),
+            time_bcqq(
+                buffer, max(args.steps // 10, 100), "VQCPolicy", dict(vqc_kwargs=dict(gradient_method="parameter-shift")), 1e-2
+            ),
         ),
         (
             "BCQQ VQCPolicy SPSA K=32 (AMSGrad)",
-            time_bcqq(buffer, max(args.steps // 3, 100), "VQCPolicy",
-                      dict(vqc_kwargs=dict(gradient_method="spsa"), optimizer_kwargs=dict(amsgrad=True)), 1e-2),
+            time_bcqq(
+                buffer,
+                max(args.steps // 3, 100),
+                "VQCPolicy",
+                dict(vqc_kwargs=dict(gradient_method="spsa"), optimizer_kwargs=dict(amsgrad=True)),
+                1e-2,
+            ),
         ),
     ]
     d3 = time_d3rlpy(buffer, args.steps)

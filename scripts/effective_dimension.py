@@ -53,8 +53,10 @@ def main() -> None:
         d = params.shape[1]
         results[name] = (d, effective_dimension(fisher, SIZES))
         spectra[name] = fisher_spectrum(fisher).reshape(-1)
-        print(f"{name:12s} d = {d:3d}  d_eff/d at n=1e6: {results[name][1][-1] / d:.3f}  "
-              f"({time.perf_counter() - start:.1f} s)", flush=True)
+        print(
+            f"{name:12s} d = {d:3d}  d_eff/d at n=1e6: {results[name][1][-1] / d:.3f}  ({time.perf_counter() - start:.1f} s)",
+            flush=True,
+        )
     with open(args.out / "effective_dimension.csv", "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(["model", "parameters", *[f"n={n}" for n in SIZES]])

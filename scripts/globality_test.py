@@ -52,20 +52,31 @@ def main() -> None:
                 start = time.perf_counter()
                 total, steps, fell = run_until_failure(model, "CartPole-v1", seed=seed, max_return=args.cap)
                 wall = time.perf_counter() - start
-                row = dict(model=path.stem, episode_seed=seed, **(match.groupdict() if match else {}),
-                           episode_return=total, steps=steps, pole_fell=fell, wall_s=round(wall, 2))
+                row = dict(
+                    model=path.stem,
+                    episode_seed=seed,
+                    **(match.groupdict() if match else {}),
+                    episode_return=total,
+                    steps=steps,
+                    pole_fell=fell,
+                    wall_s=round(wall, 2),
+                )
                 append_rows(csv_path, [row])
-                print(f"{path.stem:45s} seed {seed}: return {total:9.0f} ({'fell' if fell else 'cap'}) {wall:6.1f} s",
-                      flush=True)
+                print(
+                    f"{path.stem:45s} seed {seed}: return {total:9.0f} ({'fell' if fell else 'cap'}) {wall:6.1f} s", flush=True
+                )
     rows = read_rows(csv_path)
     groups: dict[tuple, list[float]] = {}
     for r in rows:
         groups.setdefault((r.get("variant", ""), r.get("agent", r["model"]), int(r.get("buffer") or 0)), []).append(
-            float(r["episode_return"]))
+            float(r["episode_return"])
+        )
     lines = ["| variant | agent | buffer | runs | returns | reached the cap |", "|---|---|---|---|---|---|"]
     for (variant, agent, n), values in sorted(groups.items()):
-        lines.append(f"| {variant} | {agent} | {n:.0e} | {len(values)} | {', '.join(f'{v:.0f}' for v in values)} "
-                     f"| {sum(v >= args.cap for v in values)}/{len(values)} |")
+        lines.append(
+            f"| {variant} | {agent} | {n:.0e} | {len(values)} | {', '.join(f'{v:.0f}' for v in values)} "
+            f"| {sum(v >= args.cap for v in values)}/{len(values)} |"
+        )
     text = "\n".join(lines) + "\n"
     (args.out / "globality.md").write_text(text)
     print(text)

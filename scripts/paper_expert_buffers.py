@@ -51,11 +51,25 @@ def run_one(agent: str, n: int, seed: int, steps: int, eval_every: int, data_see
     th.set_num_threads(1)
     buffer = noisy_expert_transitions(n, epsilon=0.1, seed=data_seed)
     if agent == "vqc":
-        model = BCQQ("VQCPolicy", None, replay_buffer=buffer, learning_rate=QUANTUM_LR[n], seed=seed, device="cpu",
-                     policy_kwargs=dict(angle_scaling=angle_scaling))  # cartpole: the authors' scaling
+        model = BCQQ(
+            "VQCPolicy",
+            None,
+            replay_buffer=buffer,
+            learning_rate=QUANTUM_LR[n],
+            seed=seed,
+            device="cpu",
+            policy_kwargs=dict(angle_scaling=angle_scaling),
+        )  # cartpole: the authors' scaling
     else:
-        model = BCQQ("MlpPolicy", None, replay_buffer=buffer, learning_rate=CLASSICAL_LR, seed=seed, device="cpu",
-                     policy_kwargs=dict(net_arch=AGENTS[agent]["arch"]))
+        model = BCQQ(
+            "MlpPolicy",
+            None,
+            replay_buffer=buffer,
+            learning_rate=CLASSICAL_LR,
+            seed=seed,
+            device="cpu",
+            policy_kwargs=dict(net_arch=AGENTS[agent]["arch"]),
+        )
     name = f"{agent}_n{n}_s{seed}"
     rows = []
 
@@ -63,17 +77,35 @@ def run_one(agent: str, n: int, seed: int, steps: int, eval_every: int, data_see
         def _on_step(self) -> bool:
             if self.num_timesteps % eval_every == 0:
                 returns = evaluate_seeded(model, "CartPole-v1", 10, seed=VALIDATION_SEED)
-                rows.append(dict(run=name, agent=agent, buffer=n, seed=seed, step=self.num_timesteps,
-                                 mean=float(returns.mean()), min=float(returns.min())))
+                rows.append(
+                    dict(
+                        run=name,
+                        agent=agent,
+                        buffer=n,
+                        seed=seed,
+                        step=self.num_timesteps,
+                        mean=float(returns.mean()),
+                        min=float(returns.min()),
+                    )
+                )
             return True
 
     start = time.perf_counter()
     model.learn(steps, callback=Evaluate(), log_interval=0)
     means = np.array([r["mean"] for r in rows])
     last_quarter = means[[r["step"] > 0.75 * steps for r in rows]]
-    summary = dict(run=name, agent=agent, buffer=n, seed=seed, steps=steps, final=float(means[-1]),
-                   last_quarter_mean=float(last_quarter.mean()), last_quarter_min=float(last_quarter.min()),
-                   best=float(means.max()), wall_s=round(time.perf_counter() - start, 1))
+    summary = dict(
+        run=name,
+        agent=agent,
+        buffer=n,
+        seed=seed,
+        steps=steps,
+        final=float(means[-1]),
+        last_quarter_mean=float(last_quarter.mean()),
+        last_quarter_min=float(last_quarter.min()),
+        best=float(means.max()),
+        wall_s=round(time.perf_counter() - start, 1),
+    )
     return summary, rows
 
 
@@ -83,8 +115,11 @@ def _worker(job):
 
 def summarise(out: Path) -> str:
     runs = read_rows(out / "runs.csv")
-    lines = ["| agent | buffer | runs | final 10-episode mean | mean over last quarter | worst last-quarter evaluation "
-             "| runs >= 475 at the end |", "|---|---|---|---|---|---|---|"]
+    lines = [
+        "| agent | buffer | runs | final 10-episode mean | mean over last quarter | worst last-quarter evaluation "
+        "| runs >= 475 at the end |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for agent in AGENTS:
         for n in (25, 50, 100):
             rs = [r for r in runs if r["agent"] == agent and int(r["buffer"]) == n]
@@ -93,8 +128,10 @@ def summarise(out: Path) -> str:
             final = np.array([float(r["final"]) for r in rs])
             quarter = np.array([float(r["last_quarter_mean"]) for r in rs])
             worst = min(float(r["last_quarter_min"]) for r in rs)
-            lines.append(f"| {AGENTS[agent]['label']} | {n} | {len(rs)} | {final.mean():.1f} +- {final.std():.1f} "
-                         f"| {quarter.mean():.1f} +- {quarter.std():.1f} | {worst:.1f} | {(final >= 475).sum()}/{len(rs)} |")
+            lines.append(
+                f"| {AGENTS[agent]['label']} | {n} | {len(rs)} | {final.mean():.1f} +- {final.std():.1f} "
+                f"| {quarter.mean():.1f} +- {quarter.std():.1f} | {worst:.1f} | {(final >= 475).sum()}/{len(rs)} |"
+            )
     text = "\n".join(lines) + "\n"
     (out / "summary.md").write_text(text)
     return text
@@ -150,8 +187,13 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.plot_only:
         done = {r["run"] for r in read_rows(args.out / "runs.csv")}
-        jobs = [(a, n, s, args.steps, args.eval_every, args.data_seed, args.angle_scaling)
-                for n in args.buffers for a in args.agents for s in args.seeds if f"{a}_n{n}_s{s}" not in done]
+        jobs = [
+            (a, n, s, args.steps, args.eval_every, args.data_seed, args.angle_scaling)
+            for n in args.buffers
+            for a in args.agents
+            for s in args.seeds
+            if f"{a}_n{n}_s{s}" not in done
+        ]
         print(f"{len(jobs)} runs to do ({len(done)} done)", flush=True)
         if args.workers > 1:
             import multiprocessing as mp

@@ -22,7 +22,6 @@ import argparse
 import time
 from pathlib import Path
 
-import numpy as np
 import torch as th
 from _experiments import append_rows, read_rows
 
@@ -36,8 +35,15 @@ def train_agent(path: Path) -> BCQQ:
     from sb3_bcqq.data import noisy_expert_transitions
 
     buffer = noisy_expert_transitions(100, epsilon=0.1, seed=0)
-    model = BCQQ("VQCPolicy", None, replay_buffer=buffer, learning_rate=0.001, seed=0, device="cpu",
-                 policy_kwargs=dict(angle_scaling="cartpole"))
+    model = BCQQ(
+        "VQCPolicy",
+        None,
+        replay_buffer=buffer,
+        learning_rate=0.001,
+        seed=0,
+        device="cpu",
+        policy_kwargs=dict(angle_scaling="cartpole"),
+    )
     model.learn(10_000, log_interval=0, progress_bar=False)
     model.save(path)
     return model
@@ -68,12 +74,21 @@ def main() -> None:
         set_estimates(model, **kwargs)
         start = time.perf_counter()
         returns = evaluate_seeded(model, "CartPole-v1", args.episodes, seed=1000)
-        row = dict(estimator=estimator, device=device, shots=shots, zne=zne, mean=float(returns.mean()),
-                   std=float(returns.std()), returns=" ".join(f"{r:g}" for r in returns),
-                   wall_s=round(time.perf_counter() - start, 1))
+        row = dict(
+            estimator=estimator,
+            device=device,
+            shots=shots,
+            zne=zne,
+            mean=float(returns.mean()),
+            std=float(returns.std()),
+            returns=" ".join(f"{r:g}" for r in returns),
+            wall_s=round(time.perf_counter() - start, 1),
+        )
         append_rows(csv_path, [row])
-        print(f"{estimator:10s} {device:14s} shots {shots:5d} zne {zne!s:5s}: mean {returns.mean():6.1f} "
-              f"({row['wall_s']} s)", flush=True)
+        print(
+            f"{estimator:10s} {device:14s} shots {shots:5d} zne {zne!s:5s}: mean {returns.mean():6.1f} ({row['wall_s']} s)",
+            flush=True,
+        )
 
     run("exact", "-", 0, False)
     for shots in args.shots:
@@ -83,8 +98,13 @@ def main() -> None:
             simulator = noisy_simulator(device, seed=args.seed)
             run("device", device, shots, False, backend_estimator=BackendEstimator(simulator, shots=shots, seed=args.seed))
             if args.zne:
-                run("device", device, shots, True,
-                    backend_estimator=BackendEstimator(simulator, shots=shots, zne_scales=(1, 3), seed=args.seed))
+                run(
+                    "device",
+                    device,
+                    shots,
+                    True,
+                    backend_estimator=BackendEstimator(simulator, shots=shots, zne_scales=(1, 3), seed=args.seed),
+                )
     set_estimates(model)
     rows = read_rows(csv_path)
     shots_seen = sorted({int(r["shots"]) for r in rows if int(r["shots"]) > 0})
@@ -113,8 +133,9 @@ def main() -> None:
         return
     fig, ax = plt.subplots(figsize=(7, 4))
     for est, dev, zne in keys:
-        pts = sorted((int(r["shots"]), float(r["mean"])) for r in rows
-                     if (r["estimator"], r["device"], r["zne"]) == (est, dev, zne))
+        pts = sorted(
+            (int(r["shots"]), float(r["mean"])) for r in rows if (r["estimator"], r["device"], r["zne"]) == (est, dev, zne)
+        )
         label = "ideal simulator" if est == "shots" else f"{dev}{' + ZNE' if zne == 'True' else ''}"
         ax.plot(*zip(*pts, strict=True), marker="o", ls="--" if zne == "True" else "-", label=label)
     ax.set_xscale("log", base=2)

@@ -29,7 +29,7 @@ import json
 import os
 import platform
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -128,14 +128,30 @@ def run_one(
     kwargs = model_kwargs(cfg)
     model = BCQQ(kwargs.pop("policy"), None, replay_buffer=buffer, **kwargs)
     rows: list[dict] = []
-    state = dict(paper_stop=None, paper_score=None, paper_held_out=None, authors_stop=None, authors_score=None,
-                 authors_held_out=None, best_validation=-1.0)
+    state = dict(
+        paper_stop=None,
+        paper_score=None,
+        paper_held_out=None,
+        authors_stop=None,
+        authors_score=None,
+        authors_held_out=None,
+        best_validation=-1.0,
+    )
     model_file = out / "models" / f"{cfg.name}.zip"
     model_file.parent.mkdir(parents=True, exist_ok=True)
 
     def record(step: int, protocol: str, returns: np.ndarray) -> None:
-        rows.append(dict(run=cfg.name, step=step, protocol=protocol, mean=float(returns.mean()),
-                         std=float(returns.std()), min=float(returns.min()), returns=" ".join(f"{r:g}" for r in returns)))
+        rows.append(
+            dict(
+                run=cfg.name,
+                step=step,
+                protocol=protocol,
+                mean=float(returns.mean()),
+                std=float(returns.std()),
+                min=float(returns.min()),
+                returns=" ".join(f"{r:g}" for r in returns),
+            )
+        )
 
     class Protocols(BaseCallback):
         def _on_step(self) -> bool:
@@ -154,8 +170,10 @@ def run_one(
                 state["paper_score"] = float(returns.mean())
                 state["best_validation"] = max(state["best_validation"], float(returns.mean()))
                 if verbose:
-                    print(f"  {cfg.name} step {step:6d}: validation mean {returns.mean():6.1f} min {returns.min():5.0f}",
-                          flush=True)
+                    print(
+                        f"  {cfg.name} step {step:6d}: validation mean {returns.mean():6.1f} min {returns.min():5.0f}",
+                        flush=True,
+                    )
                 if (returns >= 500).all() or step == cfg.steps:
                     if (returns >= 500).all():
                         state["paper_stop"] = step
@@ -173,9 +191,19 @@ def run_one(
         record(model.num_timesteps, "paper_held_out", held_out)
         state["paper_held_out"] = float(held_out.mean())
         model.save(model_file)
-    summary = dict(run=cfg.name, variant=cfg.variant, agent=cfg.agent, buffer=cfg.buffer, seed=cfg.seed,
-                   learning_rate=cfg.learning_rate, budget=cfg.steps, steps_done=model.num_timesteps,
-                   wall_s=round(wall, 1), options=json.dumps(cfg.options, sort_keys=True), **state)
+    summary = dict(
+        run=cfg.name,
+        variant=cfg.variant,
+        agent=cfg.agent,
+        buffer=cfg.buffer,
+        seed=cfg.seed,
+        learning_rate=cfg.learning_rate,
+        budget=cfg.steps,
+        steps_done=model.num_timesteps,
+        wall_s=round(wall, 1),
+        options=json.dumps(cfg.options, sort_keys=True),
+        **state,
+    )
     return summary, rows
 
 
@@ -214,6 +242,7 @@ def write_table(out: Path) -> str:
         groups.setdefault((r["variant"], r["agent"], int(r["buffer"]), float(r["learning_rate"])), []).append(r)
     order = {a: i for i, a in enumerate(AGENTS)}
     for (variant, agent, n, lr), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], order[kv[0][1]], -kv[0][2], kv[0][3])):
+
         def stat(key, rs=rs):
             values = [v for v in (_num(r[key]) for r in rs) if v is not None]
             return f"{np.mean(values):.1f} +- {np.std(values):.1f}" if values else "n/a"
@@ -239,18 +268,28 @@ def main() -> None:
     parser.add_argument("--buffers", type=int, nargs="+", default=[1_000_000, 10_000, 100])
     parser.add_argument("--agents", nargs="+", default=list(AGENTS), choices=list(AGENTS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--lrs", type=float, nargs="+", default=None,
-                        help="learning rates to sweep (default: the paper's 0.01 for every agent); e.g. 0.01 0.001 0.0003")
+    parser.add_argument(
+        "--lrs",
+        type=float,
+        nargs="+",
+        default=None,
+        help="learning rates to sweep (default: the paper's 0.01 for every agent); e.g. 0.01 0.001 0.0003",
+    )
     parser.add_argument("--quantum-steps", type=int, default=25_000)
     parser.add_argument("--classical-steps", type=int, default=100_000)
     parser.add_argument("--eval-every", type=int, default=500, help="gradient steps between paper-protocol evaluations")
     parser.add_argument("--authors-every", type=int, default=50, help="gradient steps between authors'-protocol episodes")
     parser.add_argument("--data-seed", type=int, default=0, help="seed of the random-policy datasets")
     parser.add_argument("--variant", default="paper", help="name of this configuration in the outputs")
-    parser.add_argument("--option", action="append", default=[], metavar="KEY=JSON",
-                        help="override a setting, e.g. threshold=0 target_action_state='\"current\"' "
-                        "spsa_fixed_directions=true output_scaling='\"shared\"' output_lr_scale=10 gradient_method="
-                        "'\"backprop\"' angle_scaling='\"cartpole\"' generator_l2=0.01 tau=1 amsgrad=false")
+    parser.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=JSON",
+        help="override a setting, e.g. threshold=0 target_action_state='\"current\"' "
+        "spsa_fixed_directions=true output_scaling='\"shared\"' output_lr_scale=10 gradient_method="
+        "'\"backprop\"' angle_scaling='\"cartpole\"' generator_l2=0.01 tau=1 amsgrad=false",
+    )
     parser.add_argument("--workers", type=int, default=1, help="runs in parallel (one thread each)")
     parser.add_argument("--table-only", action="store_true")
     parser.add_argument("--quiet", action="store_true")
@@ -278,8 +317,12 @@ def main() -> None:
                         configs.append(cfg)
     for n in args.buffers:  # datasets first, once, so that parallel workers only read them
         make_buffer(args.out, n, args.data_seed)
-    (args.out / "machine.json").write_text(json.dumps(dict(
-        machine=platform.processor() or platform.machine(), cpus=os.cpu_count(), date=time.strftime("%Y-%m-%d")), indent=1))
+    (args.out / "machine.json").write_text(
+        json.dumps(
+            dict(machine=platform.processor() or platform.machine(), cpus=os.cpu_count(), date=time.strftime("%Y-%m-%d")),
+            indent=1,
+        )
+    )
     print(f"{len(configs)} runs to do ({len(done)} already in {args.out / 'runs.csv'})", flush=True)
     jobs = [(c, args.out, args.data_seed, args.eval_every, args.authors_every, not args.quiet) for c in configs]
     start = time.perf_counter()
@@ -290,14 +333,20 @@ def main() -> None:
             results = pool.imap_unordered(_worker, jobs)
             for i, result in enumerate(results, 1):
                 summary = append_run(args.out, result)
-                print(f"[{i}/{len(jobs)}] {summary['run']}: paper {summary['paper_score']} (held-out "
-                      f"{summary['paper_held_out']}), stop {summary['paper_stop']}, {summary['wall_s']} s", flush=True)
+                print(
+                    f"[{i}/{len(jobs)}] {summary['run']}: paper {summary['paper_score']} (held-out "
+                    f"{summary['paper_held_out']}), stop {summary['paper_stop']}, {summary['wall_s']} s",
+                    flush=True,
+                )
     else:
         for i, job in enumerate(jobs, 1):
             summary = append_run(args.out, _worker(job))
-            print(f"[{i}/{len(jobs)}] {summary['run']}: paper {summary['paper_score']} (held-out "
-                  f"{summary['paper_held_out']}), stop {summary['paper_stop']}, {summary['wall_s']} s "
-                  f"({(time.perf_counter() - start) / 60:.1f} min so far)", flush=True)
+            print(
+                f"[{i}/{len(jobs)}] {summary['run']}: paper {summary['paper_score']} (held-out "
+                f"{summary['paper_held_out']}), stop {summary['paper_stop']}, {summary['wall_s']} s "
+                f"({(time.perf_counter() - start) / 60:.1f} min so far)",
+                flush=True,
+            )
     print(write_table(args.out))
 
 

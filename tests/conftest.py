@@ -6,7 +6,7 @@ import torch as th
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from sb3_bcqq import collect_transitions  # noqa: E402
+from sb3_bcqq import collect_transitions
 
 
 @pytest.fixture(autouse=True)

@@ -46,8 +46,13 @@ def gate_matrix(gate, n, weights, angles):
             [P1 if k == a else X if k == b else I2 for k in range(n)]
         )
     if gate.name == "swap":
-        return sum(kron_all([p if k == a else q if k == b else I2 for k in range(n)]) for p, q in
-                   [(I2, I2), (X, X), (Y, Y), (Z, Z)]) / 2
+        return (
+            sum(
+                kron_all([p if k == a else q if k == b else I2 for k in range(n)])
+                for p, q in [(I2, I2), (X, X), (Y, Y), (Z, Z)]
+            )
+            / 2
+        )
     raise ValueError(gate.name)
 
 
@@ -75,24 +80,22 @@ def jacobians(circuit, weights, angles):
     n_obs = len(circuit.observables)
     jw = np.zeros((n_obs, circuit.n_weights))
     ja = np.zeros((n_obs, circuit.n_features))
+    n = circuit.n_qubits
+    mats = [gate_matrix(g, n, weights, angles) for g in circuit.gates]
+    ops = [kron_all([Z if k in o else I2 for k in range(n)]) for o in circuit.observables]
     for idx, gate in enumerate(circuit.gates):
         if gate.name not in PAULI:
             continue
         vals = []
         for shift in (np.pi / 2, -np.pi / 2):
-            w, a = weights.copy(), angles.copy()
-            # shift only this occurrence: evaluate with a modified gate list
-            gates = list(circuit.gates)
-            gates[idx] = type(gate)(gate.name, gate.wires, weight=gate.weight, feature=gate.feature, layer=gate.layer)
-            state = np.zeros(2**circuit.n_qubits, dtype=complex)
+            # shift only this occurrence of the gate
+            state = np.zeros(2**n, dtype=complex)
             state[0] = 1
-            for j, g in enumerate(gates):
-                m = gate_matrix(g, circuit.n_qubits, w, a)
+            for j, m in enumerate(mats):
                 if j == idx:
-                    m = on_wire(rotation(g.name, shift), g.wires[0], circuit.n_qubits) @ m
+                    m = on_wire(rotation(gate.name, shift), gate.wires[0], n) @ m
                 state = m @ state
-            vals.append([np.real(np.conj(state) @ kron_all([Z if k in o else I2 for k in range(circuit.n_qubits)]) @ state)
-                         for o in circuit.observables])
+            vals.append([np.real(np.conj(state) @ op @ state) for op in ops])
         d = (np.array(vals[0]) - np.array(vals[1])) / 2
         if gate.weight is not None:
             jw[:, gate.weight] += d

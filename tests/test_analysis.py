@@ -68,7 +68,12 @@ def test_effective_dimension_lies_in_zero_d_and_rises_with_n():
         d = sum(p.numel() for p in model.parameters())
         params = sample_parameters(model, 6, th.Generator().manual_seed(0))
         fisher = fisher_information(model, th.randn(40, 4, dtype=th.float64), params)
-        sizes = [5_000, 10_000, 100_000, 1_000_000]  # the range of Abbas et al.; at small n kappa ~ 1 and 1/log kappa dominates
+        sizes = [
+            5_000,
+            10_000,
+            100_000,
+            1_000_000,
+        ]  # the range of Abbas et al.; at small n kappa ~ 1 and 1/log kappa dominates
         d_eff = effective_dimension(fisher, sizes)
         assert ((d_eff >= 0) & (d_eff <= d)).all() and (np.diff(d_eff) > 0).all(), d_eff
         spectrum = fisher_spectrum(fisher)

@@ -142,7 +142,11 @@ def test_callbacks(cartpole_buffer, tmp_path):
     every = EveryNTimesteps(n_steps=25, callback=CheckpointCallback(save_freq=1, save_path=str(tmp_path / "every")))
     model.learn(60, callback=[checkpoint, every, ConvertCallback(on_step)], progress_bar=True)
     assert len(calls) == 60 == model.num_timesteps == checkpoint.n_calls
-    assert sorted(p.name for p in tmp_path.glob("bcqq_*.zip")) == ["bcqq_20_steps.zip", "bcqq_40_steps.zip", "bcqq_60_steps.zip"]
+    assert sorted(p.name for p in tmp_path.glob("bcqq_*.zip")) == [
+        "bcqq_20_steps.zip",
+        "bcqq_40_steps.zip",
+        "bcqq_60_steps.zip",
+    ]
     assert len(list((tmp_path / "every").glob("*.zip"))) == 2
 
 
@@ -189,7 +193,7 @@ def test_bad_input_errors(cartpole_buffer):
     data = buffer_arrays(cartpole_buffer)
     data["next_obs"][7, 2] = np.nan
     nan_buffer = arrays_to_buffer(data, cartpole_buffer.observation_space, cartpole_buffer.action_space)
-    with pytest.raises(ValueError, match="NaN or inf in 'next_obs' .first at transition 7"):
+    with pytest.raises(ValueError, match=r"NaN or inf in 'next_obs' .first at transition 7"):
         BCQQ("MlpPolicy", None, replay_buffer=nan_buffer).learn(1)
     assert np.isnan(nan_buffer.next_observations[7, 0, 2])  # the data is reported, never altered
     before = cartpole_buffer.dones.copy()

@@ -11,8 +11,10 @@ from sb3_bcqq.hardware.qiskit_export import require
 from sb3_bcqq.quantum import VQC
 
 
-@pytest.mark.parametrize(("n_qubits", "n_outputs", "encoding", "entanglement"),
-                         [(4, 2, "cyclic", "chain"), (4, 2, "standard", "ring"), (4, 2, "none", "chain"), (3, 3, "cyclic", "ring")])
+@pytest.mark.parametrize(
+    ("n_qubits", "n_outputs", "encoding", "entanglement"),
+    [(4, 2, "cyclic", "chain"), (4, 2, "standard", "ring"), (4, 2, "none", "chain"), (3, 3, "cyclic", "ring")],
+)
 def test_qiskit_statevector_equals_our_simulator(n_qubits, n_outputs, encoding, entanglement):
     th.manual_seed(0)
     vqc = VQC(n_qubits=n_qubits, n_layers=3, n_outputs=n_outputs, encoding=encoding, entanglement=entanglement).double()
@@ -64,7 +66,10 @@ def test_backend_estimator_on_aer_matches_exact_within_shot_noise_and_zne_helps_
     noisy_sim = AerSimulator(noise_model=noise, seed_simulator=2)
     raw = BackendEstimator(noisy_sim, shots=50_000).expectations(vqc, angles, weights)
     zne = BackendEstimator(noisy_sim, shots=50_000, zne_scales=(1, 3)).expectations(vqc, angles, weights)
-    assert np.abs(zne - exact).mean() < 0.6 * np.abs(raw - exact).mean(), (np.abs(zne - exact).mean(), np.abs(raw - exact).mean())
+    assert np.abs(zne - exact).mean() < 0.6 * np.abs(raw - exact).mean(), (
+        np.abs(zne - exact).mean(),
+        np.abs(raw - exact).mean(),
+    )
     with pytest.raises(ValueError, match="odd integer"):
         BackendEstimator(noisy_sim, zne_scales=(1, 2))
 

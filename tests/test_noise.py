@@ -50,8 +50,10 @@ def reference_noisy(circuit, weights, angles, noise):
             for pair in sorted({tuple(g.wires) for g in gates if len(g.wires) == 2}):
                 rho = twirl(rho, list(pair), noise.depolarizing_2q, n)
         probs = full_confusion @ np.real(np.diag(rho))
-        signs = [np.array([np.prod([1 - 2 * ((b >> (n - 1 - k)) & 1) for k in o]) for b in range(2**n)])
-                 for o in circuit.observables]
+        signs = [
+            np.array([np.prod([1 - 2 * ((b >> (n - 1 - k)) & 1) for k in o]) for b in range(2**n)])
+            for o in circuit.observables
+        ]
         out.append([probs @ s for s in signs])
     return np.array(out)
 

@@ -2,9 +2,9 @@ import math
 
 import numpy as np
 import pytest
+import reference as ref
 import torch as th
 
-import reference as ref
 from sb3_bcqq.quantum import VQC, CircuitKernel, build_circuit, make_scaling, parameter_shift_jacobian, spsa_gradient
 from sb3_bcqq.quantum.circuit import Circuit, Gate, default_observables, parse_observables
 from sb3_bcqq.quantum.estimators import sample_expectations
@@ -77,7 +77,7 @@ def test_paper_configuration_has_42_parameters_and_the_paper_readout():
 
 def test_cyclic_feature_to_qubit_map():
     maps = build_circuit(4, 5, 2, "cyclic").feature_map()
-    assert maps == [{k: (k - l) % 4 for k in range(4)} for l in range(5)]
+    assert maps == [{k: (k - layer) % 4 for k in range(4)} for layer in range(5)]
     assert maps[1] == {0: 3, 1: 0, 2: 1, 3: 2}
     assert build_circuit(4, 5, 2, "standard").feature_map() == [{k: k for k in range(4)}] * 5
     assert build_circuit(4, 5, 2, "none").feature_map() == [{k: k for k in range(4)}]

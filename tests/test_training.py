@@ -30,12 +30,23 @@ def tiny_buffer(n=6, seed=0):
 def tiny_model(method, **kwargs):
     buffer, data = tiny_buffer()
     vqc = dict(n_layers=2, gradient_method=method, spsa_directions=4, spsa_epsilon=0.2)
-    model = BCQQ("VQCPolicy", None, replay_buffer=buffer, batch_size=6, gamma=0.9, threshold=0.3, seed=3,
-                 policy_kwargs=dict(angle_scaling="identity", vqc_kwargs=vqc, optimizer_class=th.optim.SGD), **kwargs)
+    model = BCQQ(
+        "VQCPolicy",
+        None,
+        replay_buffer=buffer,
+        batch_size=6,
+        gamma=0.9,
+        threshold=0.3,
+        seed=3,
+        policy_kwargs=dict(angle_scaling="identity", vqc_kwargs=vqc, optimizer_class=th.optim.SGD),
+        **kwargs,
+    )
     model._setup_data()
     model.set_logger(configure(None, []))
     order = th.arange(6)
-    model._sample = lambda batch_size: tuple(model._data[k][order] for k in ("obs", "action", "reward", "next_obs", "terminated"))
+    model._sample = lambda batch_size: tuple(
+        model._data[k][order] for k in ("obs", "action", "reward", "next_obs", "terminated")
+    )
     return model, data
 
 
@@ -82,10 +93,24 @@ def test_spsa_step_matches_its_definition():
     dq, dg = (d.double().numpy() for d in recorded)
     assert dq.shape == (4, wq.size) and set(np.unique(dq)) == {-1.0, 1.0}
     eps = 0.2
-    grad_q = np.mean([(reference_losses(model, data, wq + eps * d, wg)[0] - reference_losses(model, data, wq - eps * d, wg)[0])
-                      / (2 * eps) * d for d in dq], axis=0)
-    grad_g = np.mean([(reference_losses(model, data, wq, wg + eps * d)[1] - reference_losses(model, data, wq, wg - eps * d)[1])
-                      / (2 * eps) * d for d in dg], axis=0)
+    grad_q = np.mean(
+        [
+            (reference_losses(model, data, wq + eps * d, wg)[0] - reference_losses(model, data, wq - eps * d, wg)[0])
+            / (2 * eps)
+            * d
+            for d in dq
+        ],
+        axis=0,
+    )
+    grad_g = np.mean(
+        [
+            (reference_losses(model, data, wq, wg + eps * d)[1] - reference_losses(model, data, wq, wg - eps * d)[1])
+            / (2 * eps)
+            * d
+            for d in dg
+        ],
+        axis=0,
+    )
     np.testing.assert_allclose(model.policy.q_net.vqc.weights.grad.reshape(-1).numpy(), grad_q, atol=2e-5)
     np.testing.assert_allclose(model.policy.generator.vqc.weights.grad.reshape(-1).numpy(), grad_g, atol=2e-5)
     # the output weights get their exact gradient: d/dw_c mean((w_a <O_a> - y)^2) over the rows with a = c
@@ -105,10 +130,14 @@ def test_parameter_shift_step_is_the_exact_loss_gradient():
     model.train(1, 6)
     h = 1e-5
     eye = np.eye(wq.size)
-    fd_q = [(reference_losses(model, data, wq + h * e, wg)[0] - reference_losses(model, data, wq - h * e, wg)[0]) / (2 * h)
-            for e in eye]
-    fd_g = [(reference_losses(model, data, wq, wg + h * e)[1] - reference_losses(model, data, wq, wg - h * e)[1]) / (2 * h)
-            for e in eye]
+    fd_q = [
+        (reference_losses(model, data, wq + h * e, wg)[0] - reference_losses(model, data, wq - h * e, wg)[0]) / (2 * h)
+        for e in eye
+    ]
+    fd_g = [
+        (reference_losses(model, data, wq, wg + h * e)[1] - reference_losses(model, data, wq, wg - h * e)[1]) / (2 * h)
+        for e in eye
+    ]
     np.testing.assert_allclose(model.policy.q_net.vqc.weights.grad.reshape(-1).numpy(), fd_q, atol=5e-5)
     np.testing.assert_allclose(model.policy.generator.vqc.weights.grad.reshape(-1).numpy(), fd_g, atol=5e-5)
 
@@ -126,7 +155,7 @@ def test_spsa_directions_fresh_every_step_and_repeated_by_the_seed():
     again = directions_of(tiny_model("spsa")[0], 2)
     assert len(first) == 4  # Q-network and generator, two steps
     assert not th.equal(first[0], first[2]) and not th.equal(first[1], first[3])
-    assert all(th.equal(a, b) for a, b in zip(first, again))
+    assert all(th.equal(a, b) for a, b in zip(first, again, strict=False))
     frozen = directions_of(tiny_model("spsa", spsa_fixed_directions=True)[0], 3)
     assert th.equal(frozen[0], frozen[2]) and th.equal(frozen[0], frozen[4]) and th.equal(frozen[1], frozen[5])
 
@@ -136,8 +165,13 @@ def test_each_gradient_method_lowers_the_loss_on_a_fixed_batch(method):
     model, data = tiny_model(method, learning_rate=0.05)
     model.gamma = 0.0  # a fixed regression target: the loss must fall
     model.policy.optimizer = th.optim.Adam(model.policy.parameters(), lr=0.05)
-    before = sum(reference_losses(model, data, *(n.vqc.weights.detach().double().reshape(-1).numpy()
-                                                  for n in (model.policy.q_net, model.policy.generator))))
+    before = sum(
+        reference_losses(
+            model,
+            data,
+            *(n.vqc.weights.detach().double().reshape(-1).numpy() for n in (model.policy.q_net, model.policy.generator)),
+        )
+    )
     model.learn(150, log_interval=0)
     after = model.logger.name_to_value["train/q_loss"] + model.logger.name_to_value["train/generator_loss"]
     assert after < 0.8 * before, (before, after)
@@ -145,7 +179,7 @@ def test_each_gradient_method_lowers_the_loss_on_a_fixed_batch(method):
 
 def test_target_action_from_current_state_option():
     model, _ = tiny_model("backprop", target_action_state="current")
-    obs, actions, rewards, next_obs, terminated = model._sample(6)
+    obs, _actions, rewards, next_obs, terminated = model._sample(6)
     q, g = model.policy.q_net(obs), model.policy.generator(obs)
     q_next, g_next = model.policy.q_net(next_obs), model.policy.generator(next_obs)
     y, _ = model._td_target(q, g, q_next, g_next, next_obs, rewards, terminated)
@@ -163,9 +197,16 @@ def test_target_action_from_current_state_option():
 
 def test_spsa_mixed_policy_and_amsgrad_train():
     buffer = collect_transitions("CartPole-v1", 40, seed=1)
-    model = BCQQ("VQCPolicy", None, replay_buffer=buffer, learning_rate=0.01, seed=0,
-                 policy_kwargs=dict(generator_network="mlp", net_arch=[8], vqc_kwargs=dict(gradient_method="spsa"),
-                                    optimizer_kwargs=dict(amsgrad=True)))
+    model = BCQQ(
+        "VQCPolicy",
+        None,
+        replay_buffer=buffer,
+        learning_rate=0.01,
+        seed=0,
+        policy_kwargs=dict(
+            generator_network="mlp", net_arch=[8], vqc_kwargs=dict(gradient_method="spsa"), optimizer_kwargs=dict(amsgrad=True)
+        ),
+    )
     w0 = model.policy.q_net.vqc.weights.detach().clone()
     model.learn(5, log_interval=0)
     assert model.policy.optimizer.defaults["amsgrad"]

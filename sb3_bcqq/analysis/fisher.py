@@ -109,8 +109,9 @@ def fisher_information(
     x = th.as_tensor(inputs, dtype=parameter_sets.dtype, device=parameter_sets.device)
     d = sum(p.numel() for n, p in model.named_parameters() if n in set(parameter_names(model)))
     if parameter_sets.dim() != 2 or parameter_sets.shape[1] != d:
-        raise ValueError(f"parameter_sets must have shape (M, {d}) (the model's trainable parameters), "
-                         f"got {tuple(parameter_sets.shape)}")
+        raise ValueError(
+            f"parameter_sets must have shape (M, {d}) (the model's trainable parameters), got {tuple(parameter_sets.shape)}"
+        )
     probabilities = _probability_fn(model, output_map, temperature)
 
     def per_sample(theta: th.Tensor, xi: th.Tensor) -> tuple[th.Tensor, th.Tensor]:

@@ -4,5 +4,13 @@ from sb3_bcqq.data.buffers import buffer_arrays, load_npz, n_transitions, save_n
 from sb3_bcqq.data.collect import collect_transitions
 from sb3_bcqq.data.experts import CartPoleExpert, noisy_expert_transitions
 
-__all__ = ["CartPoleExpert", "buffer_arrays", "collect_transitions", "load_npz", "n_transitions",
-           "noisy_expert_transitions", "save_npz", "validate_buffer"]
+__all__ = [
+    "CartPoleExpert",
+    "buffer_arrays",
+    "collect_transitions",
+    "load_npz",
+    "n_transitions",
+    "noisy_expert_transitions",
+    "save_npz",
+    "validate_buffer",
+]

@@ -84,7 +84,9 @@ def validate_buffer(buffer: ReplayBuffer, observation_space: spaces.Space, actio
         bad = ~np.isfinite(data[key])
         if bad.any():
             row = int(np.argwhere(bad.reshape(bad.shape[0], -1).any(axis=1))[0, 0])
-            raise ValueError(f"The replay buffer holds NaN or inf in '{key}' (first at transition {row}); clean the data first")
+            raise ValueError(
+                f"The replay buffer holds NaN or inf in '{key}' (first at transition {row}); clean the data first"
+            )
     actions = data["action"]
     if actions.min() < 0 or actions.max() >= action_space.n:
         raise ValueError(f"Buffer actions must lie in 0..{action_space.n - 1}, got range {actions.min()}..{actions.max()}")

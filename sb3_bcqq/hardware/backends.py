@@ -77,8 +77,9 @@ class DeviceSimulator:
     def _compact(circuit) -> tuple[Any, tuple[int, ...]]:
         from qiskit import QuantumCircuit
 
-        active = sorted({circuit.find_bit(q).index for inst in circuit.data for q in inst.qubits
-                         if inst.operation.name != "barrier"})
+        active = sorted(
+            {circuit.find_bit(q).index for inst in circuit.data for q in inst.qubits if inst.operation.name != "barrier"}
+        )
         index = {q: i for i, q in enumerate(active)}
         out = QuantumCircuit(len(active), circuit.num_clbits)
         for inst in circuit.data:
@@ -163,8 +164,7 @@ class BackendEstimator:
             measured = qc.copy()
             measured.measure_all()
             target = getattr(self.backend, "transpile_target", self.backend)
-            base = qiskit.transpile(measured, target, optimization_level=self.optimization_level,
-                                    seed_transpiler=self.seed)
+            base = qiskit.transpile(measured, target, optimization_level=self.optimization_level, seed_transpiler=self.seed)
             layout = base.layout.initial_index_layout(filter_ancillas=True) if base.layout is not None else None
             out = []
             for scale in self.zne_scales or (1,):
@@ -173,8 +173,9 @@ class BackendEstimator:
                     continue
                 folded = self._fold(qc, scale)
                 folded.measure_all()
-                out.append(qiskit.transpile(folded, target, optimization_level=0, initial_layout=layout,
-                                            seed_transpiler=self.seed))
+                out.append(
+                    qiskit.transpile(folded, target, optimization_level=0, initial_layout=layout, seed_transpiler=self.seed)
+                )
             if len(self._templates) > 64:
                 self._templates.clear()
             self._templates[key] = (exported.inputs, out)

@@ -13,9 +13,7 @@ from collections.abc import Callable
 import torch as th
 
 
-def sample_expectations(
-    probs: th.Tensor, signs: th.Tensor, shots: int, generator: th.Generator | None = None
-) -> th.Tensor:
+def sample_expectations(probs: th.Tensor, signs: th.Tensor, shots: int, generator: th.Generator | None = None) -> th.Tensor:
     """Estimate ``<O>`` from ``shots`` measurement outcomes drawn from ``probs``.
 
     :param probs: outcome probabilities ``(..., D)``
@@ -32,7 +30,9 @@ def sample_expectations(
     return (counts / shots).reshape(probs.shape) @ signs
 
 
-def parameter_shift_jacobian(fn: Callable[[th.Tensor], th.Tensor], weights: th.Tensor, shift: float = math.pi / 2) -> th.Tensor:
+def parameter_shift_jacobian(
+    fn: Callable[[th.Tensor], th.Tensor], weights: th.Tensor, shift: float = math.pi / 2
+) -> th.Tensor:
     """Jacobian ``d fn / d weights`` by the two-term parameter-shift rule, exact for gates ``exp(-i t P / 2)``
     where each weight drives one gate: ``(fn(w + s e_j) - fn(w - s e_j)) / (2 sin s)``.
 
@@ -47,9 +47,7 @@ def parameter_shift_jacobian(fn: Callable[[th.Tensor], th.Tensor], weights: th.T
     return (values[:n] - values[n:]) / (2.0 * math.sin(shift))
 
 
-def spsa_directions(
-    n_directions: int, n_weights: int, like: th.Tensor, generator: th.Generator | None = None
-) -> th.Tensor:
+def spsa_directions(n_directions: int, n_weights: int, like: th.Tensor, generator: th.Generator | None = None) -> th.Tensor:
     """``(n_directions, n_weights)`` Rademacher (+-1) perturbation directions."""
     signs = th.randint(0, 2, (n_directions, n_weights), generator=generator, device=like.device)
     return (2 * signs - 1).to(like.dtype)

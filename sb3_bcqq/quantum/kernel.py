@@ -105,7 +105,7 @@ class CircuitKernel:
     :param circuit: the gate list to compile
     """
 
-    def __init__(self, circuit: Circuit):
+    def __init__(self, circuit: Circuit):  # noqa: C901  (one compilation pass, kept in one place)
         self.circuit = circuit
         n = circuit.n_qubits
         self.n_qubits = n
@@ -238,7 +238,7 @@ class CircuitKernel:
                     items.append(("fixed", cplx(item.matrix), cplx(item.matrix.conj().T)))
                     continue
                 # R = c I + s (-iP) written as [c, s] @ basis, the 2 x 2 entries interleaved (re, im)
-                basis = np.zeros(item.q.shape[:2] + (2, 8))
+                basis = np.zeros((*item.q.shape[:2], 2, 8))
                 eye = np.eye(2).reshape(4)
                 qflat = item.q.reshape(*item.q.shape[:2], 4)
                 basis[..., 0, 0::2] = eye

@@ -57,8 +57,11 @@ class NoiseModel:
         extrapolation."""
         if factor < 0:
             raise ValueError(f"noise scale factor must be >= 0, got {factor}")
-        return replace(self, depolarizing_1q=min(1.0, self.depolarizing_1q * factor),
-                       depolarizing_2q=min(1.0, self.depolarizing_2q * factor))
+        return replace(
+            self,
+            depolarizing_1q=min(1.0, self.depolarizing_1q * factor),
+            depolarizing_2q=min(1.0, self.depolarizing_2q * factor),
+        )
 
 
 def depolarize(rho: th.Tensor, wires: tuple[int, ...], lam: float, n_qubits: int) -> th.Tensor:

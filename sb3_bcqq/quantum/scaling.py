@@ -17,7 +17,7 @@ class AngleScaling(nn.Module):
         super().__init__()
         self.n_features = n_features
 
-    def fit(self, observations: np.ndarray | th.Tensor) -> None:  # noqa: B027 - optional hook
+    def fit(self, observations: np.ndarray | th.Tensor) -> None:
         """Fit the scaling to the data (only data-dependent scalings do anything)."""
 
     @property

@@ -159,8 +159,11 @@ class VQC(nn.Module):
         if th._C._are_functorch_transforms_active() or weights.dim() != 1 or weights.data_ptr() != own.data_ptr():
             return None
         cached = self.__dict__.get("_unitary_cache")
-        if cached is None or cached[0].dtype != weights.dtype or cached[0].device != weights.device or not th.equal(
-            cached[0], weights
+        if (
+            cached is None
+            or cached[0].dtype != weights.dtype
+            or cached[0].device != weights.device
+            or not th.equal(cached[0], weights)
         ):  # compared by value: a change through .data does not bump the version counter
             with th.no_grad():
                 cached = (weights.detach().clone(), self.kernel.unitaries(weights.detach()))
