@@ -68,8 +68,8 @@ def main() -> None:
     csv_path = args.out / "hardware.csv"
     done = {(r["estimator"], r["device"], int(r["shots"]), r["zne"]) for r in read_rows(csv_path)}
 
-    def run(estimator: str, device: str, shots: int, zne: bool, **kwargs) -> None:
-        if (estimator, device, shots, str(zne)) in done:
+    def run(estimator: str, device: str, n_shots: int, zne: bool, **kwargs) -> None:
+        if (estimator, device, n_shots, str(zne)) in done:
             return
         set_estimates(model, **kwargs)
         start = time.perf_counter()

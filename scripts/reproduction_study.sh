@@ -9,9 +9,9 @@ run() { python scripts/paper_random_buffers.py --out results/random_buffers --ag
 # the CartPole angle scaling, AMSGrad 3e-4 with 5e-4 for the output scale)
 run --variant authors --lrs 0.0003 --option target_action_state='"current"' --option spsa_fixed_directions=true \
     --option output_scaling='"shared"' --option angle_scaling='"cartpole"' --option output_lr_scale=1.6667
-run --variant cartpole_scaling --option angle_scaling='"cartpole"'
-run --variant arctan_scaling --option angle_scaling='"arctan"'
 run --variant no_constraint --option threshold=0
 run --variant exact_adam --option gradient_method='"backprop"' --option amsgrad=false
 run --variant output_lr_x10 --option output_lr_scale=10
+run --variant cartpole_scaling --option angle_scaling='"cartpole"'
+run --variant arctan_scaling --option angle_scaling='"arctan"'
 run --variant generator_l2 --option generator_l2=0.01

@@ -99,3 +99,23 @@ def test_bad_inputs_are_named():
         effective_dimension(th.eye(2).expand(2, 2, 2), 10)
     with pytest.raises(ValueError, match="n must be > 1"):
         effective_dimension(th.eye(2).expand(2, 2, 2), 1)
+
+
+def test_effective_dimension_equals_qiskit_machine_learning_on_the_same_circuit():
+    """qiskit-machine-learning's EffectiveDimension of an EstimatorQNN maps an expectation o to ((1 + o)/2, (1 - o)/2):
+    our output_map="parity" on a single-output VQC without output weights is the same model."""
+    from qiskit.primitives import StatevectorEstimator
+    from qiskit_machine_learning.neural_networks import EffectiveDimension, EstimatorQNN
+
+    from sb3_bcqq.hardware import to_qiskit
+
+    vqc = VQC(n_qubits=3, n_layers=2, n_outputs=1, encoding="cyclic", output_scaling="none").double()
+    exported = to_qiskit(vqc, bind_weights=False, include_output_weights=False)
+    qnn = EstimatorQNN(circuit=exported.circuit, estimator=StatevectorEstimator(), observables=exported.observables,
+                       input_params=list(exported.inputs), weight_params=list(exported.weights), default_precision=0.0)
+    rng = np.random.default_rng(0)
+    weights, inputs = rng.uniform(0, 2 * np.pi, size=(4, 12)), rng.normal(size=(6, 3))
+    sizes = [5_000, 100_000]
+    theirs = EffectiveDimension(qnn, weight_samples=weights, input_samples=inputs).get_effective_dimension(sizes)
+    fisher = fisher_information(vqc, inputs, th.as_tensor(weights), output_map="parity")
+    np.testing.assert_allclose(effective_dimension(fisher, sizes), theirs, rtol=1e-6)
