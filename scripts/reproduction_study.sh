@@ -15,3 +15,6 @@ run --variant output_lr_x10 --option output_lr_scale=10
 run --variant cartpole_scaling --option angle_scaling='"cartpole"'
 run --variant arctan_scaling --option angle_scaling='"arctan"'
 run --variant generator_l2 --option generator_l2=0.01
+# the set-up that learns from noisy-expert data (exact gradients, Adam 0.001, CartPole scaling), on random data
+run --variant exact_cartpole --lrs 0.001 --option gradient_method='"backprop"' --option amsgrad=false \
+    --option angle_scaling='"cartpole"'

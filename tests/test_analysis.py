@@ -111,8 +111,14 @@ def test_effective_dimension_equals_qiskit_machine_learning_on_the_same_circuit(
 
     vqc = VQC(n_qubits=3, n_layers=2, n_outputs=1, encoding="cyclic", output_scaling="none").double()
     exported = to_qiskit(vqc, bind_weights=False, include_output_weights=False)
-    qnn = EstimatorQNN(circuit=exported.circuit, estimator=StatevectorEstimator(), observables=exported.observables,
-                       input_params=list(exported.inputs), weight_params=list(exported.weights), default_precision=0.0)
+    qnn = EstimatorQNN(
+        circuit=exported.circuit,
+        estimator=StatevectorEstimator(),
+        observables=exported.observables,
+        input_params=list(exported.inputs),
+        weight_params=list(exported.weights),
+        default_precision=0.0,
+    )
     rng = np.random.default_rng(0)
     weights, inputs = rng.uniform(0, 2 * np.pi, size=(4, 12)), rng.normal(size=(6, 3))
     sizes = [5_000, 100_000]

@@ -1,0 +1,57 @@
+"""What a trained BCQQ agent does: Q-value scale, how often the batch constraint removes an action, how well the
+generator fits the buffer's actions, and how often the greedy action agrees with the expert.
+
+    python scripts/diagnose_models.py results/random_buffers/models/paper_vqc_n100_lr0.01_s0.zip [more.zip ...] \
+        --buffer results/random_buffers/buffers/random_100.npz
+
+Two sets of states: the buffer's, and 2,000 states visited by the CartPole expert (seed 5), i.e. states a good
+policy reaches. On random data the behaviour policy is 50/50, so a generator that predicts the buffer's actions
+much better than chance has memorised noise, and a constraint built on it removes actions at random.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch as th
+
+from sb3_bcqq import BCQQ, CartPoleExpert, collect_transitions, load_npz
+from sb3_bcqq.data import buffer_arrays
+from sb3_bcqq.policies import allowed_actions
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("models", type=Path, nargs="+")
+    parser.add_argument("--buffer", type=Path, required=True)
+    args = parser.parse_args()
+    th.set_num_threads(1)
+    data = buffer_arrays(load_npz(args.buffer))
+    expert = CartPoleExpert()
+    visited = buffer_arrays(collect_transitions("CartPole-v1", 2000, policy=expert, seed=5))["obs"]
+    print(
+        "| model | states | mean Q | mean abs(Q0 - Q1) | constraint removes an action | generator accuracy on buffer "
+        "actions | greedy = expert |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    for path in args.models:
+        model = BCQQ.load(path, device="cpu")
+        policy = model.policy
+        for label, obs in (("buffer", data["obs"]), ("expert-visited", visited)):
+            x = th.as_tensor(obs, dtype=th.float32)
+            with th.no_grad():
+                q, logits = policy.q_net(x), policy.generator(x)
+                greedy = policy._predict(x).numpy()
+            masked = (~allowed_actions(logits, model.threshold)).any(dim=1).float().mean().item()
+            fit = f"{(logits.argmax(1).numpy() == data['action']).mean():.2f}" if label == "buffer" else ""
+            agree = np.mean(greedy == np.array([expert(o) for o in obs]))
+            print(
+                f"| {path.stem} | {label} | {q.mean().item():.3g} | {(q[:, 0] - q[:, 1]).abs().mean().item():.3g} "
+                f"| {masked:.0%} | {fit} | {agree:.0%} |"
+            )
+
+
+if __name__ == "__main__":
+    main()

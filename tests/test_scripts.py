@@ -1,0 +1,76 @@
+"""The experiment scripts end to end on tiny budgets: outputs, resumption, tables."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPTS = Path(__file__).parent.parent / "scripts"
+
+
+def run(script, *args):
+    out = subprocess.run([sys.executable, str(SCRIPTS / script), *map(str, args)], capture_output=True, text=True, check=False)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+@pytest.mark.parametrize("agent", ["mlp5", "vqc"])
+def test_random_buffer_script_writes_tables_and_resumes(tmp_path, agent):
+    args = [
+        "--out",
+        tmp_path,
+        "--buffers",
+        30,
+        "--agents",
+        agent,
+        "--seeds",
+        0,
+        "--quantum-steps",
+        60,
+        "--classical-steps",
+        60,
+        "--eval-every",
+        30,
+        "--authors-every",
+        20,
+        "--quiet",
+    ]
+    first = run("paper_random_buffers.py", *args)
+    assert "1 runs to do" in first
+    runs = (tmp_path / "runs.csv").read_text().splitlines()
+    assert len(runs) == 2 and f"paper_{agent}_n30_lr0.01_s0" in runs[1]
+    evaluations = (tmp_path / "evaluations.csv").read_text()
+    assert evaluations.count(",paper,") == 2 and evaluations.count(",authors,") == 3
+    assert (tmp_path / "models" / f"paper_{agent}_n30_lr0.01_s0.zip").exists()
+    assert "0 runs to do (1 already" in run("paper_random_buffers.py", *args)  # resumed: nothing redone
+    table = (tmp_path / "table.md").read_text()
+    assert ("MLP 5x5" if agent == "mlp5" else "VQC cyclic DRU") in table and "| 1 |" in table
+    glob = run("globality_test.py", "--models", tmp_path / "models", "--out", tmp_path / "glob", "--cap", 1000)
+    assert "reached the cap" in glob and (tmp_path / "glob" / "globality.csv").exists()
+
+
+def test_expert_script_and_bad_option(tmp_path):
+    out = run(
+        "paper_expert_buffers.py",
+        "--out",
+        tmp_path,
+        "--buffers",
+        25,
+        "--agents",
+        "mlp4",
+        "--seeds",
+        0,
+        "--steps",
+        40,
+        "--eval-every",
+        20,
+    )
+    assert "MLP 4x4 (50x2) | 25 | 1 |" in out
+    bad = subprocess.run(
+        [sys.executable, str(SCRIPTS / "paper_random_buffers.py"), "--out", str(tmp_path), "--option", "threshold=oops"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert bad.returncode != 0 and "must be JSON" in bad.stderr
