@@ -233,9 +233,9 @@ def write_table(out: Path) -> str:
     runs = read_runs(out)
     lines = [
         "| variant | function approximator | parameters | buffer | lr | seeds | paper protocol (10-episode mean) "
-        "| held-out (10 other seeds) | stopped at 500 | authors' protocol (1 episode) | its held-out | paper's Table I "
-        "| wall time |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| held-out (10 other seeds) | stopped at 500 | best 10-episode mean in training | authors' protocol (1 episode) "
+        "| its held-out | paper's Table I | wall time |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     groups: dict[tuple, list[dict]] = {}
     for r in runs:
@@ -254,7 +254,8 @@ def write_table(out: Path) -> str:
         wall = sum(float(r["wall_s"]) for r in rs)
         lines.append(
             f"| {variant} | {AGENTS[agent]['label']} | {AGENTS[agent]['params']} | {n:.0e} | {lr:g} | {len(rs)} "
-            f"| {stat('paper_score')} | {stat('paper_held_out')} | {stopped}/{len(rs)} | {authors} "
+            f"| {stat('paper_score')} | {stat('paper_held_out')} | {stopped}/{len(rs)} | {stat('best_validation')} "
+            f"| {authors} "
             f"| {stat('authors_held_out')} | {PAPER[agent].get(n, float('nan')):g} | {wall / 60:.1f} min |"
         )
     text = "\n".join(lines) + "\n"
