@@ -121,6 +121,13 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="sb3-bcqq", description="Offline discrete BCQ with VQCs (BCQQ)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch intra-op threads (default 1: these networks are too small to gain from more, and extra threads "
+        "spin badly on a busy machine)",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
 
     def training_args(p: argparse.ArgumentParser, steps: int, policy: str) -> None:
@@ -165,6 +172,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> None:
     args = build_parser().parse_args(argv)
+    if args.threads < 1:
+        raise SystemExit(f"--threads must be >= 1, got {args.threads}")
+    th.set_num_threads(args.threads)
     args.func(args)
 
 
