@@ -1,7 +1,7 @@
 """The paper's noisy-expert experiment: learning curves of BCQQ on 25, 50 and 100 noisy-expert CartPole-v1
 transitions, VQC cyclic DRU (42x2) against MLPs with two hidden layers of 4, 18, 50 and 100 nodes.
 
-    python scripts/paper_expert_buffers.py --out results/expert_buffers            # 45 runs
+    python scripts/paper_expert_buffers.py --out results/expert_buffers            # 45 runs (about 3 h on 2 cores)
     python scripts/paper_expert_buffers.py --plot-only --out results/expert_buffers
 
 Settings are the paper's: no early stopping; quantum: exact gradients (backprop; parameter-shift gives the same
@@ -10,9 +10,10 @@ classical: Adam 0.0003; batch 32, gamma 0.99, threshold 0.3; 3 runs each (seeds 
 first N transitions of the expert with epsilon 0.1 (dataset seed 0). Every ``--eval-every`` gradient steps the
 agent plays 10 seeded episodes (seeds 1000..1009) and the mean is recorded.
 
-``--steps`` (default 10,000) gradient steps: the quantum agent, when it learns, gets there within the first few
-thousand, so the last quarter (7,500-10,000) shows whether it holds the policy; more steps only cost time (the
-paper does not state its budget).
+``--steps`` (default 30,000) gradient steps: on 25 and 50 transitions the quantum agent, when it learns, gets there
+within 3,000 steps, but on 100 transitions (learning rate 0.001) some runs are still climbing at 10,000 steps (one
+first reached a 10-episode mean of 475 at 10,500; see README), so the last quarter of 30,000 steps shows whether each
+agent holds the policy; the paper does not state its budget.
 
 Output: ``evaluations.csv`` (every evaluation), ``runs.csv`` (one row per run: final mean, mean over the last
 quarter), ``summary.md`` and, with matplotlib, ``expert_buffers.png`` (three panels, mean +- std over runs).
@@ -177,8 +178,8 @@ def main() -> None:
     parser.add_argument("--buffers", type=int, nargs="+", default=[25, 50, 100])
     parser.add_argument("--agents", nargs="+", default=list(AGENTS), choices=list(AGENTS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    parser.add_argument("--steps", type=int, default=10_000)
-    parser.add_argument("--eval-every", type=int, default=250)
+    parser.add_argument("--steps", type=int, default=30_000)
+    parser.add_argument("--eval-every", type=int, default=500)
     parser.add_argument("--data-seed", type=int, default=0)
     parser.add_argument("--angle-scaling", default="cartpole", help="the VQC's observation -> angle scaling")
     parser.add_argument("--workers", type=int, default=1)
