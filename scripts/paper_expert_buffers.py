@@ -10,9 +10,9 @@ classical: Adam 0.0003; batch 32, gamma 0.99, threshold 0.3; 3 runs each (seeds 
 first N transitions of the expert with epsilon 0.1 (dataset seed 0). Every ``--eval-every`` gradient steps the
 agent plays 10 seeded episodes (seeds 1000..1009) and the mean is recorded.
 
-``--steps`` (default 30,000) gradient steps: on 25 and 50 transitions the quantum agent, when it learns, gets there
-within 3,000 steps, but on 100 transitions (learning rate 0.001) some runs are still climbing at 10,000 steps (one
-first reached a 10-episode mean of 475 at 10,500; see README), so the last quarter of 30,000 steps shows whether each
+``--steps`` (default 30,000) gradient steps: the quantum agent first reaches a 10-episode mean of 500 within 2,000
+steps on 50 transitions and within 7,000 on 25, but on 100 transitions (learning rate 0.001) only after 11,000 and
+14,500 steps in two of three runs (measured, see README), so the last quarter of 30,000 steps shows whether each
 agent holds the policy; the paper does not state its budget.
 
 Output: ``evaluations.csv`` (every evaluation), ``runs.csv`` (one row per run: final mean, mean over the last
