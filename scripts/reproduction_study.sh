@@ -18,3 +18,5 @@ run --variant generator_l2 --option generator_l2=0.01
 # the set-up that learns from noisy-expert data (exact gradients, Adam 0.001, CartPole scaling), on random data
 run --variant exact_cartpole --lrs 0.001 --option gradient_method='"backprop"' --option amsgrad=false \
     --option angle_scaling='"cartpole"'
+# the target update: a hard copy every 100 steps instead of polyak 0.005 every step
+run --variant hard_target --option tau=1 --option target_update_interval=100
