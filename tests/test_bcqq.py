@@ -199,3 +199,23 @@ def test_bad_input_errors(cartpole_buffer):
     before = cartpole_buffer.dones.copy()
     BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, policy_kwargs=dict(net_arch=[8])).learn(3)
     assert np.array_equal(before, cartpole_buffer.dones)
+
+
+def test_sb3_parameter_and_save_options(cartpole_buffer, tmp_path):
+    model = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, seed=0, gamma=0.9, policy_kwargs=dict(net_arch=[8]))
+    params = model.get_parameters()
+    assert set(params) == {"policy", "policy.optimizer"}
+    other = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, seed=1, policy_kwargs=dict(net_arch=[8]))
+    other.set_parameters(params, exact_match=True)
+    for key, value in model.policy.state_dict().items():
+        assert th.equal(value, other.policy.state_dict()[key])
+    with pytest.raises(ValueError):
+        other.set_parameters({"policy": params["policy"]}, exact_match=True)  # the optimizer is missing
+    with pytest.raises(ValueError):
+        other.set_parameters({**params, "not_a_module": {}}, exact_match=True)
+    model.save(tmp_path / "m.zip", exclude=["gamma"])
+    loaded = BCQQ.load(tmp_path / "m.zip", custom_objects=dict(learning_rate=0.5, threshold=0.7))
+    assert loaded.gamma == 0.99  # excluded from the zip: the constructor default
+    assert loaded.learning_rate == 0.5 and loaded.threshold == 0.7 and loaded.policy.threshold == 0.7
+    model.save(tmp_path / "full.zip")
+    assert BCQQ.load(tmp_path / "full.zip").gamma == 0.9
