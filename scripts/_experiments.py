@@ -26,3 +26,16 @@ def read_rows(path: Path) -> list[dict]:
         return []
     with open(path, newline="") as fh:
         return list(csv.DictReader(fh))
+
+
+def pyplot():
+    """``matplotlib.pyplot`` on the Agg backend, or ``None`` (with a message) when the plots extra is missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is not installed (pip install -e .[plots]): no figure")
+        return None
+    return plt

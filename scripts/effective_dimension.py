@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
+from _experiments import pyplot
 
 from sb3_bcqq import collect_transitions
 from sb3_bcqq.analysis import effective_dimension, fisher_information, fisher_spectrum, sample_parameters
@@ -70,13 +71,8 @@ def main() -> None:
     text = "\n".join(lines) + "\n"
     (args.out / "table.md").write_text(text)
     print(text)
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib is not installed (pip install -e .[plots]): no figure")
+    plt = pyplot()
+    if plt is None:
         return
     fig, axes = plt.subplots(1, len(results) + 1, figsize=(4 * (len(results) + 1), 3.4))
     for ax, (name, values) in zip(axes, spectra.items(), strict=False):

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
-from _experiments import append_rows, read_rows
+from _experiments import append_rows, pyplot, read_rows
 
 from sb3_bcqq import BCQQ
 from sb3_bcqq.evaluation import run_until_failure
@@ -80,13 +80,8 @@ def main() -> None:
     text = "\n".join(lines) + "\n"
     (args.out / "globality.md").write_text(text)
     print(text)
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib is not installed (pip install -e .[plots]): no figure")
+    plt = pyplot()
+    if plt is None:
         return
     fig, ax = plt.subplots(figsize=(10, 4))
     labels = [f"{a} {n:.0e}" for (_, a, n) in sorted(groups)]

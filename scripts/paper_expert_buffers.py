@@ -27,7 +27,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _experiments import append_rows, read_rows
+from _experiments import append_rows, pyplot, read_rows
 
 AGENTS = {
     "vqc": dict(label="VQC cyclic DRU (42x2)"),
@@ -139,13 +139,8 @@ def summarise(out: Path) -> str:
 
 
 def plot(out: Path) -> None:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib is not installed (pip install -e .[plots]): no figure")
+    plt = pyplot()
+    if plt is None:
         return
     rows = read_rows(out / "evaluations.csv")
     fig, axes = plt.subplots(1, 3, figsize=(15, 4), sharey=True)

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import torch as th
-from _experiments import append_rows, read_rows
+from _experiments import append_rows, pyplot, read_rows
 
 from sb3_bcqq import BCQQ
 from sb3_bcqq.evaluation import evaluate_seeded, set_estimates
@@ -123,13 +123,8 @@ def main() -> None:
     text = "\n".join(lines) + f"\n\n{PAPER}\n"
     (args.out / "hardware.md").write_text(text)
     print(text)
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        print("matplotlib is not installed (pip install -e .[plots]): no figure")
+    plt = pyplot()
+    if plt is None:
         return
     fig, ax = plt.subplots(figsize=(7, 4))
     for est, dev, zne in keys:

@@ -125,6 +125,7 @@ class CircuitKernel:
             if not segments or segments[-1][0] != kind:
                 segments.append((kind, []))
             segments[-1][1].append(gate)
+        self.segments = segments  # (kind, gates) runs: "E" encoding blocks, "V" variational blocks, as the steps
         if segments[-1][0] == "E":
             raise ValueError("The circuit ends with an encoding block; add a gate after it (its readout is Z-diagonal)")
 

@@ -93,13 +93,8 @@ class DensityMatrixKernel:
         self.circuit, self.noise = circuit, noise
         self.kernel = CircuitKernel(circuit)
         self.n_qubits, self.dim = circuit.n_qubits, 2**circuit.n_qubits
-        # the wires touched and the pairs entangled by each step, from the same segmentation as the kernel's
-        segments: list[tuple[str, list]] = []
-        for gate in circuit.gates:
-            kind = "E" if gate.feature is not None else "V"
-            if not segments or segments[-1][0] != kind:
-                segments.append((kind, []))
-            segments[-1][1].append(gate)
+        # the wires touched and the pairs entangled by each of the kernel's steps
+        segments = self.kernel.segments
         self.step_wires = [sorted({w for g in gates for w in g.wires}) for _, gates in segments]
         self.step_pairs = [sorted({tuple(g.wires) for g in gates if len(g.wires) == 2}) for _, gates in segments]
 
