@@ -236,7 +236,7 @@ class CircuitKernel:
             items = []
             for item in group.items:
                 if isinstance(item, _FixedItem):
-                    items.append(("fixed", cplx(item.matrix), cplx(item.matrix.conj().T)))
+                    items.append(("fixed", cplx(item.matrix)))
                     continue
                 # R = c I + s (-iP) written as [c, s] @ basis, the 2 x 2 entries interleaved (re, im)
                 basis = np.zeros((*item.q.shape[:2], 2, 8))

@@ -87,11 +87,12 @@ class DensityMatrixKernel:
 
     :param circuit: the gate list
     :param noise: the noise model
+    :param kernel: the circuit's compiled statevector kernel, if one exists already (a VQC passes its own)
     """
 
-    def __init__(self, circuit: Circuit, noise: NoiseModel):
+    def __init__(self, circuit: Circuit, noise: NoiseModel, kernel: CircuitKernel | None = None):
         self.circuit, self.noise = circuit, noise
-        self.kernel = CircuitKernel(circuit)
+        self.kernel = CircuitKernel(circuit) if kernel is None else kernel
         self.n_qubits, self.dim = circuit.n_qubits, 2**circuit.n_qubits
         # the wires touched and the pairs entangled by each of the kernel's steps
         segments = self.kernel.segments

@@ -65,19 +65,11 @@ class VQC(nn.Module):
             raise ValueError(f"gradient_method must be one of {GRADIENT_METHODS}, got {gradient_method!r}")
         if output_scaling not in OUTPUT_SCALINGS:
             raise ValueError(f"output_scaling must be one of {OUTPUT_SCALINGS}, got {output_scaling!r}")
-        if shots is not None and int(shots) < 1:
-            raise ValueError(f"shots must be None (exact) or a positive integer, got {shots}")
-        if zne_scales is not None and noise is None:
-            raise ValueError("zne_scales extrapolates noisy values to zero noise: give a noise= model as well")
         self.circuit: Circuit = build_circuit(n_qubits, n_layers, n_outputs, encoding, entanglement, observables)
         self.kernel = CircuitKernel(self.circuit)
-        self.noise = noise
-        self.zne_scales = None if zne_scales is None else tuple(float(c) for c in zne_scales)
-        self.noisy_kernel = None if noise is None else DensityMatrixKernel(self.circuit, noise)
-        self.backend_estimator = None
+        self.set_estimator(shots=shots, noise=noise, zne_scales=zne_scales)
         self.n_qubits, self.n_layers, self.n_outputs = n_qubits, n_layers, n_outputs
         self.encoding, self.entanglement, self.output_scaling = encoding, entanglement, output_scaling
-        self.shots = None if shots is None else int(shots)
         self.gradient_method = gradient_method
         self.spsa_epsilon, self.spsa_directions = float(spsa_epsilon), int(spsa_directions)
         self.generator = generator
@@ -104,7 +96,7 @@ class VQC(nn.Module):
         self.shots = None if shots is None else int(shots)
         self.noise = noise
         self.zne_scales = None if zne_scales is None else tuple(float(c) for c in zne_scales)
-        self.noisy_kernel = None if noise is None else DensityMatrixKernel(self.circuit, noise)
+        self.noisy_kernel = None if noise is None else DensityMatrixKernel(self.circuit, noise, kernel=self.kernel)
         self.backend_estimator = backend_estimator
 
     def extra_repr(self) -> str:
