@@ -43,7 +43,14 @@ def time_d3rlpy(buffer, steps: int) -> float | None:
     algo = d3rlpy.algos.DiscreteBCQConfig(batch_size=32, learning_rate=1e-3, encoder_factory=encoder).create(device="cpu:0")
     algo.build_with_dataset(dataset)
     start = time.perf_counter()
-    algo.fit(dataset, n_steps=steps, n_steps_per_epoch=steps, show_progress=False, save_interval=10**9)
+    algo.fit(
+        dataset,
+        n_steps=steps,
+        n_steps_per_epoch=steps,
+        show_progress=False,
+        save_interval=10**9,
+        logger_adapter=d3rlpy.logging.NoopAdapterFactory(),  # no d3rlpy_logs/ folder
+    )
     return steps / (time.perf_counter() - start)
 
 
