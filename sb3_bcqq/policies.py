@@ -19,6 +19,13 @@ from sb3_bcqq.quantum.vqc import VQC
 
 NETWORK_KINDS = ("mlp", "vqc")
 
+# The activations an MLP can be differentiated through by hand: the function, and d act(z)/dz applied to an upstream
+# gradient as a function of the output h = act(z) (the very kernels autograd uses, so the values are the same)
+_ANALYTIC_ACTIVATIONS = {
+    nn.ReLU: (th.relu, lambda g, h: th.ops.aten.threshold_backward(g, h, 0)),
+    nn.Tanh: (th.tanh, th.ops.aten.tanh_backward),
+}
+
 
 class MlpNetwork(nn.Module):
     """Observation -> one value per action, a plain MLP.
@@ -35,6 +42,45 @@ class MlpNetwork(nn.Module):
 
     def forward(self, obs: th.Tensor) -> th.Tensor:
         return self.net(obs)
+
+    @property
+    def has_analytic_backward(self) -> bool:
+        """Whether :meth:`backward_from` can differentiate this MLP by hand: linear layers with bias and ReLU or Tanh
+        activations (BCQQ trains other MLPs through autograd)."""
+        modules = list(self.net)
+        linears, activations = modules[0::2], modules[1::2]
+        return (
+            len(modules) % 2 == 1
+            and all(type(m) is nn.Linear and m.bias is not None for m in linears)
+            and all(type(m) in _ANALYTIC_ACTIVATIONS for m in activations)
+        )
+
+    def forward_cached(self, obs: th.Tensor) -> tuple[th.Tensor, list[th.Tensor]]:
+        """``forward`` without autograd (call it under ``th.no_grad()``), also returning the input of every linear
+        layer for :meth:`backward_from`. Needs :attr:`has_analytic_backward`."""
+        inputs, h = [], obs
+        for module in self.net:
+            if isinstance(module, nn.Linear):
+                inputs.append(h)
+                h = th.addmm(module.bias, h, module.weight.t())
+            else:
+                h = _ANALYTIC_ACTIVATIONS[type(module)][0](h)
+        return h, inputs
+
+    def backward_from(self, inputs: list[th.Tensor], grad_out: th.Tensor) -> None:
+        """Set ``.grad`` of every parameter to the gradient of a loss whose gradient with respect to the output is
+        ``grad_out`` ``(B, n_actions)``, by the chain rule through the layers (call it under ``th.no_grad()``). The
+        values are autograd's, without its per-op overhead (most of an MLP training step at batch 32). ``inputs``
+        come from :meth:`forward_cached`; only their first ``B`` rows are used, so the forward may have had more."""
+        rows = grad_out.shape[0]
+        modules = list(self.net)
+        g = grad_out
+        for i in range(len(modules) - 1, -1, -2):  # linear layers at even positions, activations between them
+            linear, x = modules[i], inputs[i // 2][:rows]
+            linear.weight.grad = g.t() @ x
+            linear.bias.grad = g.sum(dim=0)
+            if i > 0:
+                g = _ANALYTIC_ACTIVATIONS[type(modules[i - 1])][1](g @ linear.weight, x)
 
 
 class VQCNetwork(nn.Module):
@@ -86,15 +132,17 @@ def allowed_actions(logits: th.Tensor, threshold: float) -> th.Tensor:
     """Boolean mask of the batch-constrained actions ``A~(s) = {a : G(a|s) / max_b G(b|s) > threshold}``, computed in
     log space (``logit_a - max_b logit_b > log threshold``). The generator's most likely action is always allowed, so
     ``A~(s)`` is never empty and ``threshold=1`` keeps exactly that action."""
-    gap = logits - logits.max(dim=1, keepdim=True).values
     if threshold <= 0.0:
-        return th.ones_like(gap, dtype=th.bool)
-    return (gap > math.log(threshold)) | (gap == 0.0)
+        return th.ones_like(logits, dtype=th.bool)
+    gap = logits - logits.max(dim=1, keepdim=True).values
+    if threshold >= 1.0:
+        return gap == 0.0
+    return gap > math.log(threshold)  # the argmax (gap 0) is above log(threshold) < 0
 
 
 def constrained_argmax(q_values: th.Tensor, mask: th.Tensor) -> th.Tensor:
     """``argmax`` of ``q_values`` over the allowed actions."""
-    return q_values.masked_fill(~mask, -th.inf).argmax(dim=1)
+    return th.where(mask, q_values, -th.inf).argmax(dim=1)
 
 
 class BCQQPolicy(BasePolicy):

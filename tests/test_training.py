@@ -182,14 +182,14 @@ def test_target_action_from_current_state_option():
     obs, _actions, rewards, next_obs, terminated = model._sample(6)
     q, g = model.policy.q_net(obs), model.policy.generator(obs)
     q_next, g_next = model.policy.q_net(next_obs), model.policy.generator(next_obs)
-    y, _ = model._td_target(q, g, q_next, g_next, next_obs, rewards, terminated)
     q_t = model.policy.q_net_target(next_obs).detach()
+    y, _ = model._td_target(q, g, q_next, g_next, q_t, rewards, terminated)
     probs = th.softmax(g, dim=1)
     allowed = probs / probs.max(1, keepdim=True).values > 0.3
     a_from_s = q.masked_fill(~allowed, -th.inf).argmax(1)
     th.testing.assert_close(y, rewards + 0.9 * (1 - terminated) * q_t.gather(1, a_from_s[:, None])[:, 0])
     model.target_action_state = "next"
-    y_next, _ = model._td_target(q, g, q_next, g_next, next_obs, rewards, terminated)
+    y_next, _ = model._td_target(q, g, q_next, g_next, q_t, rewards, terminated)
     assert not th.allclose(y, y_next)
     with pytest.raises(ValueError, match="target_action_state"):
         tiny_model("backprop", target_action_state="previous")

@@ -1,0 +1,64 @@
+"""The MLP policy's hand-written backward: the same gradients as autograd, and the same training run."""
+
+import copy
+
+import numpy as np
+import pytest
+import torch as th
+from torch import nn
+
+from sb3_bcqq import BCQQ
+from sb3_bcqq.policies import MlpNetwork
+
+
+@pytest.mark.parametrize("activation", [nn.ReLU, nn.Tanh])
+@pytest.mark.parametrize("net_arch", [[], [7], [9, 5]])
+def test_backward_from_equals_autograd(activation, net_arch):
+    th.manual_seed(0)
+    net = MlpNetwork(3, 4, net_arch, activation).double()
+    assert net.has_analytic_backward
+    x = th.randn(10, 3, dtype=th.float64)
+    grad_out = th.randn(6, 4, dtype=th.float64)  # the backward uses the first 6 of the 10 forward rows
+    out, inputs = net.forward_cached(x)
+    th.testing.assert_close(out, net(x), rtol=0, atol=1e-12)
+    net.backward_from(inputs, grad_out)
+    analytic = [p.grad.clone() for p in net.parameters()]
+    expected = th.autograd.grad((net(x[:6]) * grad_out).sum(), list(net.parameters()))
+    for got, want in zip(analytic, expected, strict=True):
+        th.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
+
+
+def test_unsupported_activation_falls_back_to_autograd(cartpole_buffer):
+    assert not MlpNetwork(4, 2, [8], nn.ELU).has_analytic_backward
+    model = BCQQ(
+        "MlpPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=dict(net_arch=[8], activation_fn=nn.ELU)
+    )
+    assert not model._uses_analytic_backward()
+    before = [p.clone() for p in model.policy.q_net.parameters()]
+    model.learn(5, log_interval=0)
+    assert all(not th.equal(a, b) for a, b in zip(before, model.policy.q_net.parameters(), strict=True))
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(),
+        dict(loss="huber", generator_l2=0.01, threshold=0.0),
+        dict(target_action_state="current", threshold=1.0, tau=1.0, target_update_interval=3),
+        dict(policy_kwargs=dict(net_arch=[16], activation_fn=nn.Tanh)),
+    ],
+)
+def test_analytic_and_autograd_training_runs_agree(cartpole_buffer, kwargs):
+    kwargs = dict(dict(policy_kwargs=dict(net_arch=[32, 32])), **kwargs)
+    models = []
+    for analytic in (True, False):
+        model = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, learning_rate=1e-3, seed=1, **copy.deepcopy(kwargs))
+        model._analytic_mlp_backward = analytic
+        assert model._uses_analytic_backward() is analytic
+        model.learn(40, log_interval=0)
+        models.append(model)
+    fast, slow = (m.policy.state_dict() for m in models)
+    for name in fast:
+        th.testing.assert_close(fast[name], slow[name], rtol=1e-4, atol=1e-5, msg=name)
+    for key in ("train/q_loss", "train/generator_loss", "train/q_mean", "train/allowed_actions"):
+        assert np.isclose(models[0].logger.name_to_value[key], models[1].logger.name_to_value[key], rtol=1e-4), key
