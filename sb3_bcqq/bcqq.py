@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from typing import Any, ClassVar, TypeVar
@@ -226,9 +227,15 @@ class BCQQ(OffPolicyAlgorithm):
         self.policy.fit_scalings(data["obs"])
 
     def _sample(self, batch_size: int) -> tuple[th.Tensor, ...]:
-        index = th.from_numpy(self._rng.integers(0, self._data["action"].shape[0], size=batch_size)).to(self.device)
+        """A mini-batch ``(obs, action, reward, next_obs, terminated)`` drawn uniformly with replacement."""
         d = self._data
-        return d["obs"][index], d["action"][index], d["reward"][index], d["next_obs"][index], d["terminated"][index]
+        index = th.from_numpy(self._rng.integers(0, d["action"].shape[0], size=batch_size)).to(self.device)
+        batch, shape = d["packed"][index], self.observation_space.shape
+        f = d["obs"].shape[1] if len(shape) == 1 else math.prod(shape)
+        obs, next_obs = batch[:, :f], batch[:, f : 2 * f]
+        if len(shape) > 1:
+            obs, next_obs = obs.unflatten(1, shape), next_obs.unflatten(1, shape)
+        return obs, d["action"][index], batch[:, 2 * f], next_obs, batch[:, 2 * f + 1]
 
     # ------------------------------------------------------------------ training
     def _setup_learn(
@@ -350,18 +357,17 @@ class BCQQ(OffPolicyAlgorithm):
             loss = loss + self.generator_l2 * logits.square().mean(dim=(-1, -2))
         return loss
 
-    def _q_loss_grad(self, q_taken: th.Tensor, target: th.Tensor) -> th.Tensor:
-        """Gradient of :meth:`_q_loss` with respect to ``q_taken`` ``(B,)``."""
+    def _q_loss_grad(self, q_taken: th.Tensor, target: th.Tensor, onehot: th.Tensor) -> th.Tensor:
+        """Gradient of :meth:`_q_loss` with respect to the Q-values ``(B, A)`` (non-zero at the taken actions, given
+        as ``onehot``)."""
         diff = q_taken - target
-        if self.loss == "mse":
-            return diff * (2.0 / diff.shape[0])
-        return diff.clamp(-1.0, 1.0) / diff.shape[0]
+        scale = diff * (2.0 / diff.shape[0]) if self.loss == "mse" else diff.clamp(-1.0, 1.0) / diff.shape[0]
+        return onehot * scale[:, None]
 
-    def _generator_loss_grad(self, logits: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    def _generator_loss_grad(self, logits: th.Tensor, onehot: th.Tensor) -> th.Tensor:
         """Gradient of :meth:`_generator_loss` with respect to ``logits`` ``(B, A)``: ``(softmax - onehot) / B``
         plus the logit L2's ``2 l2 logits / (B A)``."""
-        n = logits.shape[0]
-        grad = th.softmax(logits, dim=-1).scatter_add_(1, actions[:, None], th.full_like(logits[:, :1], -1.0)).div_(n)
+        grad = (th.softmax(logits, dim=-1) - onehot).div_(logits.shape[0])
         if self.generator_l2 > 0:
             grad = grad + (2.0 * self.generator_l2 / logits.numel()) * logits
         return grad
@@ -387,9 +393,9 @@ class BCQQ(OffPolicyAlgorithm):
             next_q_target = policy.q_net_target.forward_cached(both[n:])[0]
             target, mask = self._td_target(q_values, logits, q_both[n:], g_both[n:], next_q_target, rewards, terminated)
             q_taken = q_values.gather(1, actions[:, None])[:, 0]
-            grad_q = th.zeros_like(q_values).scatter_(1, actions[:, None], self._q_loss_grad(q_taken, target)[:, None])
-            policy.q_net.backward_from(q_inputs, grad_q)
-            policy.generator.backward_from(g_inputs, self._generator_loss_grad(logits, actions))
+            onehot = F.one_hot(actions, q_values.shape[1]).to(q_values.dtype)
+            policy.q_net.backward_from(q_inputs, self._q_loss_grad(q_taken, target, onehot))
+            policy.generator.backward_from(g_inputs, self._generator_loss_grad(logits, onehot))
         policy.optimizer.step()
         return q_taken, target, logits, actions, mask
 

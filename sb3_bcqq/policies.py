@@ -12,6 +12,7 @@ from stable_baselines3.common.preprocessing import preprocess_obs
 from stable_baselines3.common.torch_layers import create_mlp
 from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
+from torch.nn import functional as F
 
 from sb3_bcqq.data.buffers import check_spaces
 from sb3_bcqq.quantum.scaling import AngleScaling, make_scaling
@@ -22,8 +23,8 @@ NETWORK_KINDS = ("mlp", "vqc")
 # The activations an MLP can be differentiated through by hand: the function, and d act(z)/dz applied to an upstream
 # gradient as a function of the output h = act(z) (the very kernels autograd uses, so the values are the same)
 _ANALYTIC_ACTIVATIONS = {
-    nn.ReLU: (th.relu, lambda g, h: th.ops.aten.threshold_backward(g, h, 0)),
-    nn.Tanh: (th.tanh, th.ops.aten.tanh_backward),
+    nn.ReLU: (th.relu_, lambda g, h: th.ops.aten.threshold_backward(g, h, 0)),
+    nn.Tanh: (th.tanh_, th.ops.aten.tanh_backward),
 }
 
 
@@ -62,9 +63,9 @@ class MlpNetwork(nn.Module):
         for module in self.net:
             if isinstance(module, nn.Linear):
                 inputs.append(h)
-                h = th.addmm(module.bias, h, module.weight.t())
+                h = F.linear(h, module.weight, module.bias)
             else:
-                h = _ANALYTIC_ACTIVATIONS[type(module)][0](h)
+                h = _ANALYTIC_ACTIVATIONS[type(module)][0](h)  # in place, on the fresh linear output
         return h, inputs
 
     def backward_from(self, inputs: list[th.Tensor], grad_out: th.Tensor) -> None:
@@ -76,11 +77,14 @@ class MlpNetwork(nn.Module):
         modules = list(self.net)
         g = grad_out
         for i in range(len(modules) - 1, -1, -2):  # linear layers at even positions, activations between them
-            linear, x = modules[i], inputs[i // 2][:rows]
-            linear.weight.grad = g.t() @ x
-            linear.bias.grad = g.sum(dim=0)
+            weight, bias, x = modules[i].weight, modules[i].bias, inputs[i // 2][:rows]
+            if weight.grad is None or bias.grad is None:
+                weight.grad, bias.grad = g.t() @ x, g.sum(dim=0)
+            else:  # into the last step's gradient tensors: no fresh allocation
+                th.mm(g.t(), x, out=weight.grad)
+                th.sum(g, dim=0, out=bias.grad)
             if i > 0:
-                g = _ANALYTIC_ACTIVATIONS[type(modules[i - 1])][1](g @ linear.weight, x)
+                g = _ANALYTIC_ACTIVATIONS[type(modules[i - 1])][1](g @ weight, x)
 
 
 class VQCNetwork(nn.Module):

@@ -41,7 +41,16 @@ CLASSICAL_LR = 0.0003
 VALIDATION_SEED = 1000
 
 
-def run_one(agent: str, n: int, seed: int, steps: int, eval_every: int, data_seed: int, angle_scaling: str):
+def run_one(
+    agent: str,
+    n: int,
+    seed: int,
+    steps: int,
+    eval_every: int,
+    data_seed: int,
+    angle_scaling: str,
+    quantum_lr: dict[int, float],
+):
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -56,7 +65,7 @@ def run_one(agent: str, n: int, seed: int, steps: int, eval_every: int, data_see
             "VQCPolicy",
             None,
             replay_buffer=buffer,
-            learning_rate=QUANTUM_LR[n],
+            learning_rate=quantum_lr[n],
             seed=seed,
             device="cpu",
             policy_kwargs=dict(angle_scaling=angle_scaling),
@@ -177,14 +186,27 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=500)
     parser.add_argument("--data-seed", type=int, default=0)
     parser.add_argument("--angle-scaling", default="cartpole", help="the VQC's observation -> angle scaling")
+    parser.add_argument(
+        "--quantum-lr",
+        nargs="+",
+        default=[],
+        metavar="N=LR",
+        help="the VQC's learning rate on N transitions, instead of the paper's (e.g. 50=0.001)",
+    )
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--plot-only", action="store_true")
     args = parser.parse_args()
+    quantum_lr = dict(QUANTUM_LR)
+    for item in args.quantum_lr:
+        n, _, lr = item.partition("=")
+        if not (n.isdigit() and lr):
+            parser.error(f"--quantum-lr takes N=LR pairs such as 50=0.001, got {item!r}")
+        quantum_lr[int(n)] = float(lr)
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.plot_only:
         done = {r["run"] for r in read_rows(args.out / "runs.csv")}
         jobs = [
-            (a, n, s, args.steps, args.eval_every, args.data_seed, args.angle_scaling)
+            (a, n, s, args.steps, args.eval_every, args.data_seed, args.angle_scaling, quantum_lr)
             for n in args.buffers
             for a in args.agents
             for s in args.seeds

@@ -94,13 +94,26 @@ def validate_buffer(buffer: ReplayBuffer, observation_space: spaces.Space, actio
 
 
 def arrays_to_tensors(data: dict[str, np.ndarray], device: th.device | str = "cpu") -> dict[str, th.Tensor]:
-    """The dataset as torch tensors for fast sampling (the buffer itself is left untouched)."""
+    """The dataset as torch tensors for fast sampling (the buffer itself is left untouched): ``obs``, ``next_obs``,
+    ``reward`` and ``terminated`` (float32) are column views of one ``packed`` tensor ``(N, 2 F + 2)``, so that a
+    mini-batch is two index operations (``packed`` and ``action``, int64) instead of five."""
+    obs = data["obs"].reshape(len(data["obs"]), -1)
+    n_features = obs.shape[1]
+    columns = [
+        obs,
+        data["next_obs"].reshape(len(obs), -1),
+        data["reward"].reshape(-1, 1),
+        data["terminated"].reshape(-1, 1),
+    ]
+    packed = th.as_tensor(np.concatenate([c.astype(np.float32) for c in columns], axis=1), device=device)
+    shape = data["obs"].shape[1:]
     return dict(
-        obs=th.as_tensor(data["obs"], device=device),
-        action=th.as_tensor(data["action"], device=device),
-        reward=th.as_tensor(data["reward"].reshape(-1), device=device),
-        next_obs=th.as_tensor(data["next_obs"], device=device),
-        terminated=th.as_tensor(data["terminated"].reshape(-1).astype(np.float32), device=device),
+        packed=packed,
+        obs=packed[:, :n_features].unflatten(1, shape),
+        next_obs=packed[:, n_features : 2 * n_features].unflatten(1, shape),
+        reward=packed[:, 2 * n_features],
+        terminated=packed[:, 2 * n_features + 1],
+        action=th.as_tensor(data["action"].reshape(-1).astype(np.int64), device=device),
     )
 
 
