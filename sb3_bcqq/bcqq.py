@@ -22,6 +22,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 from sb3_bcqq.data.buffers import arrays_to_tensors, check_spaces, validate_buffer
 from sb3_bcqq.policies import BCQQPolicy, MlpNetwork, MlpPolicy, VQCNetwork, VQCPolicy, allowed_actions, constrained_argmax
 from sb3_bcqq.quantum.estimators import spsa_directions
+from sb3_bcqq.quantum.vqc import joint_forward
 
 SelfBCQQ = TypeVar("SelfBCQQ", bound="BCQQ")
 
@@ -399,22 +400,42 @@ class BCQQ(OffPolicyAlgorithm):
         policy.optimizer.step()
         return q_taken, target, logits, actions, mask
 
-    def _train_step_autograd(self, batch_size: int) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
-        """One gradient step by autograd (VQC and other networks), with loss-level SPSA for ``"spsa"`` VQCs."""
+    def _uses_joint_vqc(self) -> bool:
+        """Whether the Q-network, generator and target network are VQCs that one kernel call can evaluate together
+        (:meth:`VQCNetwork.joins`): the default VQC policy."""
+        q, g, target = self.policy.q_net, self.policy.generator, self.policy.q_net_target
+        return all(isinstance(n, VQCNetwork) for n in (q, g, target)) and q.joins(g) and q.joins(target)
+
+    def _joint_vqc_values(self, obs: th.Tensor, next_obs: th.Tensor) -> tuple[th.Tensor, ...]:
+        """``Q(s)``, ``Q(s')``, ``G(s)``, ``G(s')`` and ``Q_target(s')`` from one kernel call on the ``2B`` rows."""
+        policy, n = self.policy, obs.shape[0]
+        both = th.cat([obs, next_obs], dim=0)
+        nets = (policy.q_net, policy.generator, policy.q_net_target)
+        q_all, g_all, target_all = joint_forward([net.vqc for net in nets], policy.q_net.scaling(both))
+        return q_all[:n], q_all[n:].detach(), g_all[:n], g_all[n:].detach(), target_all[n:].detach()
+
+    def _train_step_autograd(
+        self, batch_size: int, joint: bool = False
+    ) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
+        """One gradient step by autograd (VQC and other networks), with loss-level SPSA for ``"spsa"`` VQCs; ``joint``
+        evaluates the three VQCs in one kernel call (:meth:`_uses_joint_vqc`)."""
         policy = self.policy
         q_spsa, g_spsa = self._uses_spsa(policy.q_net), self._uses_spsa(policy.generator)
         obs, actions, rewards, next_obs, terminated = self._sample(batch_size)
         obs, next_obs = policy.features(obs), policy.features(next_obs)
-        if q_spsa:
-            q_values, next_q_online, q_perturbed, q_dirs = self._spsa_forward(policy.q_net, obs, next_obs)
+        if joint:
+            q_values, next_q_online, logits, next_logits, next_q_target = self._joint_vqc_values(obs, next_obs)
         else:
-            q_values, next_q_online = self._with_next(policy.q_net, obs, next_obs)
-        if g_spsa:
-            logits, next_logits, g_perturbed, g_dirs = self._spsa_forward(policy.generator, obs, next_obs)
-        else:
-            logits, next_logits = self._with_next(policy.generator, obs, next_obs)
-        with th.no_grad():
-            next_q_target = policy.q_net_target(next_obs)
+            if q_spsa:
+                q_values, next_q_online, q_perturbed, q_dirs = self._spsa_forward(policy.q_net, obs, next_obs)
+            else:
+                q_values, next_q_online = self._with_next(policy.q_net, obs, next_obs)
+            if g_spsa:
+                logits, next_logits, g_perturbed, g_dirs = self._spsa_forward(policy.generator, obs, next_obs)
+            else:
+                logits, next_logits = self._with_next(policy.generator, obs, next_obs)
+            with th.no_grad():
+                next_q_target = policy.q_net_target(next_obs)
         target, mask = self._td_target(q_values, logits, next_q_online, next_logits, next_q_target, rewards, terminated)
         q_taken = q_values.gather(1, actions[:, None])[:, 0]
         q_loss = self._q_loss(q_taken, target)
@@ -447,9 +468,12 @@ class BCQQ(OffPolicyAlgorithm):
         if not self.policy.training:
             self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        step = self._train_step_analytic if self._uses_analytic_backward() else self._train_step_autograd
+        analytic = self._uses_analytic_backward()
+        joint = not analytic and self._uses_joint_vqc()
         for _ in range(gradient_steps):
-            self._last_batch = step(batch_size)
+            self._last_batch = (
+                self._train_step_analytic(batch_size) if analytic else self._train_step_autograd(batch_size, joint)
+            )
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 

@@ -114,6 +114,21 @@ class VQCNetwork(nn.Module):
     def forward(self, obs: th.Tensor) -> th.Tensor:
         return self.vqc(self.scaling(obs))
 
+    def joins(self, other: VQCNetwork) -> bool:
+        """Whether ``other`` can be evaluated with this network in one kernel call (:func:`~sb3_bcqq.quantum.vqc.
+        joint_forward`): the same circuit and the same angle scaling (type, settings and fitted values), exact backprop
+        gradients in both."""
+        a, b = self.scaling, other.scaling
+        settings = lambda m: {k: v for k, v in vars(m).items() if not k.startswith("_") and k != "training"}  # noqa: E731
+        return (
+            self.vqc.exact_backprop
+            and other.vqc.exact_backprop
+            and self.vqc.circuit == other.vqc.circuit
+            and type(a) is type(b)
+            and settings(a) == settings(b)
+            and all(th.equal(x, y) for x, y in zip(a.buffers(), b.buffers(), strict=True))
+        )
+
 
 def make_network(
     kind: str,

@@ -12,20 +12,24 @@ from sb3_bcqq.quantum.estimators import sample_expectations
 SIZES = [(4, 5, 2), (3, 2, 3), (2, 3, 1), (6, 2, 3), (1, 2, 1)]
 
 
-def _check_against_reference(circuit, seed=0, batch=4):
+def _check_against_reference(circuit, seed=0, batch=4, sets=None):
+    """Values and gradients (weights and input angles) against the dense reference; ``sets=P`` evaluates ``P``
+    parameter sets in one kernel call (weights ``(P, n_weights)``)."""
     kernel = CircuitKernel(circuit)
     rng = np.random.default_rng(seed)
-    w = rng.uniform(0, 2 * np.pi, circuit.n_weights)
+    w = rng.uniform(0, 2 * np.pi, (sets or 1, circuit.n_weights))
     a = rng.normal(size=(batch, circuit.n_features)) * 2
-    wt, at = th.tensor(w, requires_grad=True), th.tensor(a, requires_grad=True)
+    wt, at = th.tensor(w if sets else w[0], requires_grad=True), th.tensor(a, requires_grad=True)
     out = kernel.expectations(at, wt)
-    expected = ref.batch_expectations(circuit, w, a)
-    np.testing.assert_allclose(out.detach().numpy(), expected, atol=1e-6)
+    expected = np.stack([ref.batch_expectations(circuit, wp, a) for wp in w])
+    np.testing.assert_allclose(out.detach().numpy(), expected if sets else expected[0], atol=1e-6)
     upstream = rng.normal(size=expected.shape)
-    (out * th.tensor(upstream)).sum().backward()
-    jac = [ref.jacobians(circuit, w, a[b]) for b in range(batch)]
-    np.testing.assert_allclose(wt.grad.numpy(), sum(upstream[b] @ jac[b][0] for b in range(batch)), atol=1e-6)
-    np.testing.assert_allclose(at.grad.numpy(), np.stack([upstream[b] @ jac[b][1] for b in range(batch)]), atol=1e-6)
+    (out * th.tensor(upstream if sets else upstream[0])).sum().backward()
+    jac = [[ref.jacobians(circuit, wp, a[b]) for b in range(batch)] for wp in w]
+    grad_w = np.stack([sum(upstream[p, b] @ jac[p][b][0] for b in range(batch)) for p in range(len(w))])
+    grad_a = sum(np.stack([upstream[p, b] @ jac[p][b][1] for b in range(batch)]) for p in range(len(w)))
+    np.testing.assert_allclose(wt.grad.numpy(), grad_w if sets else grad_w[0], atol=1e-6)
+    np.testing.assert_allclose(at.grad.numpy(), grad_a, atol=1e-6)
 
 
 @pytest.mark.parametrize("encoding", ["cyclic", "standard", "none"])
@@ -33,6 +37,7 @@ def _check_against_reference(circuit, seed=0, batch=4):
 def test_values_and_gradients_match_dense_reference(encoding, size):
     n, layers, outputs = size
     _check_against_reference(build_circuit(n, layers, outputs, encoding))
+    _check_against_reference(build_circuit(n, layers, outputs, encoding), seed=2, sets=3)
     if n > 2:
         _check_against_reference(build_circuit(n, layers, outputs, encoding, entanglement="ring"), seed=1)
 
@@ -58,6 +63,7 @@ def test_general_gate_lists_match_reference():
     )
     circuit = Circuit(n_qubits=3, gates=gates, observables=((0,), (1, 2), (0, 1, 2)), n_weights=5, n_features=3)
     _check_against_reference(circuit)
+    _check_against_reference(circuit, seed=1, sets=2)
 
 
 def test_paper_configuration_has_42_parameters_and_the_paper_readout():

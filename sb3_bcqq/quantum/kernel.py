@@ -16,7 +16,8 @@ the per-qubit factors in which one factor is replaced by its derivative (``dR(t)
 angle, so that the whole backward is a fixed handful of batched ops.
 
 Trainable weights may carry leading batch dimensions (``(P, n_weights)``): the kernel then evaluates ``P`` parameter
-sets on the same inputs in one call (used by parameter-shift and SPSA), forward only.
+sets on the same inputs in one call, forward and backward (parameter-shift and SPSA evaluate their shifted sets this
+way; BCQQ its Q-network, generator and target network). The cost of a call is mostly per op, not per set.
 """
 
 from __future__ import annotations
@@ -396,13 +397,14 @@ class CircuitKernel:
         return self._runtime(like.dtype, like.device)["signs"]
 
     def expectations(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
-        """Exact expectation values ``(..., B, n_obs)``; differentiable (hand-written backward) for 1-D weights.
-        Under ``torch.func`` transforms (``vmap``, ``jacrev``, ...) plain autograd ops are used instead, so that per-sample
-        and per-parameter-set derivatives (the Fisher information) compose."""
+        """Exact expectation values ``(..., B, n_obs)``, differentiable (hand-written backward), also for weights with
+        leading dimensions ``(P, n_weights)``: ``P`` parameter sets in one call (the Q-network, generator and target
+        of a BCQQ step). Under ``torch.func`` transforms (``vmap``, ``jacrev``, ...) plain autograd ops are used
+        instead, so that per-sample and per-parameter-set derivatives (the Fisher information) compose."""
         if th._C._are_functorch_transforms_active():
             psi, _ = self.statevector(angles, weights)
             return th.view_as_real(psi).square().sum(-1) @ self.signs(weights)
-        if weights.dim() == 1 and th.is_grad_enabled() and (angles.requires_grad or weights.requires_grad):
+        if th.is_grad_enabled() and (angles.requires_grad or weights.requires_grad):
             return _ExactExpectation.apply(angles, weights, self)
         with th.no_grad():
             return self.probabilities(angles, weights) @ self.signs(weights)
@@ -424,18 +426,19 @@ class CircuitKernel:
                 g = (after @ unitary.conj().mT) @ g
             if before is not None:
                 g = g @ before.conj().mT
-            grad_theta = (th.view_as_real(g)[:, None] * th.view_as_real(d_kron)).sum(dim=(-1, -2, -3))  # (nb, n r)
-            grad_w.index_add_(0, item[2], grad_theta.reshape(-1))
+            grad_theta = (th.view_as_real(g)[..., :, None, :, :, :] * th.view_as_real(d_kron)).sum(dim=(-1, -2, -3))
+            grad_w.index_add_(-1, item[2], grad_theta.flatten(-2))  # (..., nb, n r) -> the weights' positions
 
     def backward_pass(self, grad_out: th.Tensor, psi: th.Tensor, saved, weights: th.Tensor, need_angles: bool):
-        """Gradients ``(angles, weights)`` from the output gradient ``(B, n_obs)`` and the forward's intermediates."""
+        """Gradients ``(angles, weights)`` from the output gradient ``(..., B, n_obs)`` and the forward's
+        intermediates; leading dimensions are parameter sets (the angles' gradient is summed over them)."""
         mats, diags, ins, outs, group_caches = saved
         rt = self._runtime(weights.dtype, weights.device)
-        batch = psi.shape[0]
+        batch = psi.shape[-2]
         g = (2.0 * (grad_out @ rt["signs"].T)) * psi
         gys = [None] * self.n_blocks
         gph = [None] * self.n_encodings
-        mats_c = mats.conj_physical().unbind(0)
+        mats_c = mats.conj_physical().unbind(-3)
         diags_c = [d.conj() for d in diags]
         for pos in range(len(self.steps) - 1, -1, -1):
             kind, i = self.steps[pos]
@@ -450,14 +453,17 @@ class CircuitKernel:
         grad_angles = None
         if need_angles:
             if self.n_encodings:
-                grad_angles = 2.0 * (th.cat(gph, dim=1) @ rt["enc"].T)  # enc holds half the phases
+                phase_grad = th.cat(gph, dim=-1)
+                if phase_grad.dim() > 2:
+                    phase_grad = phase_grad.sum(dim=tuple(range(phase_grad.dim() - 2)))
+                grad_angles = 2.0 * (phase_grad @ rt["enc"].T)  # enc holds half the phases
             else:
                 grad_angles = th.zeros(batch, self.n_features, dtype=psi.real.dtype, device=psi.device)
-        g_mats = th.stack(gys, dim=0).mT @ th.stack(ins, dim=0).conj()  # (n_blocks, D, D), reduced over the batch
+        g_mats = th.stack(gys, dim=-3).mT @ th.stack(ins, dim=-3).conj()  # (..., n_blocks, D, D), summed over the batch
         g_blocks = rt["post_h"] @ g_mats @ rt["pre_h"]
         grad_w = th.zeros_like(weights)
         for gi in range(len(self.groups)):
-            g_group = g_blocks if rt["single"] else g_blocks[rt["groups"][gi][0]]
+            g_group = g_blocks if rt["single"] else g_blocks[..., rt["groups"][gi][0], :, :]
             item_caches, unitary = group_caches[gi]
             self._group_backward(rt, gi, item_caches, unitary, g_group, grad_w)
         return grad_angles, grad_w

@@ -195,6 +195,28 @@ class VQC(nn.Module):
         scale = self.output_weights if output_weights is None else output_weights
         return values if scale is None else values * (scale if scale.dim() < 2 else scale[:, None, :])
 
+    @property
+    def exact_backprop(self) -> bool:
+        """Exact expectations differentiated by backprop (the default estimator): what :func:`joint_forward` needs."""
+        return (
+            self.gradient_method == "backprop" and self.shots is None and self.noise is None and self.backend_estimator is None
+        )
+
+
+def joint_forward(vqcs: list[VQC], angles: th.Tensor) -> list[th.Tensor]:
+    """``vqc(angles)`` of several VQCs of one circuit in a single kernel call, differentiable in each one's weights
+    (the kernel's cost is per call, not per parameter set: three networks cost about 1.5x one). Every VQC must be
+    :attr:`~VQC.exact_backprop` with the same circuit; raises ``ValueError`` otherwise."""
+    first = vqcs[0]
+    for vqc in vqcs:
+        if vqc.circuit != first.circuit or not vqc.exact_backprop:
+            raise ValueError("joint_forward needs VQCs of one circuit, all with exact backprop gradients")
+    raw = first.kernel.expectations(angles, th.stack([vqc.weights.reshape(-1) for vqc in vqcs]))
+    return [
+        values if vqc.output_weights is None else values * vqc.output_weights
+        for vqc, values in zip(vqcs, raw.unbind(0), strict=True)
+    ]
+
 
 class _EstimatedExpectation(th.autograd.Function):
     """Forward: the circuit's estimate; backward: parameter-shift or SPSA on the weights."""

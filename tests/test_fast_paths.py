@@ -1,4 +1,5 @@
-"""The MLP policy's hand-written backward: the same gradients as autograd, and the same training run."""
+"""The training step's fast paths give the plain paths' results: the MLP policy's hand-written backward (against
+autograd) and the VQC policy's one-call evaluation of its three circuits (against one call per network)."""
 
 import copy
 
@@ -62,3 +63,48 @@ def test_analytic_and_autograd_training_runs_agree(cartpole_buffer, kwargs):
         th.testing.assert_close(fast[name], slow[name], rtol=1e-4, atol=1e-5, msg=name)
     for key in ("train/q_loss", "train/generator_loss", "train/q_mean", "train/allowed_actions"):
         assert np.isclose(models[0].logger.name_to_value[key], models[1].logger.name_to_value[key], rtol=1e-4), key
+
+
+@pytest.mark.parametrize("angle_scaling", ["arctan", "minmax"])
+def test_joint_vqc_step_equals_one_call_per_network(cartpole_buffer, angle_scaling):
+    policy_kwargs = dict(vqc_kwargs=dict(n_layers=3), angle_scaling=angle_scaling)
+    kwargs = dict(learning_rate=0.01, seed=2, tau=0.1, policy_kwargs=policy_kwargs)
+    models = []
+    for joint in (True, False):
+        model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, **copy.deepcopy(kwargs))
+        model._setup_data()
+        assert model._uses_joint_vqc()
+        if not joint:
+            model._uses_joint_vqc = lambda: False
+        model.learn(30, log_interval=0)
+        models.append(model)
+    fast, slow = (m.policy.state_dict() for m in models)
+    assert not th.equal(
+        fast["q_net.vqc.weights"], BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, **kwargs).q_net.vqc.weights
+    )
+    for name in fast:
+        th.testing.assert_close(fast[name], slow[name], rtol=1e-4, atol=1e-5, msg=name)
+
+
+@pytest.mark.parametrize(
+    "policy_kwargs",
+    [
+        dict(generator_network="mlp"),
+        dict(vqc_kwargs=dict(gradient_method="parameter-shift")),
+        dict(vqc_kwargs=dict(gradient_method="spsa")),
+    ],
+)
+def test_joint_vqc_step_only_where_it_applies(cartpole_buffer, policy_kwargs):
+    model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=policy_kwargs)
+    model._setup_data()
+    assert not model._uses_joint_vqc()
+    model.policy.q_net.vqc.set_estimator(shots=100)
+    assert not model._uses_joint_vqc()
+
+
+def test_joint_vqc_step_needs_identical_scalings(cartpole_buffer):
+    model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=dict(angle_scaling="minmax"))
+    model._setup_data()
+    assert model._uses_joint_vqc()
+    model.policy.generator.scaling.data_max += 1.0
+    assert not model._uses_joint_vqc()
