@@ -283,17 +283,18 @@ class CircuitKernel:
     @staticmethod
     def _rotations(cs: th.Tensor, basis: th.Tensor) -> th.Tensor:
         """``(..., n, r, 2, 2)`` complex rotations from ``cs = [cos(t/2), sin(t/2)]`` of shape ``(..., n, r, 2)``."""
-        flat = (cs[..., None, :] @ basis)[..., 0, :]  # (..., n, r, 8)
-        return th.view_as_complex(flat.reshape(*flat.shape[:-1], 2, 2, 2))
+        flat = (cs.unsqueeze(-1) * basis).sum(dim=-2)  # (..., n, r, 8)
+        return th.view_as_complex(flat.view(*flat.shape[:-1], 2, 2, 2))
 
     @staticmethod
     def _kron(factors: th.Tensor) -> th.Tensor:
         """Kronecker product ``(..., 2**n, 2**n)`` of ``(..., n, 2, 2)`` factors (qubit 0 most significant)."""
-        out = factors[..., 0, :, :]
-        for k in range(1, factors.shape[-3]):
-            f = factors[..., k, :, :]
-            rows, cols = out.shape[-2] * 2, out.shape[-1] * 2
-            out = (out[..., :, None, :, None] * f[..., None, :, None, :]).reshape(*out.shape[:-2], rows, cols)
+        lead = factors.shape[:-3]
+        first, *rest = factors.unbind(-3)
+        out = first
+        for f in rest:  # plain views, not indexing: at these sizes the Python-side indexing costs more than the product
+            rows, cols = out.shape[-2], out.shape[-1]
+            out = (out.reshape(*lead, rows, 1, cols, 1) * f.reshape(*lead, 1, 2, 1, 2)).view(*lead, 2 * rows, 2 * cols)
         return out
 
     def _build_group(self, rt: dict, gi: int, weights: th.Tensor, save: bool = False):
