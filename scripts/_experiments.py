@@ -9,13 +9,24 @@ from pathlib import Path
 
 
 def append_rows(path: Path, rows: list[dict]) -> None:
-    """Append ``rows`` to a CSV file (header on creation), under a file lock: several commands may share one file."""
+    """Append ``rows`` to a CSV file (header on creation), under a file lock: several commands may share one file.
+    Rows whose columns differ from the file's header are refused (they would be written under the wrong names)."""
     if not rows:
         return
-    with open(path, "a", newline="") as fh:
+    fields = list(rows[0])
+    with open(path, "a+", newline="") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
         new = fh.seek(0, os.SEEK_END) == 0
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        if not new:
+            fh.seek(0)
+            header = next(csv.reader(fh), [])
+            if header != fields:
+                raise ValueError(
+                    f"{path} has the columns {header}, these rows {fields}: it was written by another version of the "
+                    "script; give a new --out directory"
+                )
+            fh.seek(0, os.SEEK_END)
+        writer = csv.DictWriter(fh, fieldnames=fields)
         if new:
             writer.writeheader()
         writer.writerows(rows)

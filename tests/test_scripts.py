@@ -74,3 +74,27 @@ def test_expert_script_and_bad_option(tmp_path):
         check=False,
     )
     assert bad.returncode != 0 and "must be JSON" in bad.stderr
+
+
+def test_expert_script_quantum_lr_option_is_checked(tmp_path):
+    bad = subprocess.run(
+        [sys.executable, str(SCRIPTS / "paper_expert_buffers.py"), "--out", str(tmp_path), "--quantum-lr", "50:0.001"],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
+    assert bad.returncode != 0 and "N=LR pairs" in bad.stderr
+
+
+def test_csv_rows_with_other_columns_are_refused(tmp_path):
+    sys.path.insert(0, str(SCRIPTS))
+    try:
+        from _experiments import append_rows, read_rows
+    finally:
+        sys.path.remove(str(SCRIPTS))
+    path = tmp_path / "runs.csv"
+    append_rows(path, [dict(run="a", final=1.0)])
+    append_rows(path, [dict(run="b", final=2.0)])
+    with pytest.raises(ValueError, match="another version"):
+        append_rows(path, [dict(run="c", final=3.0, learning_rate=0.1)])
+    assert read_rows(path) == [dict(run="a", final="1.0"), dict(run="b", final="2.0")]
