@@ -13,7 +13,9 @@ agent plays 10 seeded episodes (seeds 1000..1009) and the mean is recorded.
 ``--steps`` (default 30,000) gradient steps: the quantum agent first reaches a 10-episode mean of 500 within 2,000
 steps on 50 transitions and within 7,000 on 25, but on 100 transitions (learning rate 0.001) only after 11,000 and
 14,500 steps in two of three runs (measured, see README), so the last quarter of 30,000 steps shows whether each
-agent holds the policy; the paper does not state its budget.
+agent holds the policy; the paper does not state its budget. The README's figure uses ``--steps 60000 --eval-every
+1000 --quantum-lr 50=0.001``: the classical nets are still improving at 30,000 steps, and the quantum agent drifts
+at the paper's 0.01 on 50 transitions.
 
 Output: ``evaluations.csv`` (every evaluation), ``runs.csv`` (one row per run: final mean, mean over the last
 quarter), ``summary.md`` and, with matplotlib, ``expert_buffers.png`` (three panels, mean +- std over runs).
