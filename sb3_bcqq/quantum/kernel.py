@@ -7,7 +7,8 @@ The circuit is compiled into two kinds of steps acting on a ``(batch, 2**n)`` co
   blocks in one matmul;
 * a *variational block* (trainable rotations and fixed gates, independent of the data) is one ``2**n x 2**n``
   unitary for the whole batch, built from per-qubit ``2 x 2`` products and a Kronecker product; the Hadamards of the
-  neighbouring encoding blocks are folded into it.
+  neighbouring encoding blocks are folded into it: those before it into each qubit's first rotation (``R_0 H``, no
+  extra product), those after it, with the trailing fixed gates, into one constant that multiplies the unitary.
 
 The backward pass is written by hand (adjoint method): the gradient of each block unitary is reduced over the batch
 in one contraction, and each rotation angle's gradient is its inner product with the derivative of the block
@@ -85,6 +86,7 @@ class _RotationItem:
         self.q = q  # (n, r, 2, 2): -i P of each rotation
         self.pad = pad  # (n, r) True where the sequence is padded
         self.has_pad = bool(pad.any())
+        self.right: np.ndarray | None = None  # (n_blocks, 2, 2): multiplies each qubit's first rotation from the right
 
 
 class _BlockGroup:
@@ -211,7 +213,17 @@ class CircuitKernel:
                 fixed = group.items.pop().matrix
                 for v in group.blocks:
                     post[v] = post[v] @ fixed
-        self._pre, self._post, self._start = pre, post, start
+        # fold each block's leading Hadamards (the basis change of the encoding before it) into its first item: the
+        # first rotation of every qubit (R_0 -> R_0 H) or the leading fixed matrix; the dense steps are then post @ U
+        hadamard_1q = _local_fixed("h")
+        for group in self.groups:
+            first = group.items[0]
+            folded = [not np.allclose(pre[v], np.eye(dim)) for v in group.blocks]
+            if isinstance(first, _FixedItem):
+                first.matrix = np.stack([first.matrix @ pre[v] for v in group.blocks])  # per block (nb, D, D)
+            elif any(folded):
+                first.right = np.stack([hadamard_1q if f else np.eye(2) for f in folded])  # per block (nb, 2, 2)
+        self._post, self._start = post, start
         self._enc_half = 0.5 * enc_phase
         self._obs = np.stack([np.prod(z[:, list(o)], axis=1) for o in circuit.observables], axis=1)
         self._runtimes: dict = {}
@@ -239,15 +251,17 @@ class CircuitKernel:
                 if isinstance(item, _FixedItem):
                     items.append(("fixed", cplx(item.matrix)))
                     continue
-                # R = c I + s (-iP) written as [c, s] @ basis, the 2 x 2 entries interleaved (re, im)
-                basis = np.zeros((*item.q.shape[:2], 2, 8))
-                eye = np.eye(2).reshape(4)
-                qflat = item.q.reshape(*item.q.shape[:2], 4)
-                basis[..., 0, 0::2] = eye
-                basis[..., 1, 0::2] = qflat.real
-                basis[..., 1, 1::2] = qflat.imag
+                # R = c I + s (-iP) written as [c, s] @ basis, the 2 x 2 entries interleaved (re, im); with a folded
+                # Hadamard the first rotation of each qubit is R H = c H + s (-iP) H, per block
+                terms = np.stack([np.broadcast_to(np.eye(2), item.q.shape), item.q], axis=-3).astype(complex)
+                if item.right is not None:
+                    terms = np.repeat(terms[None], len(item.right), axis=0)  # (nb, n, r, 2, 2, 2)
+                    terms[:, :, 0] = terms[:, :, 0] @ item.right[:, None, None]
+                flat = terms.reshape(*terms.shape[:-2], 4)
+                basis = np.zeros((*flat.shape[:-1], 8))
+                basis[..., 0::2], basis[..., 1::2] = flat.real, flat.imag
                 basis_shift = rot90 @ basis
-                basis_shift[item.pad] = 0.0  # the derivative of a padded identity is 0
+                basis_shift[..., item.pad, :, :] = 0.0  # the derivative of a padded identity is 0
                 r = item.q.shape[1]
                 # slot k * r + j holds the Kronecker product with factor k replaced by its derivative in angle j
                 slot_qubit = np.repeat(np.arange(self.n_qubits), r)
@@ -269,9 +283,7 @@ class CircuitKernel:
             enc=real(self._enc_half),
             signs=real(self._obs),
             start=cplx(self._start),
-            pre=cplx(self._pre),
             post=cplx(self._post),
-            pre_h=cplx(np.conj(np.swapaxes(self._pre, -1, -2))),
             post_h=cplx(np.conj(np.swapaxes(self._post, -1, -2))),
             groups=groups,
             single=len(self.groups) == 1 and self.groups[0].blocks == list(range(self.n_blocks)),
@@ -351,7 +363,7 @@ class CircuitKernel:
                 for j, v in enumerate(group.blocks):
                     built[v] = block_u[..., j, :, :]
         stacked = block_u if rt["single"] else th.stack(built, dim=-3)
-        mats = rt["post"] @ stacked @ rt["pre"]
+        mats = rt["post"] @ stacked
         return (mats, caches) if save else mats
 
     def phases(self, angles: th.Tensor) -> th.Tensor:
@@ -461,7 +473,7 @@ class CircuitKernel:
             else:
                 grad_angles = th.zeros(batch, self.n_features, dtype=psi.real.dtype, device=psi.device)
         g_mats = th.stack(gys, dim=-3).mT @ th.stack(ins, dim=-3).conj()  # (..., n_blocks, D, D), summed over the batch
-        g_blocks = rt["post_h"] @ g_mats @ rt["pre_h"]
+        g_blocks = rt["post_h"] @ g_mats
         grad_w = th.zeros_like(weights)
         for gi in range(len(self.groups)):
             g_group = g_blocks if rt["single"] else g_blocks[..., rt["groups"][gi][0], :, :]
