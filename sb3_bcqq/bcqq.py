@@ -184,6 +184,7 @@ class BCQQ(OffPolicyAlgorithm):
         self._spsa_generator: th.Generator | None = None
         self._frozen_directions: dict[int, th.Tensor] = {}
         self._last_batch: tuple[th.Tensor, ...] | None = None  # the last step's values, for the logs
+        self._step_kind_cache: str | None = None
         self._data: dict[str, th.Tensor] | None = None
         self._rng: np.random.Generator | None = None
         if env is None and replay_buffer is not None:
@@ -226,13 +227,14 @@ class BCQQ(OffPolicyAlgorithm):
         data = validate_buffer(self.replay_buffer, self.observation_space, self.action_space)
         self._data = arrays_to_tensors(data, self.device)
         self.policy.fit_scalings(data["obs"])
+        self._step_kind_cache = None  # chosen again at the first step of this learn call
 
     def _sample(self, batch_size: int) -> tuple[th.Tensor, ...]:
         """A mini-batch ``(obs, action, reward, next_obs, terminated)`` drawn uniformly with replacement."""
         d = self._data
         index = th.from_numpy(self._rng.integers(0, d["action"].shape[0], size=batch_size)).to(self.device)
         batch, shape = d["packed"][index], self.observation_space.shape
-        f = d["obs"].shape[1] if len(shape) == 1 else math.prod(shape)
+        f = math.prod(shape)
         obs, next_obs = batch[:, :f], batch[:, f : 2 * f]
         if len(shape) > 1:
             obs, next_obs = obs.unflatten(1, shape), next_obs.unflatten(1, shape)
@@ -400,6 +402,20 @@ class BCQQ(OffPolicyAlgorithm):
         policy.optimizer.step()
         return q_taken, target, logits, actions, mask
 
+    def _step_kind(self) -> str:
+        """``"analytic"``, ``"joint"`` or ``"autograd"``: the path of :meth:`train`. The structural checks (network
+        types, circuits, fitted scalings: 15-80 us) run once per :meth:`learn` call; the VQCs' estimator settings, which
+        a callback may change (``set_estimates``), at every step."""
+        if self._step_kind_cache is None:
+            self._step_kind_cache = (
+                "analytic" if self._uses_analytic_backward() else "joint" if self._uses_joint_vqc() else "autograd"
+            )
+        policy = self.policy
+        nets = (policy.q_net, policy.generator, policy.q_net_target)
+        if self._step_kind_cache == "joint" and not all(net.vqc.exact_backprop for net in nets):
+            return "autograd"
+        return self._step_kind_cache
+
     def _uses_joint_vqc(self) -> bool:
         """Whether the Q-network, generator and target network are VQCs that one kernel call can evaluate together
         (:meth:`VQCNetwork.joins`): the default VQC policy."""
@@ -468,11 +484,12 @@ class BCQQ(OffPolicyAlgorithm):
         if not self.policy.training:
             self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        analytic = self._uses_analytic_backward()
-        joint = not analytic and self._uses_joint_vqc()
+        kind = self._step_kind()
         for _ in range(gradient_steps):
             self._last_batch = (
-                self._train_step_analytic(batch_size) if analytic else self._train_step_autograd(batch_size, joint)
+                self._train_step_analytic(batch_size)
+                if kind == "analytic"
+                else self._train_step_autograd(batch_size, joint=kind == "joint")
             )
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -564,6 +581,7 @@ class BCQQ(OffPolicyAlgorithm):
             "_spsa_generator",
             "_frozen_directions",
             "_last_batch",
+            "_step_kind_cache",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

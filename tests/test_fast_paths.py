@@ -108,3 +108,19 @@ def test_joint_vqc_step_needs_identical_scalings(cartpole_buffer):
     assert model._uses_joint_vqc()
     model.policy.generator.scaling.data_max += 1.0
     assert not model._uses_joint_vqc()
+
+
+def test_step_path_is_chosen_per_learn_call_and_follows_estimator_changes(cartpole_buffer):
+    model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0)
+    model._setup_data()
+    assert model._step_kind() == "joint"
+    model.policy.q_net_target.vqc.set_estimator(shots=100)  # what a callback calling set_estimates does
+    assert model._step_kind() == "autograd"
+    model.policy.q_net_target.vqc.set_estimator()
+    assert model._step_kind() == "joint"
+    mlp = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=dict(net_arch=[8]))
+    mlp.learn(2, log_interval=0)
+    assert mlp._step_kind() == "analytic"
+    mlp._analytic_mlp_backward = False
+    mlp.learn(2, log_interval=0)
+    assert mlp._step_kind() == "autograd"

@@ -9,10 +9,11 @@ import pytest
 SCRIPTS = Path(__file__).parent.parent / "scripts"
 
 
-def run(script, *args):
+def run(script, *args, ok=True):
+    """stdout of a successful run, or (``ok=False``) stderr of a run that must fail."""
     out = subprocess.run([sys.executable, str(SCRIPTS / script), *map(str, args)], capture_output=True, text=True, check=False)
-    assert out.returncode == 0, out.stderr[-2000:]
-    return out.stdout
+    assert (out.returncode == 0) is ok, out.stderr[-2000:]
+    return out.stdout if ok else out.stderr
 
 
 @pytest.mark.parametrize("agent", ["mlp5", "vqc"])
@@ -67,23 +68,11 @@ def test_expert_script_and_bad_option(tmp_path):
         20,
     )
     assert "MLP 4x4 (50x2) | 25 | 1 |" in out
-    bad = subprocess.run(
-        [sys.executable, str(SCRIPTS / "paper_random_buffers.py"), "--out", str(tmp_path), "--option", "threshold=oops"],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    assert bad.returncode != 0 and "must be JSON" in bad.stderr
+    assert "must be JSON" in run("paper_random_buffers.py", "--out", tmp_path, "--option", "threshold=oops", ok=False)
 
 
 def test_expert_script_quantum_lr_option_is_checked(tmp_path):
-    bad = subprocess.run(
-        [sys.executable, str(SCRIPTS / "paper_expert_buffers.py"), "--out", str(tmp_path), "--quantum-lr", "50:0.001"],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    assert bad.returncode != 0 and "N=LR pairs" in bad.stderr
+    assert "N=LR pairs" in run("paper_expert_buffers.py", "--out", tmp_path, "--quantum-lr", "50:0.001", ok=False)
 
 
 def test_csv_rows_with_other_columns_are_refused(tmp_path):
