@@ -19,6 +19,7 @@ A user with an IBM Quantum account passes a real backend the same way::
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -56,7 +57,11 @@ class DeviceSimulator:
         aer = require("qiskit_aer", _RUNTIME_EXTRA)
         self.transpile_target = device
         self.noise_model = aer.noise.NoiseModel.from_backend(device)
-        self._noise_dict = self.noise_model.to_dict()
+        # the errors NoiseModel.from_backend is made of, per gate and qubits (the same public helpers it calls)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", category=DeprecationWarning, module="qiskit_aer.noise")
+            self._gate_errors = aer.noise.device.basic_device_gate_errors(target=device.target)
+        self._readout_errors = aer.noise.device.basic_device_readout_errors(target=device.target)
         self._simulators: dict = {}
         self.seed = seed
         self._aer = aer
@@ -64,12 +69,13 @@ class DeviceSimulator:
     def _simulator(self, qubits: tuple[int, ...]):
         if qubits not in self._simulators:
             index = {q: i for i, q in enumerate(qubits)}
-            errors = []
-            for error in self._noise_dict["errors"]:
-                kept = [[index[q] for q in gq] for gq in error["gate_qubits"] if all(q in index for q in gq)]
-                if kept:
-                    errors.append({**error, "gate_qubits": kept})
-            noise = self._aer.noise.NoiseModel.from_dict({"errors": errors})
+            noise = self._aer.noise.NoiseModel(basis_gates=self.noise_model.basis_gates)
+            for gate_qubits, error in self._readout_errors:
+                if all(q in index for q in gate_qubits):
+                    noise.add_readout_error(error, [index[q] for q in gate_qubits])
+            for name, gate_qubits, error in self._gate_errors:
+                if all(q in index for q in gate_qubits):
+                    noise.add_quantum_error(error, name, [index[q] for q in gate_qubits])
             self._simulators[qubits] = self._aer.AerSimulator(noise_model=noise, seed_simulator=self.seed)
         return self._simulators[qubits]
 
