@@ -52,6 +52,7 @@ def run_one(
     data_seed: int,
     angle_scaling: str,
     quantum_lr: dict[int, float],
+    output_lr_scale: float = 1.0,
 ):
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
@@ -70,7 +71,7 @@ def run_one(
             learning_rate=quantum_lr[n],
             seed=seed,
             device="cpu",
-            policy_kwargs=dict(angle_scaling=angle_scaling),
+            policy_kwargs=dict(angle_scaling=angle_scaling, output_lr_scale=output_lr_scale),
         )  # cartpole: the authors' scaling
     else:
         model = BCQQ(
@@ -195,6 +196,13 @@ def main() -> None:
         metavar="N=LR",
         help="the VQC's learning rate on N transitions, instead of the paper's (e.g. 50=0.001)",
     )
+    parser.add_argument(
+        "--output-lr-scale",
+        type=float,
+        default=1.0,
+        help="the VQC's output weights learn at this multiple of its learning rate (the Q-values' scale grows by at "
+        "most about lr per Adam step)",
+    )
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--plot-only", action="store_true")
     args = parser.parse_args()
@@ -208,7 +216,7 @@ def main() -> None:
     if not args.plot_only:
         done = {r["run"] for r in read_rows(args.out / "runs.csv")}
         jobs = [
-            (a, n, s, args.steps, args.eval_every, args.data_seed, args.angle_scaling, quantum_lr)
+            (a, n, s, args.steps, args.eval_every, args.data_seed, args.angle_scaling, quantum_lr, args.output_lr_scale)
             for n in args.buffers
             for a in args.agents
             for s in args.seeds
