@@ -15,7 +15,8 @@ steps on 50 transitions and within 7,000 on 25, but on 100 transitions (learning
 14,500 steps in two of three runs (measured, see README), so the last quarter of 30,000 steps shows whether each
 agent holds the policy; the paper does not state its budget. The README's figure uses ``--steps 60000 --eval-every
 1000 --quantum-lr 50=0.001``: the classical nets are still improving at 30,000 steps, and the quantum agent drifts
-at the paper's 0.01 on 50 transitions.
+at the paper's 0.01 on 50 transitions. ``--output-lr-scale`` gives the VQC's output weights (its value scale) their
+own learning rate.
 
 Output: ``evaluations.csv`` (every evaluation), ``runs.csv`` (one row per run: final mean, mean over the last
 quarter), ``summary.md`` and, with matplotlib, ``expert_buffers.png`` (three panels, mean +- std over runs).
@@ -209,9 +210,10 @@ def main() -> None:
     quantum_lr = dict(QUANTUM_LR)
     for item in args.quantum_lr:
         n, _, lr = item.partition("=")
-        if not (n.isdigit() and lr):
+        try:
+            quantum_lr[int(n)] = float(lr)
+        except ValueError:
             parser.error(f"--quantum-lr takes N=LR pairs such as 50=0.001, got {item!r}")
-        quantum_lr[int(n)] = float(lr)
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.plot_only:
         done = {r["run"] for r in read_rows(args.out / "runs.csv")}

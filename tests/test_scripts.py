@@ -72,7 +72,8 @@ def test_expert_script_and_bad_option(tmp_path):
 
 
 def test_expert_script_quantum_lr_option_is_checked(tmp_path):
-    assert "N=LR pairs" in run("paper_expert_buffers.py", "--out", tmp_path, "--quantum-lr", "50:0.001", ok=False)
+    for bad in ("50:0.001", "50=fast"):
+        assert "N=LR pairs" in run("paper_expert_buffers.py", "--out", tmp_path, "--quantum-lr", bad, ok=False)
 
 
 def test_csv_rows_with_other_columns_are_refused(tmp_path):
