@@ -383,7 +383,7 @@ class BCQQ(OffPolicyAlgorithm):
 
     def _train_step_analytic(self, batch_size: int) -> tuple[th.Tensor, th.Tensor, th.Tensor, th.Tensor, th.Tensor]:
         """One gradient step of an MLP policy with the gradients set by hand (:meth:`MlpNetwork.backward_from`): the
-        same update as the autograd path of :meth:`train`, in about 0.6x its time at batch 32. ``Q(s)`` and
+        same update as the autograd path of :meth:`train`, in about 0.75x its time at batch 32. ``Q(s)`` and
         ``Q(s')`` (and ``G(s)``, ``G(s')``) are one forward of ``2B`` rows; the backward uses the first ``B``."""
         policy = self.policy
         obs, actions, rewards, next_obs, terminated = self._sample(batch_size)
@@ -497,7 +497,7 @@ class BCQQ(OffPolicyAlgorithm):
     def _record_train_stats(self) -> None:
         """Record the last gradient step's ``train/q_loss``, ``train/generator_loss``, ``train/q_mean`` and
         ``train/allowed_actions`` (mean size of ``A~(s')`` on the batch). Called when the logs are dumped and at the
-        end of :meth:`learn`, not at every step: reading four values out of torch costs about a tenth of an MLP step."""
+        end of :meth:`learn`, not at every step: computing and reading four values costs about 5% of an MLP step."""
         if self._last_batch is None:
             return
         q_taken, target, logits, actions, mask = self._last_batch
