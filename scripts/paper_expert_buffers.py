@@ -30,7 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _experiments import append_rows, pyplot, read_rows
+from _experiments import append_rows, check_settings, pyplot, read_rows
 
 AGENTS = {
     "vqc": dict(label="VQC cyclic DRU (42x2)"),
@@ -54,6 +54,7 @@ def run_one(
     angle_scaling: str,
     quantum_lr: dict[int, float],
     output_lr_scale: float = 1.0,
+    amsgrad: bool = False,
 ):
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
@@ -72,7 +73,11 @@ def run_one(
             learning_rate=quantum_lr[n],
             seed=seed,
             device="cpu",
-            policy_kwargs=dict(angle_scaling=angle_scaling, output_lr_scale=output_lr_scale),
+            policy_kwargs=dict(
+                angle_scaling=angle_scaling,
+                output_lr_scale=output_lr_scale,
+                optimizer_kwargs=dict(amsgrad=amsgrad),
+            ),
         )  # cartpole: the authors' scaling
     else:
         model = BCQQ(
@@ -174,7 +179,10 @@ def plot(out: Path) -> None:
         ax.set_xlabel("gradient steps")
         ax.set_ylim(0, 520)
     axes[0].set_ylabel("10-episode mean return")
-    axes[-1].legend(fontsize=8, loc="lower right")
+    for ax in axes[::-1]:  # the legend goes on the last panel that has curves (runs on some buffers only)
+        if ax.lines:
+            ax.legend(fontsize=8, loc="lower right")
+            break
     fig.tight_layout()
     fig.savefig(out / "expert_buffers.png", dpi=120)
     print(f"wrote {out / 'expert_buffers.png'}")
@@ -204,6 +212,12 @@ def main() -> None:
         help="the VQC's output weights learn at this multiple of its learning rate (the Q-values' scale grows by at "
         "most about lr per Adam step)",
     )
+    parser.add_argument(
+        "--amsgrad",
+        action="store_true",
+        help="the VQC's Adam uses AMSGrad (as the paper's authors' code does); the step then shrinks with the largest "
+        "gradient seen instead of following the current one",
+    )
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--plot-only", action="store_true")
     args = parser.parse_args()
@@ -216,9 +230,30 @@ def main() -> None:
             parser.error(f"--quantum-lr takes N=LR pairs such as 50=0.001, got {item!r}")
     args.out.mkdir(parents=True, exist_ok=True)
     if not args.plot_only:
+        settings = dict(
+            steps=args.steps,
+            eval_every=args.eval_every,
+            data_seed=args.data_seed,
+            angle_scaling=args.angle_scaling,
+            quantum_lr={str(n): lr for n, lr in sorted(quantum_lr.items())},
+            output_lr_scale=args.output_lr_scale,
+            amsgrad=args.amsgrad,
+        )
+        check_settings(args.out / "settings.json", settings)
         done = {r["run"] for r in read_rows(args.out / "runs.csv")}
         jobs = [
-            (a, n, s, args.steps, args.eval_every, args.data_seed, args.angle_scaling, quantum_lr, args.output_lr_scale)
+            (
+                a,
+                n,
+                s,
+                args.steps,
+                args.eval_every,
+                args.data_seed,
+                args.angle_scaling,
+                quantum_lr,
+                args.output_lr_scale,
+                args.amsgrad,
+            )
             for n in args.buffers
             for a in args.agents
             for s in args.seeds

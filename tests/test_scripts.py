@@ -1,5 +1,6 @@
 """The experiment scripts end to end on tiny budgets: outputs, resumption, tables."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -68,6 +69,12 @@ def test_expert_script_and_bad_option(tmp_path):
         20,
     )
     assert "MLP 4x4 (50x2) | 25 | 1 |" in out
+    assert json.loads((tmp_path / "settings.json").read_text())["steps"] == 40
+    # resuming into the same folder with other settings would mix two experiments: refused, nothing written
+    before = (tmp_path / "runs.csv").read_text()
+    err = run("paper_expert_buffers.py", "--out", tmp_path, "--agents", "mlp4", "--steps", 80, "--amsgrad", ok=False)
+    assert "other settings" in err and "steps: 40 there, 80 now" in err and "amsgrad: False there, True now" in err
+    assert (tmp_path / "runs.csv").read_text() == before
     assert "must be JSON" in run("paper_random_buffers.py", "--out", tmp_path, "--option", "threshold=oops", ok=False)
 
 
