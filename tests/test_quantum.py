@@ -66,6 +66,30 @@ def test_general_gate_lists_match_reference():
     _check_against_reference(circuit, seed=1, sets=2)
 
 
+def test_layered_fast_path_matches_reference_beyond_the_paper_circuit():
+    """The layered form (one run of rotations per block) has its own build and backward: check it where it departs
+    from the paper's circuit: three rotations per qubit, different rotations on different qubits, weights in another
+    order and shared, a variational block before the first encoding, an odd number of qubits."""
+    gates = []
+    order = [7, 2, 5, 0, 3, 6, 1, 0, 8]  # the 9 slots of a block: weights out of order, 0 used twice, 4 unused
+    for block in range(2):
+        if block:
+            gates += [Gate("rx", (k,), feature=(k + block) % 3) for k in range(3)]
+        names = [("rx", "ry", "rz"), ("ry", "rz", "ry"), ("rz", "rx", "rz")]
+        slot = iter(order)
+        for k in range(3):
+            for name in names[k]:
+                gates.append(Gate(name, (k,), weight=9 * block + next(slot)))
+        gates += [Gate("cz", (0, 1)), Gate("cz", (1, 2))]
+    circuit = Circuit(n_qubits=3, gates=tuple(gates), observables=((0,), (1, 2)), n_weights=18, n_features=3)
+    assert CircuitKernel(circuit)._layered and CircuitKernel(build_circuit(4, 5, 2, "cyclic"))._layered
+    _check_against_reference(circuit)
+    _check_against_reference(circuit, seed=1, sets=2)
+    # a fixed gate between rotations leaves the layered form: the general path (tested above) runs
+    split = (Gate("ry", (0,), weight=0), Gate("x", (0,)), Gate("ry", (0,), weight=0))
+    assert not CircuitKernel(Circuit(n_qubits=1, gates=split, observables=((0,),), n_weights=1, n_features=0))._layered
+
+
 def test_paper_configuration_has_42_parameters_and_the_paper_readout():
     vqc = VQC()
     assert sum(p.numel() for p in vqc.parameters()) == 42

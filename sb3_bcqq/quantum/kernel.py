@@ -71,6 +71,12 @@ def _z_signs(n_qubits: int) -> np.ndarray:
     return 1.0 - 2.0 * bits
 
 
+def _real_gather(order: np.ndarray) -> np.ndarray:
+    """Indices into an interleaved (re, im) real view that reorder its complex entries as ``order`` (flattened)."""
+    order = order.reshape(-1)
+    return np.stack([2 * order, 2 * order + 1], axis=1).reshape(-1)
+
+
 class _FixedItem:
     """A run of fixed gates inside a variational block: one constant matrix."""
 
@@ -224,9 +230,58 @@ class CircuitKernel:
             elif any(folded):
                 first.right = np.stack([hadamard_1q if f else np.eye(2) for f in folded])  # per block (nb, 2, 2)
         self._post, self._start = post, start
+        # the layered form (the paper's circuit): every variational block one run of rotations of one structure, no
+        # padding, depth at most 3: its unitaries and all their angle derivatives come from one product chain
+        group = self.groups[0]
+        self._layered = (
+            len(self.groups) == 1
+            and group.blocks == list(range(self.n_blocks))
+            and len(group.items) == 1
+            and isinstance(group.items[0], _RotationItem)
+            and not group.items[0].has_pad
+            and group.items[0].q.shape[1] <= 3
+        )
         self._enc_half = 0.5 * enc_phase
         self._obs = np.stack([np.prod(z[:, list(o)], axis=1) for o in circuit.observables], axis=1)
         self._runtimes: dict = {}
+
+    def _layered_plan(self) -> list[tuple[int, int]]:
+        """The steps as ``(encoding or -1, dense step)`` pairs: every encoding is followed by a dense step."""
+        plan, pending = [], -1
+        for kind, i in self.steps:
+            if kind == "diag":
+                pending = i
+            else:
+                plan.append((pending, i))
+                pending = -1
+        return plan
+
+    @staticmethod
+    def _layered_chain(item: _RotationItem) -> np.ndarray:
+        """Real matrix ``(..., n, 4**r, 8 (1 + r))`` taking, per qubit, the outer product of the vectors
+        ``[c_j, s_j, -s_j, c_j]`` (``c_j, s_j = cos, sin(t_j / 2)``) of its ``r`` rotations (rotation 0 slowest) to
+        ``R_{r-1} ... R_0`` (with a folded Hadamard on the right) and its derivatives in each ``t_j``, as interleaved
+        2 x 2 complex entries. ``R_j = c_j I + s_j Q_j`` with ``Q_j = -i P_j``, ``dR_j/dt_j = (-s_j I + c_j Q_j) / 2``."""
+        n, depth = item.q.shape[:2]
+        right = item.right if item.right is not None else np.eye(2)[None]
+        chain = np.zeros((len(right), n, 4**depth, 1 + depth, 2, 2), dtype=complex)
+        for e in np.ndindex(*([4] * depth)):
+            row = int(np.ravel_multi_index(e, [4] * depth))
+            derivs = [j for j in range(depth) if e[j] >= 2]
+            if len(derivs) > 1:
+                continue  # products of two derivative entries are never used
+            out = 0 if not derivs else 1 + derivs[0]
+            for k in range(n):
+                term = np.eye(2, dtype=complex)
+                for j in range(depth):
+                    factor = np.eye(2) if e[j] in (0, 2) else item.q[k, j]
+                    term = (0.5 if e[j] >= 2 else 1.0) * factor @ term
+                chain[:, k, row, out] = term @ right
+        flat = chain.reshape(*chain.shape[:3], -1)
+        real = np.zeros((*flat.shape, 2))
+        real[..., 0], real[..., 1] = flat.real, flat.imag
+        real = real.reshape(*flat.shape[:-1], -1)  # (nb, n, 4**r, 8 (1 + r))
+        return real[0] if item.right is None else real
 
     # ------------------------------------------------------------------ constants per dtype and device
     def _runtime(self, dtype: th.dtype, device: th.device) -> dict:
@@ -239,7 +294,7 @@ class CircuitKernel:
         if rt is not None:
             return rt
         cdtype = th.complex128 if dtype == th.float64 else th.complex64
-        real = lambda a: th.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype, device=device)  # noqa: E731
+        real = lambda a: th.as_tensor(np.array(a, dtype=np.float64), dtype=dtype, device=device)  # noqa: E731
         cplx = lambda a: th.as_tensor(np.asarray(a, dtype=np.complex128), dtype=cdtype, device=device)  # noqa: E731
         index = lambda a: th.as_tensor(np.asarray(a, dtype=np.int64), device=device)  # noqa: E731
         rot90 = np.array([[0.0, 1.0], [-1.0, 0.0]])  # [c, s] @ rot90 = [-s, c]: R(t + pi) = 2 dR/dt, so that
@@ -278,6 +333,61 @@ class CircuitKernel:
                     )
                 )
             groups.append((index(group.blocks), items))
+        layered = None
+        if self._layered:
+            item = self.groups[0].items[0]
+            chain = self._layered_chain(item)
+            depth = item.q.shape[1]
+            # factor slot 0: the unitary; slot 1 + k r + j: its derivative in angle j of qubit k (chain output 1 + j on
+            # qubit k, the value 0 on the others)
+            outputs = np.zeros((1 + self.n_qubits * depth, self.n_qubits), dtype=np.int64)
+            for k in range(self.n_qubits):
+                outputs[1 + k * depth : 1 + (k + 1) * depth, k] = 1 + np.arange(depth)
+            slot_index = np.arange(self.n_qubits)[None, :] * (1 + depth) + outputs
+            n, dim = self.n_qubits, self.dim
+            # the Kronecker factors are multiplied as flat outer products, indexed (r_0, c_0, r_1, c_1, ...); gathers on
+            # the interleaved real view turn that layout into the transposed matrix layout (c_0 ... c_{n-1},
+            # r_0 ... r_{n-1}) and a transposed gradient back
+            bits = np.arange(dim * dim).reshape([2] * (2 * n))
+            to_matrix = bits.transpose([2 * k for k in range(n)] + [2 * k + 1 for k in range(n)]).reshape(-1)
+            to_outer = bits.transpose([v for k in range(n) for v in (k, n + k)]).reshape(-1)
+            to_outer_t = (to_outer % dim) * dim + to_outer // dim  # the same entries read from the transposed matrix
+            shared = chain.reshape(-1, *chain.shape[-2:])
+            if np.allclose(shared, shared[:1]):  # the same rotations (and fold) on every qubit of every block
+                chain = shared[0]
+            layered = dict(
+                shape=item.weight_index.shape,  # (n_blocks, n, r)
+                # the Kronecker factors are multiplied as flat outer products, indexed (r_0, c_0, r_1, c_1, ...); these
+                # gathers (on the interleaved real view) turn that layout into the matrix layout (r_0 ... r_{n-1},
+                # c_0 ... c_{n-1}) and back
+                to_matrix_t=index(_real_gather(to_matrix.reshape(dim, dim).T)),
+                to_outer_from_t=index(_real_gather(to_outer_t)),
+                identity=np.array_equal(item.weight_index.reshape(-1), np.arange(self.n_weights)),  # a view, no gather
+                flat_index=index(item.weight_index.reshape(-1)),
+                offset=real([0.0, -math.pi / 2, math.pi / 2, 0.0]),  # cos(t/2 + offset) = [c, s, -s, c]
+                chain=real(chain),
+                chain_value=real(np.ascontiguousarray(chain[..., :8])),
+                slot_index=index(slot_index.reshape(-1)),
+                n_slots=len(slot_index),
+                post_t=cplx(np.swapaxes(self._post, -1, -2)),
+                post_c=cplx(np.conj(self._post)),
+                # (encoding, diagonal | its conjugate, basis state, re | im) columns: exp(-i h) = cos(h) + i cos(h + pi/2)
+                enc_pair=real(
+                    np.repeat(
+                        np.repeat(self._enc_half.reshape(self.n_features, self.n_encodings, 1, dim), 2, 2), 2, -1
+                    ).reshape(self.n_features, -1)
+                ),
+                offset_pair=real(
+                    np.broadcast_to(
+                        np.array([[0.0, math.pi / 2], [0.0, -math.pi / 2]])[None, :, None, :], (self.n_encodings, 2, dim, 2)
+                    ).reshape(-1)
+                ),
+                enc_single=real(np.repeat(self._enc_half, 2, -1)),
+                offset_single=real(np.tile([0.0, math.pi / 2], self.n_encodings * dim)),
+                signs_real=real(np.repeat(self._obs, 2, 0)),  # (2 D, n_obs): the readout on the real view
+                signs_grad=real(2.0 * self._obs.T),
+                plan=self._layered_plan(),
+            )
         rt = dict(
             cdtype=cdtype,
             enc=real(self._enc_half),
@@ -287,6 +397,7 @@ class CircuitKernel:
             post_h=cplx(np.conj(np.swapaxes(self._post, -1, -2))),
             groups=groups,
             single=len(self.groups) == 1 and self.groups[0].blocks == list(range(self.n_blocks)),
+            layered=layered,
         )
         self._runtimes[key] = rt
         return rt
@@ -350,10 +461,124 @@ class CircuitKernel:
                 cache.append((self._kron(slots), before, unitary))
         return unitary, cache
 
+    @staticmethod
+    def _outer_tree(vectors: th.Tensor) -> th.Tensor:
+        """Outer product ``(..., 4**n)`` of ``(..., n, 4)`` vectors (vector 0 slowest), taken in pairs: two broadcast
+        products for four qubits; an odd one out joins at the end."""
+        m = vectors.shape[-2]
+        if m == 1:
+            return vectors[..., 0, :]
+        if m % 2:
+            left = CircuitKernel._outer_tree(vectors[..., :-1, :])
+            return (left.unsqueeze(-1) * vectors[..., -1, None, :]).flatten(-2)
+        pairs = (vectors[..., 0::2, :, None] * vectors[..., 1::2, None, :]).flatten(-2)
+        return CircuitKernel._outer_tree(pairs)
+
+    def _build_layered(self, lay: dict, weights: th.Tensor, save: bool):
+        """The layered form's dense steps, transposed and contiguous, ``(..., n_blocks, D, D)`` (the state is a row
+        vector: ``psi @ mt``); with ``save`` also the derivatives of the block unitaries (before ``post``) in every
+        angle, ``(..., n_blocks, n r, D * D)`` in the order of the weights, each flattened in the outer-product layout."""
+        lead = weights.shape[:-1]
+        w = (
+            weights.view(*lead, *lay["shape"])
+            if lay["identity"]
+            else weights[..., lay["flat_index"]].view(*lead, *lay["shape"])
+        )
+        vec = th.cos(th.add(lay["offset"], w.unsqueeze(-1), alpha=0.5))  # (..., nb, n, r, 4): [c, s, -s, c]
+        outer = vec[..., 0, :]
+        for j in range(1, vec.shape[-2]):
+            outer = (outer.unsqueeze(-1) * vec[..., j, None, :]).flatten(-2)  # (..., nb, n, 4**r)
+        matrix = lay["chain"] if save else lay["chain_value"]
+        chain = outer @ matrix if matrix.dim() == 2 else (outer.unsqueeze(-2) @ matrix).squeeze(-2)  # (..., nb, n, 8 (1 + r))
+        chain = th.view_as_complex(chain.view(*outer.shape[:-1], -1, 4, 2))  # (..., nb, n, 1 + r, 4): flat 2 x 2 factors
+        dim = self.dim
+        if save:
+            shape = chain.shape
+            factors = chain.flatten(-3, -2).index_select(-2, lay["slot_index"]).view(*shape[:-3], lay["n_slots"], shape[-3], 4)
+            flat = self._outer_tree(factors)  # (..., nb, 1 + n r, D * D)
+            value = flat[..., 0, :]
+        else:
+            value = self._outer_tree(chain[..., 0, :])
+        blocks_t = th.view_as_real(value).flatten(-2).index_select(-1, lay["to_matrix_t"])
+        mt = th.view_as_complex(blocks_t.view(*value.shape[:-1], dim, dim, 2)) @ lay["post_t"]
+        return (mt, flat[..., 1:, :]) if save else mt
+
+    def _layered_statevector(self, rt: dict, angles: th.Tensor, weights: th.Tensor, save: bool, mt: th.Tensor | None):
+        """Final state of the layered form; with ``save`` also what :meth:`_layered_backward` needs."""
+        lay = rt["layered"]
+        if save:
+            mt, d_blocks = self._build_layered(lay, weights, save=True)
+        elif mt is None:
+            mt = self._build_layered(lay, weights, save=False)
+        batch, dim = angles.shape[0], self.dim
+        if self.n_encodings:
+            if save:
+                ph = th.cos(th.addmm(lay["offset_pair"], angles, lay["enc_pair"]))
+                ph = th.view_as_complex(ph.view(batch, self.n_encodings, 2, dim, 2))
+                diags, diags_c = ph[:, :, 0].unbind(1), ph[:, :, 1].unbind(1)
+            else:
+                ph = th.cos(th.addmm(lay["offset_single"], angles, lay["enc_single"]))
+                diags = th.view_as_complex(ph.view(batch, self.n_encodings, dim, 2)).unbind(1)
+        dense = mt.unbind(-3)
+        start = rt["start"]
+        psi = None
+        ins = []
+        for e, v in lay["plan"]:
+            if e >= 0:
+                psi = diags[e] * (start if psi is None else psi)
+            elif psi is None:
+                psi = start.expand(batch, dim)
+            ins.append(psi)
+            psi = psi @ dense[v]
+        if not save:
+            return psi, None
+        return psi, (mt, d_blocks, diags_c if self.n_encodings else (), ins)
+
+    def _layered_backward(self, rt: dict, grad_out: th.Tensor, psi: th.Tensor, saved, weights: th.Tensor, need_angles: bool):
+        lay = rt["layered"]
+        mt, d_blocks, diags_c, ins = saved
+        g = (grad_out @ lay["signs_grad"]) * psi
+        dense_c = mt.mH.contiguous().unbind(-3)  # conj(U): the gradient is a row vector as well
+        plan = lay["plan"]
+        gys = [None] * self.n_blocks
+        gph = [None] * self.n_encodings
+        for pos in range(len(plan) - 1, -1, -1):
+            e, v = plan[pos]
+            gys[v] = g
+            if pos == 0 and not need_angles:
+                break
+            g = g @ dense_c[v]
+            if e >= 0:
+                if need_angles:
+                    gph[e] = (g.conj() * ins[pos]).imag
+                g = g * diags_c[e]
+        lead = psi.shape[:-2]
+        batch, dim = psi.shape[-2:]
+        ins_all = th.stack([x.expand_as(psi) for x in ins] if lead else ins, dim=-3).view(-1, batch, dim)
+        gys_all = th.stack(gys, dim=-3).view(-1, batch, dim)
+        g_blocks_t = th.bmm(ins_all.mH, gys_all).view(*lead, self.n_blocks, dim, dim) @ lay["post_c"]
+        g_outer = th.view_as_real(g_blocks_t).reshape(-1, 2 * dim * dim).index_select(-1, lay["to_outer_from_t"])
+        grad = th.bmm(th.view_as_real(d_blocks).reshape(g_outer.shape[0], d_blocks.shape[-2], -1), g_outer.unsqueeze(-1))
+        grad = grad.view(*weights.shape[:-1], -1)
+        if not lay["identity"]:
+            grad = th.zeros_like(weights).index_add_(-1, lay["flat_index"], grad)
+        grad_angles = None
+        if need_angles:
+            if self.n_encodings:
+                phase_grad = th.cat(gph, dim=-1)
+                if phase_grad.dim() > 2:
+                    phase_grad = phase_grad.sum(dim=tuple(range(phase_grad.dim() - 2)))
+                grad_angles = phase_grad @ rt["enc"].T
+            else:
+                grad_angles = th.zeros(batch, self.n_features, dtype=psi.real.dtype, device=psi.device)
+        return grad_angles, grad
+
     def unitaries(self, weights: th.Tensor, save: bool = False):
         """Dense steps ``(..., n_blocks, D, D)`` (block unitaries with the neighbouring Hadamards folded in) for
         flattened weights ``(..., n_weights)``; with ``save`` also the per-group caches of the backward pass."""
         rt = self._runtime(weights.dtype, weights.device)
+        if rt["layered"] is not None and not save:
+            return self._build_layered(rt["layered"], weights, save=False).mT  # a view of the contiguous transpose
         caches = []
         built = [None] * self.n_blocks
         for gi, group in enumerate(self.groups):
@@ -380,6 +605,8 @@ class CircuitKernel:
         if weights.shape[-1] != self.n_weights:
             raise ValueError(f"Expected weights of shape (..., {self.n_weights}), got {tuple(weights.shape)}")
         rt = self._runtime(weights.dtype, weights.device)
+        if rt["layered"] is not None:
+            return self._layered_statevector(rt, angles, weights, save, None if mats is None else mats.mT)
         if save:
             mats, caches = self.unitaries(weights, save=True)
         elif mats is None:
@@ -445,8 +672,10 @@ class CircuitKernel:
     def backward_pass(self, grad_out: th.Tensor, psi: th.Tensor, saved, weights: th.Tensor, need_angles: bool):
         """Gradients ``(angles, weights)`` from the output gradient ``(..., B, n_obs)`` and the forward's
         intermediates; leading dimensions are parameter sets (the angles' gradient is summed over them)."""
-        mats, diags, ins, outs, group_caches = saved
         rt = self._runtime(weights.dtype, weights.device)
+        if rt["layered"] is not None:
+            return self._layered_backward(rt, grad_out, psi, saved, weights, need_angles)
+        mats, diags, ins, outs, group_caches = saved
         batch = psi.shape[-2]
         g = (2.0 * (grad_out @ rt["signs"].T)) * psi
         gys = [None] * self.n_blocks
