@@ -258,29 +258,33 @@ class CircuitKernel:
 
     @staticmethod
     def _layered_chain(item: _RotationItem) -> np.ndarray:
-        """Real matrix ``(..., n, 4**r, 8 (1 + r))`` taking, per qubit, the outer product of the vectors
+        """Real matrix ``(..., n, 4**r, 8 (2 + r))`` taking, per qubit, the outer product of the vectors
         ``[c_j, s_j, -s_j, c_j]`` (``c_j, s_j = cos, sin(t_j / 2)``) of its ``r`` rotations (rotation 0 slowest) to
-        ``R_{r-1} ... R_0`` (with a folded Hadamard on the right) and its derivatives in each ``t_j``, as interleaved
-        2 x 2 complex entries. ``R_j = c_j I + s_j Q_j`` with ``Q_j = -i P_j``, ``dR_j/dt_j = (-s_j I + c_j Q_j) / 2``."""
+        the product ``F = R_{r-1} ... R_0`` (with a folded Hadamard on the right), its conjugate and the conjugates
+        of its derivatives in each ``t_j``, as interleaved 2 x 2 complex entries (the backward pass works with
+        conjugated gradients). ``R_j = c_j I + s_j Q_j`` with ``Q_j = -i P_j``, ``dR_j/dt_j = (-s_j I + c_j Q_j) / 2``."""
         n, depth = item.q.shape[:2]
         right = item.right if item.right is not None else np.eye(2)[None]
-        chain = np.zeros((len(right), n, 4**depth, 1 + depth, 2, 2), dtype=complex)
+        chain = np.zeros((len(right), n, 4**depth, 2 + depth, 2, 2), dtype=complex)
         for e in np.ndindex(*([4] * depth)):
             row = int(np.ravel_multi_index(e, [4] * depth))
             derivs = [j for j in range(depth) if e[j] >= 2]
             if len(derivs) > 1:
                 continue  # products of two derivative entries are never used
-            out = 0 if not derivs else 1 + derivs[0]
             for k in range(n):
                 term = np.eye(2, dtype=complex)
                 for j in range(depth):
                     factor = np.eye(2) if e[j] in (0, 2) else item.q[k, j]
                     term = (0.5 if e[j] >= 2 else 1.0) * factor @ term
-                chain[:, k, row, out] = term @ right
+                if derivs:
+                    chain[:, k, row, 2 + derivs[0]] = np.conj(term @ right)
+                else:
+                    chain[:, k, row, 0] = term @ right
+                    chain[:, k, row, 1] = np.conj(term @ right)
         flat = chain.reshape(*chain.shape[:3], -1)
         real = np.zeros((*flat.shape, 2))
         real[..., 0], real[..., 1] = flat.real, flat.imag
-        real = real.reshape(*flat.shape[:-1], -1)  # (nb, n, 4**r, 8 (1 + r))
+        real = real.reshape(*flat.shape[:-1], -1)  # (nb, n, 4**r, 8 (2 + r))
         return real[0] if item.right is None else real
 
     # ------------------------------------------------------------------ constants per dtype and device
@@ -338,20 +342,20 @@ class CircuitKernel:
             item = self.groups[0].items[0]
             chain = self._layered_chain(item)
             depth = item.q.shape[1]
-            # factor slot 0: the unitary; slot 1 + k r + j: its derivative in angle j of qubit k (chain output 1 + j on
-            # qubit k, the value 0 on the others)
-            outputs = np.zeros((1 + self.n_qubits * depth, self.n_qubits), dtype=np.int64)
+            # factor slot 0: the unitary (chain output 0 on every qubit); slot 1 + k r + j: the conjugate of its
+            # derivative in angle j of qubit k (output 2 + j on qubit k, the conjugate value 1 on the others)
+            outputs = np.ones((1 + self.n_qubits * depth, self.n_qubits), dtype=np.int64)
+            outputs[0] = 0
             for k in range(self.n_qubits):
-                outputs[1 + k * depth : 1 + (k + 1) * depth, k] = 1 + np.arange(depth)
-            slot_index = np.arange(self.n_qubits)[None, :] * (1 + depth) + outputs
+                outputs[1 + k * depth : 1 + (k + 1) * depth, k] = 2 + np.arange(depth)
+            slot_index = np.arange(self.n_qubits)[None, :] * (2 + depth) + outputs
             n, dim = self.n_qubits, self.dim
             # the Kronecker factors are multiplied as flat outer products, indexed (r_0, c_0, r_1, c_1, ...); gathers on
             # the interleaved real view turn that layout into the transposed matrix layout (c_0 ... c_{n-1},
-            # r_0 ... r_{n-1}) and a transposed gradient back
+            # r_0 ... r_{n-1}) and a gradient in the matrix layout back
             bits = np.arange(dim * dim).reshape([2] * (2 * n))
             to_matrix = bits.transpose([2 * k for k in range(n)] + [2 * k + 1 for k in range(n)]).reshape(-1)
             to_outer = bits.transpose([v for k in range(n) for v in (k, n + k)]).reshape(-1)
-            to_outer_t = (to_outer % dim) * dim + to_outer // dim  # the same entries read from the transposed matrix
             shared = chain.reshape(-1, *chain.shape[-2:])
             if np.allclose(shared, shared[:1]):  # the same rotations (and fold) on every qubit of every block
                 chain = shared[0]
@@ -361,7 +365,7 @@ class CircuitKernel:
                 # gathers (on the interleaved real view) turn that layout into the matrix layout (r_0 ... r_{n-1},
                 # c_0 ... c_{n-1}) and back
                 to_matrix_t=index(_real_gather(to_matrix.reshape(dim, dim).T)),
-                to_outer_from_t=index(_real_gather(to_outer_t)),
+                to_outer=index(_real_gather(to_outer)),
                 identity=np.array_equal(item.weight_index.reshape(-1), np.arange(self.n_weights)),  # a view, no gather
                 flat_index=index(item.weight_index.reshape(-1)),
                 offset=real([0.0, -math.pi / 2, math.pi / 2, 0.0]),  # cos(t/2 + offset) = [c, s, -s, c]
@@ -370,28 +374,18 @@ class CircuitKernel:
                 slot_index=index(slot_index.reshape(-1)),
                 n_slots=len(slot_index),
                 post_t=cplx(np.swapaxes(self._post, -1, -2)),
-                post_c=cplx(np.conj(self._post)),
-                # (encoding, diagonal | its conjugate, basis state, re | im) columns: exp(-i h) = cos(h) + i cos(h + pi/2)
-                enc_pair=real(
-                    np.repeat(
-                        np.repeat(self._enc_half.reshape(self.n_features, self.n_encodings, 1, dim), 2, 2), 2, -1
-                    ).reshape(self.n_features, -1)
-                ),
-                offset_pair=real(
-                    np.broadcast_to(
-                        np.array([[0.0, math.pi / 2], [0.0, -math.pi / 2]])[None, :, None, :], (self.n_encodings, 2, dim, 2)
-                    ).reshape(-1)
-                ),
+                # (basis state, re | im) columns per encoding: exp(-i h) = cos(h) + i cos(h + pi/2)
                 enc_single=real(np.repeat(self._enc_half, 2, -1)),
                 offset_single=real(np.tile([0.0, math.pi / 2], self.n_encodings * dim)),
-                signs_real=real(np.repeat(self._obs, 2, 0)),  # (2 D, n_obs): the readout on the real view
-                signs_grad=real(2.0 * self._obs.T),
+                # (n_obs, 2 D): the conjugated output gradient 2 (grad @ signs^T) conj(psi) on the real view
+                signs_grad=real(np.stack([2.0 * self._obs.T, -2.0 * self._obs.T], axis=-1).reshape(len(self._obs.T), -1)),
                 plan=self._layered_plan(),
             )
         rt = dict(
             cdtype=cdtype,
             enc=real(self._enc_half),
             signs=real(self._obs),
+            signs_real=real(np.repeat(self._obs, 2, 0)),  # (2 D, n_obs): the readout on the interleaved real view
             start=cplx(self._start),
             post=cplx(self._post),
             post_h=cplx(np.conj(np.swapaxes(self._post, -1, -2))),
@@ -465,32 +459,30 @@ class CircuitKernel:
     def _outer_tree(vectors: th.Tensor) -> th.Tensor:
         """Outer product ``(..., 4**n)`` of ``(..., n, 4)`` vectors (vector 0 slowest), taken in pairs: two broadcast
         products for four qubits; an odd one out joins at the end."""
-        m = vectors.shape[-2]
-        if m == 1:
-            return vectors[..., 0, :]
-        if m % 2:
-            left = CircuitKernel._outer_tree(vectors[..., :-1, :])
-            return (left.unsqueeze(-1) * vectors[..., -1, None, :]).flatten(-2)
-        pairs = (vectors[..., 0::2, :, None] * vectors[..., 1::2, None, :]).flatten(-2)
-        return CircuitKernel._outer_tree(pairs)
+        odd = []
+        while vectors.shape[-2] > 1:
+            if vectors.shape[-2] % 2:
+                odd.append(vectors[..., -1, :])
+                vectors = vectors[..., :-1, :]
+            vectors = (vectors[..., 0::2, :, None] * vectors[..., 1::2, None, :]).flatten(-2)
+        out = vectors[..., 0, :]
+        for last in reversed(odd):  # the odd ones out, in qubit order
+            out = (out[..., :, None] * last[..., None, :]).flatten(-2)
+        return out
 
     def _build_layered(self, lay: dict, weights: th.Tensor, save: bool):
         """The layered form's dense steps, transposed and contiguous, ``(..., n_blocks, D, D)`` (the state is a row
-        vector: ``psi @ mt``); with ``save`` also the derivatives of the block unitaries (before ``post``) in every
-        angle, ``(..., n_blocks, n r, D * D)`` in the order of the weights, each flattened in the outer-product layout."""
+        vector: ``psi @ mt``); with ``save`` also the conjugated derivatives of the block unitaries (before ``post``) in
+        every angle, ``(..., n_blocks, n r, D * D)`` in the order of the weights, flattened in the outer-product layout."""
         lead = weights.shape[:-1]
-        w = (
-            weights.view(*lead, *lay["shape"])
-            if lay["identity"]
-            else weights[..., lay["flat_index"]].view(*lead, *lay["shape"])
-        )
-        vec = th.cos(th.add(lay["offset"], w.unsqueeze(-1), alpha=0.5))  # (..., nb, n, r, 4): [c, s, -s, c]
+        w = weights if lay["identity"] else weights[..., lay["flat_index"]]
+        vec = th.cos(th.add(lay["offset"], w.view(*lead, *lay["shape"], 1), alpha=0.5))  # (..., nb, n, r, 4): [c, s, -s, c]
         outer = vec[..., 0, :]
         for j in range(1, vec.shape[-2]):
-            outer = (outer.unsqueeze(-1) * vec[..., j, None, :]).flatten(-2)  # (..., nb, n, 4**r)
+            outer = (outer[..., :, None] * vec[..., j, None, :]).flatten(-2)  # (..., nb, n, 4**r)
         matrix = lay["chain"] if save else lay["chain_value"]
-        chain = outer @ matrix if matrix.dim() == 2 else (outer.unsqueeze(-2) @ matrix).squeeze(-2)  # (..., nb, n, 8 (1 + r))
-        chain = th.view_as_complex(chain.view(*outer.shape[:-1], -1, 4, 2))  # (..., nb, n, 1 + r, 4): flat 2 x 2 factors
+        chain = outer @ matrix if matrix.dim() == 2 else (outer.unsqueeze(-2) @ matrix).squeeze(-2)  # (..., nb, n, 8 (2 + r))
+        chain = th.view_as_complex(chain.view(*outer.shape[:-1], -1, 4, 2))  # (..., nb, n, 2 + r, 4): flat 2 x 2 factors
         dim = self.dim
         if save:
             shape = chain.shape
@@ -499,8 +491,10 @@ class CircuitKernel:
             value = flat[..., 0, :]
         else:
             value = self._outer_tree(chain[..., 0, :])
-        blocks_t = th.view_as_real(value).flatten(-2).index_select(-1, lay["to_matrix_t"])
-        mt = th.view_as_complex(blocks_t.view(*value.shape[:-1], dim, dim, 2)) @ lay["post_t"]
+        blocks_t = th.view_as_complex(
+            th.view_as_real(value).flatten(-2).index_select(-1, lay["to_matrix_t"]).view(*value.shape[:-1], dim, dim, 2)
+        )
+        mt = th.bmm(blocks_t, lay["post_t"]) if blocks_t.dim() == 3 else blocks_t @ lay["post_t"]
         return (mt, flat[..., 1:, :]) if save else mt
 
     def _layered_statevector(self, rt: dict, angles: th.Tensor, weights: th.Tensor, save: bool, mt: th.Tensor | None):
@@ -511,14 +505,10 @@ class CircuitKernel:
         elif mt is None:
             mt = self._build_layered(lay, weights, save=False)
         batch, dim = angles.shape[0], self.dim
+        diags = ()
         if self.n_encodings:
-            if save:
-                ph = th.cos(th.addmm(lay["offset_pair"], angles, lay["enc_pair"]))
-                ph = th.view_as_complex(ph.view(batch, self.n_encodings, 2, dim, 2))
-                diags, diags_c = ph[:, :, 0].unbind(1), ph[:, :, 1].unbind(1)
-            else:
-                ph = th.cos(th.addmm(lay["offset_single"], angles, lay["enc_single"]))
-                diags = th.view_as_complex(ph.view(batch, self.n_encodings, dim, 2)).unbind(1)
+            ph = th.cos(th.addmm(lay["offset_single"], angles, lay["enc_single"]))
+            diags = th.view_as_complex(ph.view(batch, self.n_encodings, dim, 2)).unbind(1)
         dense = mt.unbind(-3)
         start = rt["start"]
         psi = None
@@ -532,32 +522,36 @@ class CircuitKernel:
             psi = psi @ dense[v]
         if not save:
             return psi, None
-        return psi, (mt, d_blocks, diags_c if self.n_encodings else (), ins)
+        return psi, (mt, d_blocks, diags, ins)
 
     def _layered_backward(self, rt: dict, grad_out: th.Tensor, psi: th.Tensor, saved, weights: th.Tensor, need_angles: bool):
+        """The layered form's backward pass with the conjugated state gradient ``h = conj(g)``: its recursion needs no
+        conjugate (``h <- (h @ U) * diag``), and ``conj(dL/dU) = sum_b h_b^T in_b`` is one batched product."""
         lay = rt["layered"]
-        mt, d_blocks, diags_c, ins = saved
-        g = (grad_out @ lay["signs_grad"]) * psi
-        dense_c = mt.mH.contiguous().unbind(-3)  # conj(U): the gradient is a row vector as well
+        mt, d_blocks, diags, ins = saved
+        lead = psi.shape[:-2]
+        batch, dim = psi.shape[-2:]
+        h = th.view_as_complex(th.view_as_real(psi) * (grad_out @ lay["signs_grad"]).view(*lead, batch, dim, 2))
+        dense = mt.mT.contiguous().unbind(-3)
         plan = lay["plan"]
-        gys = [None] * self.n_blocks
+        hys = [None] * self.n_blocks
         gph = [None] * self.n_encodings
         for pos in range(len(plan) - 1, -1, -1):
             e, v = plan[pos]
-            gys[v] = g
+            hys[v] = h
             if pos == 0 and not need_angles:
                 break
-            g = g @ dense_c[v]
+            h = h @ dense[v]
             if e >= 0:
                 if need_angles:
-                    gph[e] = (g.conj() * ins[pos]).imag
-                g = g * diags_c[e]
-        lead = psi.shape[:-2]
-        batch, dim = psi.shape[-2:]
+                    gph[e] = (h * ins[pos]).imag  # dL/dphase = Im(conj(g) * out)
+                h = h * diags[e]
         ins_all = th.stack([x.expand_as(psi) for x in ins] if lead else ins, dim=-3).view(-1, batch, dim)
-        gys_all = th.stack(gys, dim=-3).view(-1, batch, dim)
-        g_blocks_t = th.bmm(ins_all.mH, gys_all).view(*lead, self.n_blocks, dim, dim) @ lay["post_c"]
-        g_outer = th.view_as_real(g_blocks_t).reshape(-1, 2 * dim * dim).index_select(-1, lay["to_outer_from_t"])
+        hys_all = th.stack(hys, dim=-3).view(-1, batch, dim)
+        g_conj = th.bmm(hys_all.mT, ins_all).view(*lead, self.n_blocks, dim, dim)  # conj(dL/dU), summed over the batch
+        g_conj = th.bmm(lay["post_t"], g_conj) if g_conj.dim() == 3 else lay["post_t"] @ g_conj  # conj(dL/dK)
+        g_outer = th.view_as_real(g_conj).reshape(-1, 2 * dim * dim).index_select(-1, lay["to_outer"])
+        # dL/dt = Re sum(conj(g) dK/dt): the real inner product of conj(g) and the saved conj(dK/dt)
         grad = th.bmm(th.view_as_real(d_blocks).reshape(g_outer.shape[0], d_blocks.shape[-2], -1), g_outer.unsqueeze(-1))
         grad = grad.view(*weights.shape[:-1], -1)
         if not lay["identity"]:
@@ -632,6 +626,12 @@ class CircuitKernel:
             psi, _ = self.statevector(angles, weights, mats=mats)
             return th.view_as_real(psi).square().sum(-1)
 
+    def readout(self, psi: th.Tensor) -> th.Tensor:
+        """Expectation values ``(..., B, n_obs)`` of the observables in the state ``psi`` ``(..., B, D)``:
+        ``sum_b |psi_b|^2 sign_b``, on the interleaved real view."""
+        signs = self._runtime(psi.real.dtype, psi.device)["signs_real"]
+        return th.view_as_real(psi).flatten(-2).square() @ signs
+
     def signs(self, like: th.Tensor) -> th.Tensor:
         """``(D, n_obs)`` eigenvalues of the observables on the basis states."""
         return self._runtime(like.dtype, like.device)["signs"]
@@ -647,7 +647,8 @@ class CircuitKernel:
         if th.is_grad_enabled() and (angles.requires_grad or weights.requires_grad):
             return _ExactExpectation.apply(angles, weights, self)
         with th.no_grad():
-            return self.probabilities(angles, weights) @ self.signs(weights)
+            psi, _ = self.statevector(angles, weights)
+            return self.readout(psi)
 
     # ------------------------------------------------------------------ backward
     def _group_backward(self, rt: dict, gi: int, cache: list, unitary: th.Tensor, grad_u: th.Tensor, grad_w: th.Tensor):
@@ -718,7 +719,7 @@ class _ExactExpectation(th.autograd.Function):
         ctx.kernel = kernel
         ctx.saved = saved
         ctx.save_for_backward(psi, weights)
-        return th.view_as_real(psi).square().sum(-1) @ kernel.signs(weights)
+        return kernel.readout(psi)
 
     @staticmethod
     def backward(ctx, grad_out):
