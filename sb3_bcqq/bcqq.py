@@ -20,6 +20,7 @@ from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedul
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_bcqq.data.buffers import arrays_to_tensors, check_spaces, validate_buffer
+from sb3_bcqq.optim import FusedAdamStep
 from sb3_bcqq.policies import BCQQPolicy, MlpNetwork, MlpPolicy, VQCNetwork, VQCPolicy, allowed_actions, constrained_argmax
 from sb3_bcqq.quantum.estimators import spsa_directions
 from sb3_bcqq.quantum.vqc import joint_forward
@@ -399,8 +400,16 @@ class BCQQ(OffPolicyAlgorithm):
             onehot = F.one_hot(actions, q_values.shape[1]).to(q_values.dtype)
             policy.q_net.backward_from(q_inputs, self._q_loss_grad(q_taken, target, onehot))
             policy.generator.backward_from(g_inputs, self._generator_loss_grad(logits, onehot))
-        policy.optimizer.step()
+        self._optimizer_step()
         return q_taken, target, logits, actions, mask
+
+    def _optimizer_step(self) -> None:
+        """``policy.optimizer.step()``, through :class:`~sb3_bcqq.optim.FusedAdamStep` (the same update, without most
+        of ``Adam.step``'s Python overhead)."""
+        stepper = self.__dict__.get("_fused_step")
+        if stepper is None or stepper.optimizer is not self.policy.optimizer:
+            stepper = self._fused_step = FusedAdamStep(self.policy.optimizer)
+        stepper.step()
 
     def _step_kind(self) -> str:
         """``"analytic"``, ``"joint"`` or ``"autograd"``: the path of :meth:`train`. The structural checks (network
@@ -463,7 +472,7 @@ class BCQQ(OffPolicyAlgorithm):
             self._set_spsa_grad(policy.q_net, self._q_loss(q_perturbed.gather(2, index)[..., 0], target), q_dirs)
         if g_spsa:
             self._set_spsa_grad(policy.generator, self._generator_loss(g_perturbed, actions), g_dirs)
-        policy.optimizer.step()
+        self._optimizer_step()
         return q_taken.detach(), target, logits.detach(), actions, mask
 
     def train(self, gradient_steps: int, batch_size: int = 32) -> None:
@@ -582,6 +591,7 @@ class BCQQ(OffPolicyAlgorithm):
             "_frozen_directions",
             "_last_batch",
             "_step_kind_cache",
+            "_fused_step",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

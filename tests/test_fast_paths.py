@@ -1,5 +1,6 @@
 """The training step's fast paths give the plain paths' results: the MLP policy's hand-written backward (against
-autograd) and the VQC policy's one-call evaluation of its three circuits (against one call per network)."""
+autograd), the VQC policy's one-call evaluation of its three circuits (against one call per network) and the
+optimizer step (:class:`FusedAdamStep` against ``Adam.step``, bit for bit)."""
 
 import copy
 
@@ -9,6 +10,7 @@ import torch as th
 from torch import nn
 
 from sb3_bcqq import BCQQ
+from sb3_bcqq.optim import FusedAdamStep
 from sb3_bcqq.policies import MlpNetwork
 
 
@@ -124,3 +126,72 @@ def test_step_path_is_chosen_per_learn_call_and_follows_estimator_changes(cartpo
     mlp._analytic_mlp_backward = False
     mlp.learn(2, log_interval=0)
     assert mlp._step_kind() == "autograd"
+
+
+def _adam_runs(make_optimizer, steps=25, between=None):
+    """Parameters after ``steps`` updates with ``optimizer.step()`` and with :class:`FusedAdamStep` from one start."""
+    results = []
+    for fast in (False, True):
+        th.manual_seed(0)
+        net = nn.Sequential(nn.Linear(3, 8), nn.ReLU(), nn.Linear(8, 2))
+        opt = make_optimizer(net)
+        stepper = FusedAdamStep(opt)
+        gen = th.Generator().manual_seed(1)
+        for i in range(steps):
+            x = th.randn(16, 3, generator=gen)
+            opt.zero_grad(set_to_none=i % 2 == 0)  # fresh and reused gradient tensors
+            net(x).square().mean().backward()
+            stepper.step() if fast else opt.step()
+            if between is not None:
+                between(i, opt)
+        results.append((net, opt, stepper))
+    return results
+
+
+@pytest.mark.parametrize(
+    "make_optimizer",
+    [
+        lambda net: th.optim.Adam(net.parameters(), lr=1e-2, fused=True),
+        lambda net: th.optim.Adam(net.parameters(), lr=1e-2, fused=True, amsgrad=True, weight_decay=0.01, eps=1e-6),
+        lambda net: th.optim.Adam(
+            [dict(params=net[0].parameters()), dict(params=net[2].parameters(), lr=0.1, betas=(0.8, 0.99))],
+            lr=1e-2,
+            fused=True,
+        ),
+    ],
+)
+def test_fused_adam_step_equals_adam_step(make_optimizer):
+    def schedule(i, opt):  # SB3 sets the learning rate in the param groups before every train() call
+        for group in opt.param_groups:
+            group["lr"] *= 0.97
+
+    (slow, slow_opt, _), (fast, fast_opt, stepper) = _adam_runs(make_optimizer, between=schedule)
+    assert stepper._plan is not None  # the shortcut ran
+    for a, b in zip(slow.parameters(), fast.parameters(), strict=True):
+        assert th.equal(a, b)
+    for a, b in zip(slow_opt.state.values(), fast_opt.state.values(), strict=True):
+        assert all(th.equal(a[key], b[key]) for key in a)
+
+
+def test_fused_adam_step_falls_back_and_follows_state_changes():
+    calls = []
+
+    def with_hook(net):
+        opt = th.optim.Adam(net.parameters(), lr=1e-2, fused=True)
+        opt.register_step_post_hook(lambda *args: calls.append(1))
+        return opt
+
+    (slow, _, _), (fast, _, stepper) = _adam_runs(with_hook, steps=5)
+    assert len(calls) == 10 and stepper._plan is None  # hooks run: the shortcut stays out of the way
+    (slow, _, _), (fast, _, stepper) = _adam_runs(lambda net: th.optim.SGD(net.parameters(), lr=0.1), steps=5)
+    assert stepper._plan is None and all(th.equal(a, b) for a, b in zip(slow.parameters(), fast.parameters(), strict=True))
+    saved = {}
+
+    def reload(i, opt):  # a state loaded in the middle of training is used, not the collected one
+        if i == 9:
+            saved["state"] = copy.deepcopy(opt.state_dict())
+        if i == 14:
+            opt.load_state_dict(saved["state"])
+
+    (slow, _, _), (fast, _, _) = _adam_runs(lambda net: th.optim.Adam(net.parameters(), lr=1e-2, fused=True), between=reload)
+    assert all(th.equal(a, b) for a, b in zip(slow.parameters(), fast.parameters(), strict=True))

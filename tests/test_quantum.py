@@ -90,6 +90,29 @@ def test_layered_fast_path_matches_reference_beyond_the_paper_circuit():
     assert not CircuitKernel(Circuit(n_qubits=1, gates=split, observables=((0,),), n_weights=1, n_features=0))._layered
 
 
+def test_idle_weights_get_exactly_zero_gradient():
+    circuit = build_circuit(4, 5, 2, "cyclic")
+    idle = circuit.idle_weights()
+    assert idle == (33, 35, 37, 39)  # the last layer's Rz angles: weights[4, k, 1]
+    rng = np.random.default_rng(3)
+    w, a = rng.uniform(0, 2 * np.pi, 40), rng.normal(size=(5, 4))
+    jac = np.stack([ref.jacobians(circuit, w, a[b])[0] for b in range(5)])  # (B, n_obs, n_weights), dense reference
+    assert np.abs(jac[..., list(idle)]).max() < 1e-12 and np.abs(np.delete(jac, idle, axis=-1)).max(axis=(0, 1)).min() > 0
+    wt = th.tensor(w, dtype=th.float32, requires_grad=True)
+    CircuitKernel(circuit).expectations(th.tensor(a, dtype=th.float32), wt).sum().backward()
+    assert (wt.grad[list(idle)] == 0).all() and (np.delete(wt.grad.numpy(), idle) != 0).all()
+    # not idle: an rz followed on its qubit by a non-diagonal gate, or a weight that a live gate reads as well
+    gates = (
+        Gate("rz", (0,), weight=0),
+        Gate("h", (0,)),
+        Gate("rz", (1,), weight=1),
+        Gate("rx", (1,), weight=1),
+        Gate("rz", (0,), weight=2),
+        Gate("cz", (0, 1)),
+    )
+    assert Circuit(n_qubits=2, gates=gates, observables=((0, 1),), n_weights=3, n_features=0).idle_weights() == (2,)
+
+
 def test_paper_configuration_has_42_parameters_and_the_paper_readout():
     vqc = VQC()
     assert sum(p.numel() for p in vqc.parameters()) == 42

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 ROTATIONS = ("rx", "ry", "rz")
 FIXED_GATES = ("cz", "cx", "swap", "h", "x", "z")
+DIAGONAL_GATES = ("rz", "z", "cz")  # diagonal in the computational basis: they commute with a Z-string readout
 ENCODINGS = ("cyclic", "standard", "none")
 ENTANGLEMENTS = ("chain", "ring")
 
@@ -82,6 +83,22 @@ class Circuit:
         for obs in self.observables:
             if len(obs) == 0 or len(set(obs)) != len(obs) or any(not 0 <= w < self.n_qubits for w in obs):
                 raise ValueError(f"Observable {obs} must name distinct wires in 0..{self.n_qubits - 1}")
+
+    def idle_weights(self) -> tuple[int, ...]:
+        """The weights the expectation values cannot depend on: those read only by ``rz`` gates that are followed, on
+        their qubit, by diagonal gates only (``rz``, ``z``, ``cz``), which commute with the Z-string readout (in the
+        paper's circuit: the last layer's Rz angles, 4 of 40). Their exact gradient is 0; a computed one would be
+        round-off, which Adam's normalised step turns into moves of up to the learning rate."""
+        idle = {}
+        for i, gate in enumerate(self.gates):
+            if gate.weight is None:
+                continue
+            k = gate.wires[0]
+            commutes = gate.name == "rz" and all(
+                later.name in DIAGONAL_GATES for later in self.gates[i + 1 :] if k in later.wires
+            )
+            idle[gate.weight] = idle.get(gate.weight, True) and commutes
+        return tuple(sorted(w for w, flag in idle.items() if flag))
 
     def feature_map(self) -> list[dict[int, int]]:
         """For each encoding block, the map ``qubit -> feature`` it uploads (the re-uploading pattern)."""

@@ -116,6 +116,7 @@ class CircuitKernel:
 
     def __init__(self, circuit: Circuit):  # noqa: C901  (one compilation pass, kept in one place)
         self.circuit = circuit
+        self.idle_weights = circuit.idle_weights()  # their gradient is set to exactly 0
         n = circuit.n_qubits
         self.n_qubits = n
         self.dim = dim = 2**n
@@ -386,6 +387,7 @@ class CircuitKernel:
             enc=real(self._enc_half),
             signs=real(self._obs),
             signs_real=real(np.repeat(self._obs, 2, 0)),  # (2 D, n_obs): the readout on the interleaved real view
+            idle=index(self.idle_weights) if self.idle_weights else None,
             start=cplx(self._start),
             post=cplx(self._post),
             post_h=cplx(np.conj(np.swapaxes(self._post, -1, -2))),
@@ -675,7 +677,14 @@ class CircuitKernel:
         intermediates; leading dimensions are parameter sets (the angles' gradient is summed over them)."""
         rt = self._runtime(weights.dtype, weights.device)
         if rt["layered"] is not None:
-            return self._layered_backward(rt, grad_out, psi, saved, weights, need_angles)
+            grad_angles, grad_w = self._layered_backward(rt, grad_out, psi, saved, weights, need_angles)
+        else:
+            grad_angles, grad_w = self._general_backward(rt, grad_out, psi, saved, weights, need_angles)
+        if rt["idle"] is not None:
+            grad_w = grad_w.index_fill(-1, rt["idle"], 0.0)  # exactly 0, not round-off (Circuit.idle_weights)
+        return grad_angles, grad_w
+
+    def _general_backward(self, rt: dict, grad_out: th.Tensor, psi: th.Tensor, saved, weights: th.Tensor, need_angles: bool):
         mats, diags, ins, outs, group_caches = saved
         batch = psi.shape[-2]
         g = (2.0 * (grad_out @ rt["signs"].T)) * psi
