@@ -11,6 +11,7 @@ from stable_baselines3.common.callbacks import (
     EveryNTimesteps,
     StopTrainingOnRewardThreshold,
 )
+from stable_baselines3.common.monitor import Monitor
 
 from sb3_bcqq import BCQQ, collect_transitions
 from sb3_bcqq.bcqq import bcq_target
@@ -130,7 +131,7 @@ def test_callbacks(cartpole_buffer, tmp_path):
         return True
 
     eval_cb = EvalCallback(
-        gym.make("CartPole-v1"),
+        Monitor(gym.make("CartPole-v1")),
         callback_on_new_best=StopTrainingOnRewardThreshold(reward_threshold=0.0),
         n_eval_episodes=2,
         eval_freq=10,
