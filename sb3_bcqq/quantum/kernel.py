@@ -12,9 +12,17 @@ The circuit is compiled into two kinds of steps acting on a ``(batch, 2**n)`` co
 
 The backward pass is written by hand (adjoint method): the gradient of each block unitary is reduced over the batch
 in one contraction, and each rotation angle's gradient is its inner product with the derivative of the block
-unitary. The forward pass builds those derivatives alongside the unitaries, all in one go: the Kronecker product of
-the per-qubit factors in which one factor is replaced by its derivative (``dR(t)/dt = R(t + pi) / 2``), one slot per
-angle, so that the whole backward is a fixed handful of batched ops.
+unitary, built in the forward pass alongside the unitary (``dR(t)/dt = R(t + pi) / 2``, one Kronecker slot per
+angle), so that the whole backward is a fixed handful of batched ops.
+
+Circuits in the *layered form* (every variational block one run of rotations, then fixed gates: the paper's
+``Ry Rz`` + CZ chain) take a shorter path with the same results, since at batch 32 the cost is the number of torch
+calls, not arithmetic. Per qubit the product of a block's rotations and all its angle derivatives are linear in the
+outer product of the vectors ``[cos, sin, -sin, cos](t / 2)`` of its angles: one real matrix product gives them all.
+The Kronecker factors are multiplied as flat outer products (two products for four qubits) and reordered by one
+gather; the dense steps are kept transposed and contiguous for the row-vector state; the backward runs on the
+conjugated state gradient, which needs no conjugation anywhere. Weights the readout cannot depend on (an ``Rz``
+followed only by diagonal gates, :meth:`~sb3_bcqq.quantum.circuit.Circuit.idle_weights`) get an exact zero gradient.
 
 Trainable weights may carry leading batch dimensions (``(P, n_weights)``): the kernel then evaluates ``P`` parameter
 sets on the same inputs in one call, forward and backward (parameter-shift and SPSA evaluate their shifted sets this
