@@ -249,9 +249,9 @@ def test_dtypes_batched_weights_and_defaults():
     assert psi.dtype == th.complex64
     double = VQC().double()
     assert double(x.double()).dtype == th.float64
-    stack = th.rand(3, 40)
+    stack = th.rand(20, 40)  # 100 block unitaries in one call: built in the matrix layout (one set: by a gather)
     batched = vqc.kernel.expectations(x, stack)
-    for p in range(3):
+    for p in range(20):
         th.testing.assert_close(batched[p], vqc.kernel.expectations(x, stack[p]))
     with pytest.raises(ValueError, match="encoding"):
         VQC(encoding="diagonal")

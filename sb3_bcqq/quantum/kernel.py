@@ -359,9 +359,9 @@ class CircuitKernel:
                 outputs[1 + k * depth : 1 + (k + 1) * depth, k] = 2 + np.arange(depth)
             slot_index = np.arange(self.n_qubits)[None, :] * (2 + depth) + outputs
             n, dim = self.n_qubits, self.dim
-            # the Kronecker factors are multiplied as flat outer products, indexed (r_0, c_0, r_1, c_1, ...); gathers on
-            # the interleaved real view turn that layout into the transposed matrix layout (c_0 ... c_{n-1},
-            # r_0 ... r_{n-1}) and a gradient in the matrix layout back
+            # Kronecker factors are multiplied as flat outer products (4x cheaper than in the matrix layout), indexed
+            # (r_0, c_0, r_1, c_1, ...); gathers on the interleaved real view turn that layout into the transposed
+            # matrix layout (c_0 ... c_{n-1}, r_0 ... r_{n-1}) and bring a gradient, a matrix, into it
             bits = np.arange(dim * dim).reshape([2] * (2 * n))
             to_matrix = bits.transpose([2 * k for k in range(n)] + [2 * k + 1 for k in range(n)]).reshape(-1)
             to_outer = bits.transpose([v for k in range(n) for v in (k, n + k)]).reshape(-1)
@@ -370,9 +370,6 @@ class CircuitKernel:
                 chain = shared[0]
             layered = dict(
                 shape=item.weight_index.shape,  # (n_blocks, n, r)
-                # the Kronecker factors are multiplied as flat outer products, indexed (r_0, c_0, r_1, c_1, ...); these
-                # gathers (on the interleaved real view) turn that layout into the matrix layout (r_0 ... r_{n-1},
-                # c_0 ... c_{n-1}) and back
                 to_matrix_t=index(_real_gather(to_matrix.reshape(dim, dim).T)),
                 to_outer=index(_real_gather(to_outer)),
                 identity=np.array_equal(item.weight_index.reshape(-1), np.arange(self.n_weights)),  # a view, no gather
@@ -480,10 +477,29 @@ class CircuitKernel:
             out = (out[..., :, None] * last[..., None, :]).flatten(-2)
         return out
 
-    def _build_layered(self, lay: dict, weights: th.Tensor, save: bool):
+    @staticmethod
+    def _kron_tree(factors: th.Tensor) -> th.Tensor:
+        """Kronecker product ``(..., 2**n, 2**n)`` of ``(..., n, 2, 2)`` matrices (qubit 0 most significant), taken in
+        pairs; an odd one out joins at the end."""
+        odd = []
+        while factors.shape[-3] > 1:
+            if factors.shape[-3] % 2:
+                odd.append(factors[..., -1, :, :])
+                factors = factors[..., :-1, :, :]
+            m, d = factors.shape[-3], factors.shape[-1]
+            pairs = factors[..., 0::2, :, None, :, None] * factors[..., 1::2, None, :, None, :]
+            factors = pairs.reshape(*factors.shape[:-3], m // 2, d * d, d * d)
+        out = factors[..., 0, :, :]
+        for last in reversed(odd):
+            size = out.shape[-1] * last.shape[-1]
+            out = (out[..., :, None, :, None] * last[..., None, :, None, :]).reshape(*out.shape[:-2], size, size)
+        return out
+
+    def _build_layered(self, lay: dict, weights: th.Tensor, save: bool, with_post: bool = True):
         """The layered form's dense steps, transposed and contiguous, ``(..., n_blocks, D, D)`` (the state is a row
-        vector: ``psi @ mt``); with ``save`` also the conjugated derivatives of the block unitaries (before ``post``) in
-        every angle, ``(..., n_blocks, n r, D * D)`` in the order of the weights, flattened in the outer-product layout."""
+        vector: ``psi @ mt``; without ``with_post`` the block unitaries alone, before the fixed gates and Hadamards
+        that follow them); with ``save`` also the conjugated derivatives of the block unitaries in every angle,
+        ``(..., n_blocks, n r, D * D)`` in the order of the weights, flattened in the outer-product layout."""
         lead = weights.shape[:-1]
         w = weights if lay["identity"] else weights[..., lay["flat_index"]]
         vec = th.cos(th.add(lay["offset"], w.view(*lead, *lay["shape"], 1), alpha=0.5))  # (..., nb, n, r, 4): [c, s, -s, c]
@@ -499,21 +515,28 @@ class CircuitKernel:
             factors = chain.flatten(-3, -2).index_select(-2, lay["slot_index"]).view(*shape[:-3], lay["n_slots"], shape[-3], 4)
             flat = self._outer_tree(factors)  # (..., nb, 1 + n r, D * D)
             value = flat[..., 0, :]
-        else:
-            value = self._outer_tree(chain[..., 0, :])
-        blocks_t = th.view_as_complex(
-            th.view_as_real(value).flatten(-2).index_select(-1, lay["to_matrix_t"]).view(*value.shape[:-1], dim, dim, 2)
-        )
-        mt = th.bmm(blocks_t, lay["post_t"]) if blocks_t.dim() == 3 else blocks_t @ lay["post_t"]
+        if save or not lead:  # one parameter set: the gather is cheaper (measured: 118 against 141 us per build)
+            value = value if save else self._outer_tree(chain[..., 0, :])
+            blocks_t = th.view_as_real(value).flatten(-2).index_select(-1, lay["to_matrix_t"])
+            blocks_t = th.view_as_complex(blocks_t.view(*value.shape[:-1], dim, dim, 2))
+        else:  # several sets (parameter-shift, SPSA): the gather's cost per element outgrows the product's (10-20%)
+            blocks_t = self._kron_tree(chain[..., 0, :].view(*chain.shape[:-2], 2, 2).mT)  # K^T = kron of the F_k^T
+        mt = blocks_t
+        if with_post:
+            mt = th.bmm(blocks_t, lay["post_t"]) if blocks_t.dim() == 3 else blocks_t @ lay["post_t"]
         return (mt, flat[..., 1:, :]) if save else mt
 
     def _layered_statevector(self, rt: dict, angles: th.Tensor, weights: th.Tensor, save: bool, mt: th.Tensor | None):
         """Final state of the layered form; with ``save`` also what :meth:`_layered_backward` needs."""
         lay = rt["layered"]
+        post = None
         if save:
             mt, d_blocks = self._build_layered(lay, weights, save=True)
         elif mt is None:
-            mt = self._build_layered(lay, weights, save=False)
+            # several parameter sets (SPSA, parameter-shift): the fixed matrix after each block acts on the state,
+            # one product for all sets, instead of on every set's unitary (a broadcast copy and P products)
+            post = lay["post_t"].unbind(0) if weights.dim() > 1 else None
+            mt = self._build_layered(lay, weights, save=False, with_post=post is None)
         batch, dim = angles.shape[0], self.dim
         diags = ()
         if self.n_encodings:
@@ -530,6 +553,8 @@ class CircuitKernel:
                 psi = start.expand(batch, dim)
             ins.append(psi)
             psi = psi @ dense[v]
+            if post is not None:
+                psi = psi @ post[v]
         if not save:
             return psi, None
         return psi, (mt, d_blocks, diags, ins)
