@@ -14,8 +14,10 @@ agent plays 10 seeded episodes (seeds 1000..1009) and the mean is recorded.
 steps on 50 transitions and within 7,000 on 25, but on 100 transitions (learning rate 0.001) only after 11,000 and
 14,500 steps in two of three runs (measured, see README), so the last quarter of 30,000 steps shows whether each
 agent holds the policy; the paper does not state its budget. The README's figure uses ``--steps 60000 --eval-every
-1000 --quantum-lr 50=0.001``: the classical nets are still improving at 30,000 steps, and the quantum agent drifts
-at the paper's 0.01 on 50 transitions. ``--output-lr-scale`` gives the VQC's output weights (its value scale) their
+1000 --quantum-lr 50=0.001 --amsgrad``: the classical nets are still improving at 30,000 steps, the quantum agent
+drifts at the paper's 0.01 on 50 transitions, and with plain Adam also at 0.001 (its normalised step keeps moving the
+output weights, the Q-value scale, by about the learning rate per step long after the policy is learnt); AMSGrad,
+the optimizer of the paper's authors' code, holds it. ``--output-lr-scale`` gives the VQC's output weights their
 own learning rate.
 
 Output: ``evaluations.csv`` (every evaluation), ``runs.csv`` (one row per run: final mean, mean over the last
@@ -87,7 +89,7 @@ def run_one(
             learning_rate=CLASSICAL_LR,
             seed=seed,
             device="cpu",
-            policy_kwargs=dict(net_arch=AGENTS[agent]["arch"]),
+            policy_kwargs=dict(net_arch=AGENTS[agent]["arch"], optimizer_kwargs=dict(amsgrad=amsgrad)),
         )
     name = f"{agent}_n{n}_s{seed}"
     rows = []
@@ -215,7 +217,7 @@ def main() -> None:
     parser.add_argument(
         "--amsgrad",
         action="store_true",
-        help="the VQC's Adam uses AMSGrad (as the paper's authors' code does); the step then shrinks with the largest "
+        help="every agent's Adam uses AMSGrad (as the paper's authors' code does): the step then shrinks with the largest "
         "gradient seen instead of following the current one",
     )
     parser.add_argument("--workers", type=int, default=1)
