@@ -495,10 +495,9 @@ class CircuitKernel:
             out = (out[..., :, None, :, None] * last[..., None, :, None, :]).reshape(*out.shape[:-2], size, size)
         return out
 
-    def _build_layered(self, lay: dict, weights: th.Tensor, save: bool, with_post: bool = True):
+    def _build_layered(self, lay: dict, weights: th.Tensor, save: bool):
         """The layered form's dense steps, transposed and contiguous, ``(..., n_blocks, D, D)`` (the state is a row
-        vector: ``psi @ mt``; without ``with_post`` the block unitaries alone, before the fixed gates and Hadamards
-        that follow them); with ``save`` also the conjugated derivatives of the block unitaries in every angle,
+        vector: ``psi @ mt``); with ``save`` also the conjugated derivatives of the block unitaries in every angle,
         ``(..., n_blocks, n r, D * D)`` in the order of the weights, flattened in the outer-product layout."""
         lead = weights.shape[:-1]
         w = weights if lay["identity"] else weights[..., lay["flat_index"]]
@@ -515,34 +514,55 @@ class CircuitKernel:
             factors = chain.flatten(-3, -2).index_select(-2, lay["slot_index"]).view(*shape[:-3], lay["n_slots"], shape[-3], 4)
             flat = self._outer_tree(factors)  # (..., nb, 1 + n r, D * D)
             value = flat[..., 0, :]
-        if save or not lead:  # one parameter set: the gather is cheaper (measured: 118 against 141 us per build)
-            value = value if save else self._outer_tree(chain[..., 0, :])
-            blocks_t = th.view_as_real(value).flatten(-2).index_select(-1, lay["to_matrix_t"])
-            blocks_t = th.view_as_complex(blocks_t.view(*value.shape[:-1], dim, dim, 2))
-        else:  # several sets (parameter-shift, SPSA): the gather's cost per element outgrows the product's (10-20%)
-            blocks_t = self._kron_tree(chain[..., 0, :].view(*chain.shape[:-2], 2, 2).mT)  # K^T = kron of the F_k^T
-        mt = blocks_t
-        if with_post:
-            mt = th.bmm(blocks_t, lay["post_t"]) if blocks_t.dim() == 3 else blocks_t @ lay["post_t"]
+        else:
+            value = self._outer_tree(chain[..., 0, :])
+        blocks_t = th.view_as_real(value).flatten(-2).index_select(-1, lay["to_matrix_t"])
+        blocks_t = th.view_as_complex(blocks_t.view(*value.shape[:-1], dim, dim, 2))
+        mt = th.bmm(blocks_t, lay["post_t"]) if blocks_t.dim() == 3 else blocks_t @ lay["post_t"]
         return (mt, flat[..., 1:, :]) if save else mt
+
+    def _build_layered_sets(self, lay: dict, weights: th.Tensor) -> th.Tensor:
+        """The dense steps of several parameter sets ``(..., n_weights)`` without derivatives (parameter-shift, SPSA),
+        block-major: ``(n_blocks, ..., D, D)``, transposed and contiguous. Laid out by block, each block's fixed
+        matrix multiplies all sets in one large product, and the Kronecker factors are multiplied in the matrix
+        layout (at many sets the gather's cost per element outgrows the broadcast product's)."""
+        lead = weights.shape[:-1]
+        nb, n, r = lay["shape"]
+        sets = lead.numel()
+        w = weights if lay["identity"] else weights[..., lay["flat_index"]]
+        w = w.reshape(sets, nb, n, r).transpose(0, 1).contiguous()  # (nb, S, n, r)
+        vec = th.cos(th.add(lay["offset"], w.unsqueeze(-1), alpha=0.5))  # (nb, S, n, r, 4)
+        outer = vec[..., 0, :]
+        for j in range(1, r):
+            outer = (outer[..., :, None] * vec[..., j, None, :]).flatten(-2)  # (nb, S, n, 4**r)
+        matrix = lay["chain_value"]
+        if matrix.dim() == 2:
+            chain = outer @ matrix
+        else:  # per block and qubit: (nb, n, 4**r, 8) against (nb, S, n, 1, 4**r)
+            chain = (outer.unsqueeze(-2) @ matrix.unsqueeze(1)).squeeze(-2)
+        factors = th.view_as_complex(chain.view(nb, sets, n, 2, 2, 2)).mT  # F_k^T: kron of the F_k^T is K^T
+        blocks_t = self._kron_tree(factors)  # (nb, S, D, D)
+        dim = self.dim
+        mt = th.bmm(blocks_t.reshape(nb, sets * dim, dim), lay["post_t"])
+        return mt.view(nb, *lead, dim, dim)
 
     def _layered_statevector(self, rt: dict, angles: th.Tensor, weights: th.Tensor, save: bool, mt: th.Tensor | None):
         """Final state of the layered form; with ``save`` also what :meth:`_layered_backward` needs."""
         lay = rt["layered"]
-        post = None
         if save:
             mt, d_blocks = self._build_layered(lay, weights, save=True)
-        elif mt is None:
-            # several parameter sets (SPSA, parameter-shift): the fixed matrix after each block acts on the state,
-            # one product for all sets, instead of on every set's unitary (a broadcast copy and P products)
-            post = lay["post_t"].unbind(0) if weights.dim() > 1 else None
-            mt = self._build_layered(lay, weights, save=False, with_post=post is None)
+            dense = mt.unbind(-3)
+        elif mt is not None:
+            dense = mt.unbind(-3)
+        elif weights.dim() > 1:
+            dense = self._build_layered_sets(lay, weights).unbind(0)
+        else:
+            dense = self._build_layered(lay, weights, save=False).unbind(-3)
         batch, dim = angles.shape[0], self.dim
         diags = ()
         if self.n_encodings:
             ph = th.cos(th.addmm(lay["offset_single"], angles, lay["enc_single"]))
             diags = th.view_as_complex(ph.view(batch, self.n_encodings, dim, 2)).unbind(1)
-        dense = mt.unbind(-3)
         start = rt["start"]
         psi = None
         ins = []
@@ -553,8 +573,6 @@ class CircuitKernel:
                 psi = start.expand(batch, dim)
             ins.append(psi)
             psi = psi @ dense[v]
-            if post is not None:
-                psi = psi @ post[v]
         if not save:
             return psi, None
         return psi, (mt, d_blocks, diags, ins)
@@ -606,8 +624,10 @@ class CircuitKernel:
         """Dense steps ``(..., n_blocks, D, D)`` (block unitaries with the neighbouring Hadamards folded in) for
         flattened weights ``(..., n_weights)``; with ``save`` also the per-group caches of the backward pass."""
         rt = self._runtime(weights.dtype, weights.device)
-        if rt["layered"] is not None and not save:
-            return self._build_layered(rt["layered"], weights, save=False).mT  # a view of the contiguous transpose
+        if rt["layered"] is not None and not save:  # views of contiguous transposes
+            if weights.dim() > 1:
+                return self._build_layered_sets(rt["layered"], weights).movedim(0, -3).mT
+            return self._build_layered(rt["layered"], weights, save=False).mT
         caches = []
         built = [None] * self.n_blocks
         for gi, group in enumerate(self.groups):
