@@ -609,16 +609,7 @@ class CircuitKernel:
         grad = grad.view(*weights.shape[:-1], -1)
         if not lay["identity"]:
             grad = th.zeros_like(weights).index_add_(-1, lay["flat_index"], grad)
-        grad_angles = None
-        if need_angles:
-            if self.n_encodings:
-                phase_grad = th.cat(gph, dim=-1)
-                if phase_grad.dim() > 2:
-                    phase_grad = phase_grad.sum(dim=tuple(range(phase_grad.dim() - 2)))
-                grad_angles = phase_grad @ rt["enc"].T
-            else:
-                grad_angles = th.zeros(batch, self.n_features, dtype=psi.real.dtype, device=psi.device)
-        return grad_angles, grad
+        return self._angle_gradient(rt, gph, psi) if need_angles else None, grad
 
     def unitaries(self, weights: th.Tensor, save: bool = False):
         """Dense steps ``(..., n_blocks, D, D)`` (block unitaries with the neighbouring Hadamards folded in) for
@@ -737,9 +728,18 @@ class CircuitKernel:
             grad_w = grad_w.index_fill(-1, rt["idle"], 0.0)  # exactly 0, not round-off (Circuit.idle_weights)
         return grad_angles, grad_w
 
+    def _angle_gradient(self, rt: dict, phase_grads: list, psi: th.Tensor) -> th.Tensor:
+        """The input angles' gradient ``(B, n_features)`` from each encoding's phase gradient ``(..., B, D)`` (the
+        phase of encoding ``e`` is ``angles @ enc``), summed over leading parameter-set dimensions."""
+        if not self.n_encodings:
+            return th.zeros(psi.shape[-2], self.n_features, dtype=psi.real.dtype, device=psi.device)
+        phase_grad = th.cat(phase_grads, dim=-1)
+        if phase_grad.dim() > 2:
+            phase_grad = phase_grad.sum(dim=tuple(range(phase_grad.dim() - 2)))
+        return phase_grad @ rt["enc"].T
+
     def _general_backward(self, rt: dict, grad_out: th.Tensor, psi: th.Tensor, saved, weights: th.Tensor, need_angles: bool):
         mats, diags, ins, outs, group_caches = saved
-        batch = psi.shape[-2]
         g = (2.0 * (grad_out @ rt["signs"].T)) * psi
         gys = [None] * self.n_blocks
         gph = [None] * self.n_encodings
@@ -749,21 +749,13 @@ class CircuitKernel:
             kind, i = self.steps[pos]
             if kind == "diag":
                 if need_angles:
-                    gph[i] = 0.5 * (g.conj() * outs[i]).imag
+                    gph[i] = (g.conj() * outs[i]).imag  # dL/dphase
                 g = g * diags_c[i]
             else:
                 gys[i] = g
                 if pos > 0:
                     g = g @ mats_c[i]
-        grad_angles = None
-        if need_angles:
-            if self.n_encodings:
-                phase_grad = th.cat(gph, dim=-1)
-                if phase_grad.dim() > 2:
-                    phase_grad = phase_grad.sum(dim=tuple(range(phase_grad.dim() - 2)))
-                grad_angles = 2.0 * (phase_grad @ rt["enc"].T)  # enc holds half the phases
-            else:
-                grad_angles = th.zeros(batch, self.n_features, dtype=psi.real.dtype, device=psi.device)
+        grad_angles = self._angle_gradient(rt, gph, psi) if need_angles else None
         g_mats = th.stack(gys, dim=-3).mT @ th.stack(ins, dim=-3).conj()  # (..., n_blocks, D, D), summed over the batch
         g_blocks = rt["post_h"] @ g_mats
         grad_w = th.zeros_like(weights)
