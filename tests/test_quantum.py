@@ -85,6 +85,28 @@ def test_layered_fast_path_matches_reference_beyond_the_paper_circuit():
     assert CircuitKernel(circuit)._layered and CircuitKernel(build_circuit(4, 5, 2, "cyclic"))._layered
     _check_against_reference(circuit)
     _check_against_reference(circuit, seed=1, sets=2)
+    # several parameter sets without gradient (parameter-shift, SPSA) are built block-major: the same values
+    no_encoding = Circuit(  # one block, no Hadamard folded in: the per-qubit chain has no block dimension
+        n_qubits=2,
+        gates=(
+            Gate("ry", (0,), weight=0),
+            Gate("rx", (0,), weight=1),
+            Gate("rz", (1,), weight=2),
+            Gate("rx", (1,), weight=3),
+            Gate("cz", (0, 1)),
+        ),
+        observables=((0,), (0, 1)),
+        n_weights=4,
+        n_features=0,
+    )
+    for c in (circuit, no_encoding):
+        kernel = CircuitKernel(c)
+        assert kernel._layered
+        sets = th.rand(5, c.n_weights, dtype=th.float64) * 6
+        x = th.rand(4, c.n_features, dtype=th.float64)
+        batched = kernel.expectations(x, sets)
+        for p in range(5):
+            th.testing.assert_close(batched[p], kernel.expectations(x, sets[p]), rtol=0, atol=1e-12)
     # a fixed gate between rotations leaves the layered form: the general path (tested above) runs
     split = (Gate("ry", (0,), weight=0), Gate("x", (0,)), Gate("ry", (0,), weight=0))
     assert not CircuitKernel(Circuit(n_qubits=1, gates=split, observables=((0,),), n_weights=1, n_features=0))._layered

@@ -495,19 +495,25 @@ class CircuitKernel:
             out = (out[..., :, None, :, None] * last[..., None, :, None, :]).reshape(*out.shape[:-2], size, size)
         return out
 
+    @staticmethod
+    def _chain_products(lay: dict, angles: th.Tensor, matrix: th.Tensor) -> th.Tensor:
+        """Per qubit the real chain outputs ``(..., n, 8 k)`` (:meth:`_layered_chain`) for the angles ``(..., n, r, 1)``
+        of its rotations: the outer product of their ``[c, s, -s, c]`` vectors times ``matrix`` (2-d when shared,
+        else broadcast against ``(..., n, 4**r, 8 k)``)."""
+        vec = th.cos(th.add(lay["offset"], angles, alpha=0.5))  # (..., n, r, 4): [c, s, -s, c]
+        outer = vec[..., 0, :]
+        for j in range(1, vec.shape[-2]):
+            outer = (outer[..., :, None] * vec[..., j, None, :]).flatten(-2)  # (..., n, 4**r)
+        return outer @ matrix if matrix.dim() == 2 else (outer.unsqueeze(-2) @ matrix).squeeze(-2)
+
     def _build_layered(self, lay: dict, weights: th.Tensor, save: bool):
         """The layered form's dense steps, transposed and contiguous, ``(..., n_blocks, D, D)`` (the state is a row
         vector: ``psi @ mt``); with ``save`` also the conjugated derivatives of the block unitaries in every angle,
         ``(..., n_blocks, n r, D * D)`` in the order of the weights, flattened in the outer-product layout."""
         lead = weights.shape[:-1]
         w = weights if lay["identity"] else weights[..., lay["flat_index"]]
-        vec = th.cos(th.add(lay["offset"], w.view(*lead, *lay["shape"], 1), alpha=0.5))  # (..., nb, n, r, 4): [c, s, -s, c]
-        outer = vec[..., 0, :]
-        for j in range(1, vec.shape[-2]):
-            outer = (outer[..., :, None] * vec[..., j, None, :]).flatten(-2)  # (..., nb, n, 4**r)
-        matrix = lay["chain"] if save else lay["chain_value"]
-        chain = outer @ matrix if matrix.dim() == 2 else (outer.unsqueeze(-2) @ matrix).squeeze(-2)  # (..., nb, n, 8 (2 + r))
-        chain = th.view_as_complex(chain.view(*outer.shape[:-1], -1, 4, 2))  # (..., nb, n, 2 + r, 4): flat 2 x 2 factors
+        chain = self._chain_products(lay, w.view(*lead, *lay["shape"], 1), lay["chain"] if save else lay["chain_value"])
+        chain = th.view_as_complex(chain.view(*chain.shape[:-1], -1, 4, 2))  # (..., nb, n, 2 + r, 4): flat 2 x 2 factors
         dim = self.dim
         if save:
             shape = chain.shape
@@ -530,16 +536,11 @@ class CircuitKernel:
         nb, n, r = lay["shape"]
         sets = lead.numel()
         w = weights if lay["identity"] else weights[..., lay["flat_index"]]
-        w = w.reshape(sets, nb, n, r).transpose(0, 1).contiguous()  # (nb, S, n, r)
-        vec = th.cos(th.add(lay["offset"], w.unsqueeze(-1), alpha=0.5))  # (nb, S, n, r, 4)
-        outer = vec[..., 0, :]
-        for j in range(1, r):
-            outer = (outer[..., :, None] * vec[..., j, None, :]).flatten(-2)  # (nb, S, n, 4**r)
+        w = w.reshape(sets, nb, n, r, 1).transpose(0, 1).contiguous()  # (nb, S, n, r, 1)
         matrix = lay["chain_value"]
-        if matrix.dim() == 2:
-            chain = outer @ matrix
-        else:  # per block and qubit: (nb, n, 4**r, 8) against (nb, S, n, 1, 4**r)
-            chain = (outer.unsqueeze(-2) @ matrix.unsqueeze(1)).squeeze(-2)
+        if matrix.dim() == 4:  # per block (nb, n, 4**r, 8): broadcast over the sets
+            matrix = matrix.unsqueeze(1)
+        chain = self._chain_products(lay, w, matrix)  # (nb, S, n, 8)
         factors = th.view_as_complex(chain.view(nb, sets, n, 2, 2, 2)).mT  # F_k^T: kron of the F_k^T is K^T
         blocks_t = self._kron_tree(factors)  # (nb, S, D, D)
         dim = self.dim
