@@ -17,12 +17,14 @@ angle), so that the whole backward is a fixed handful of batched ops.
 
 Circuits in the *layered form* (every variational block one run of rotations, then fixed gates: the paper's
 ``Ry Rz`` + CZ chain) take a shorter path with the same results, since at batch 32 the cost is the number of torch
-calls, not arithmetic. Per qubit the product of a block's rotations and all its angle derivatives are linear in the
-outer product of the vectors ``[cos, sin, -sin, cos](t / 2)`` of its angles: one real matrix product gives them all.
-The Kronecker factors are multiplied as flat outer products (two products for four qubits) and reordered by one
-gather; the dense steps are kept transposed and contiguous for the row-vector state; the backward runs on the
-conjugated state gradient, which needs no conjugation anywhere. Weights the readout cannot depend on (an ``Rz``
-followed only by diagonal gates, :meth:`~sb3_bcqq.quantum.circuit.Circuit.idle_weights`) get an exact zero gradient.
+calls, not arithmetic. The qubits are taken in pairs (one by one for an odd count): a pair's Kronecker factor and
+its derivatives in the pair's angles are linear in ``cos`` and ``sin`` of the signed half-angle sums
+``(t_0 +- t_1 +- ...) / 2``, so one ``addmm`` + ``cos`` gives every block's features and one product per output gives
+``U^T`` (each pair's entries spread over the full matrix, then one elementwise product) and the pairs' derivative
+factors. The backward needs no derivative of ``U``: each angle's gradient is a bilinear form of the gradient of ``U``
+with two saved factors. The backward runs on the conjugated state gradient, which needs no conjugation anywhere.
+Weights the readout cannot depend on (an ``Rz`` followed only by diagonal gates,
+:meth:`~sb3_bcqq.quantum.circuit.Circuit.idle_weights`) get an exact zero gradient.
 
 Trainable weights may carry leading batch dimensions (``(P, n_weights)``): the kernel then evaluates ``P`` parameter
 sets on the same inputs in one call, forward and backward (parameter-shift and SPSA evaluate their shifted sets this
@@ -31,6 +33,8 @@ way; BCQQ its Q-network, generator and target network). The cost of a call is mo
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 
 import numpy as np
@@ -266,35 +270,105 @@ class CircuitKernel:
         return plan
 
     @staticmethod
-    def _layered_chain(item: _RotationItem) -> np.ndarray:
-        """Real matrix ``(..., n, 4**r, 8 (2 + r))`` taking, per qubit, the outer product of the vectors
-        ``[c_j, s_j, -s_j, c_j]`` (``c_j, s_j = cos, sin(t_j / 2)``) of its ``r`` rotations (rotation 0 slowest) to
-        the product ``F = R_{r-1} ... R_0`` (with a folded Hadamard on the right), its conjugate and the conjugates
-        of its derivatives in each ``t_j``, as interleaved 2 x 2 complex entries (the backward pass works with
-        conjugated gradients). ``R_j = c_j I + s_j Q_j`` with ``Q_j = -i P_j``, ``dR_j/dt_j = (-s_j I + c_j Q_j) / 2``."""
+    def _group_size(n_qubits: int) -> int:
+        """Qubits per group of the layered form: pairs when they divide the register, else single qubits."""
+        return 2 if n_qubits % 2 == 0 else 1
+
+    def _layered_chain(self, item: _RotationItem) -> dict:
+        """The layered form's constants: per group of ``g`` consecutive qubits (:meth:`_group_size`), the linear maps
+        from trigonometric features of its ``m = g r`` angles to its Kronecker factor ``V = F_0 (x) ... (x) F_{g-1}``
+        (``F_k = R_{r-1} ... R_0``, a folded Hadamard on the right) and to its derivatives.
+
+        A product of one ``cos`` or ``sin`` of every half angle is a sum of ``cos`` and ``sin`` of signed half-angle
+        sums, so ``V`` and its derivatives are linear in the ``2**m`` features ``cos(t A + offset)``: ``A`` holds the
+        half-sums ``(t_0 +- t_1 +- ...) / 2`` twice, ``offset`` is 0 (``cos``) or ``-pi/2`` (``sin``). The maps are
+        fitted exactly (least squares on random angles, residual checked) once per distinct group, and laid out as
+        real matrices (interleaved re, im) whose outputs are ready to multiply:
+
+        * ``feat_map`` ``(n_weights, G, nb, 2**m)``, ``feat_offset``: the weights to every group's feature arguments
+          (the weights' order and sharing folded in);
+        * ``value`` ``(G, [nb,] 2**m, 2 d**2)``: ``V^T`` in the matrix layout (``d = 2**g``), whose Kronecker product
+          over the groups is ``U^T``; with few qubits ``value_wide`` ``(G, [nb,] 2**m, 2 D**2)``: each group's
+          entries spread over ``U^T`` (its product over the groups, elementwise, is ``U^T``);
+        * ``slots`` ``(G, [nb,] 2**m, n_slots 2 d**2)``: for every derivative slot (an angle, in the weights' order)
+          the group's factor of ``dU/dt`` (a Kronecker product): ``dV/dt`` on the angle's group, ``V`` on the
+          others, in the outer layout ``(r_0, c_0, r_1, c_1, ...)``."""
         n, depth = item.q.shape[:2]
-        right = item.right if item.right is not None else np.eye(2)[None]
-        chain = np.zeros((len(right), n, 4**depth, 2 + depth, 2, 2), dtype=complex)
-        for e in np.ndindex(*([4] * depth)):
-            row = int(np.ravel_multi_index(e, [4] * depth))
-            derivs = [j for j in range(depth) if e[j] >= 2]
-            if len(derivs) > 1:
-                continue  # products of two derivative entries are never used
-            for k in range(n):
-                term = np.eye(2, dtype=complex)
-                for j in range(depth):
-                    factor = np.eye(2) if e[j] in (0, 2) else item.q[k, j]
-                    term = (0.5 if e[j] >= 2 else 1.0) * factor @ term
-                if derivs:
-                    chain[:, k, row, 2 + derivs[0]] = np.conj(term @ right)
-                else:
-                    chain[:, k, row, 0] = term @ right
-                    chain[:, k, row, 1] = np.conj(term @ right)
-        flat = chain.reshape(*chain.shape[:3], -1)
-        real = np.zeros((*flat.shape, 2))
-        real[..., 0], real[..., 1] = flat.real, flat.imag
-        real = real.reshape(*flat.shape[:-1], -1)  # (nb, n, 4**r, 8 (2 + r))
-        return real[0] if item.right is None else real
+        size = self._group_size(n)
+        m, groups, gdim = size * depth, n // size, 2**size
+        signs = np.array([(1, *s) for s in itertools.product((1.0, -1.0), repeat=m - 1)]).reshape(-1, m).T
+        angle_map = np.concatenate([0.5 * signs, 0.5 * signs], axis=1)  # (m, 2**m)
+        n_feat = angle_map.shape[1]
+        offset = np.concatenate([np.zeros(n_feat // 2), np.full(n_feat // 2, -math.pi / 2)])
+        rights = item.right if item.right is not None else np.eye(2)[None]
+        samples = np.random.default_rng(0).uniform(-2 * math.pi, 2 * math.pi, (4 * n_feat, m))
+        features = np.cos(samples @ angle_map + offset)
+        eye = np.eye(2)
+
+        def factor(k: int, t: np.ndarray, deriv: int, right: np.ndarray) -> np.ndarray:
+            out = right
+            for j in range(depth):
+                c, s = math.cos(t[j] / 2), math.sin(t[j] / 2)
+                out = (0.5 * (-s * eye + c * item.q[k, j]) if j == deriv else c * eye + s * item.q[k, j]) @ out
+            return out
+
+        def outer(mats: list) -> np.ndarray:
+            return functools.reduce(np.multiply.outer, [a.reshape(-1) for a in mats]).reshape(-1)
+
+        fits: dict = {}
+
+        def fit(i: int, right: np.ndarray) -> np.ndarray:
+            """``(2**m, 2 + m, d**2)`` complex: ``V^T`` (matrix layout), ``V`` and ``dV/dt_a`` (outer layout)."""
+            qubits = range(i * size, (i + 1) * size)
+            key = (right.tobytes(), item.q[i * size : (i + 1) * size].tobytes())
+            if key not in fits:
+                rows = []
+                for t in samples.reshape(-1, size, depth):
+                    fs = [factor(k, t[kl], -1, right) for kl, k in enumerate(qubits)]
+                    out = [functools.reduce(np.kron, fs).T.reshape(-1), outer(fs)]
+                    for kl, k in enumerate(qubits):
+                        for j in range(depth):
+                            out.append(outer([factor(k, t[kl], j, right) if x == kl else f for x, f in enumerate(fs)]))
+                    rows.append(np.concatenate(out))
+                target = np.array(rows)
+                solved = np.linalg.lstsq(features.astype(complex), target, rcond=None)[0]
+                if np.abs(features @ solved - target).max() > 1e-10:
+                    raise RuntimeError("The layered form's chain fit is not exact; please report this as a bug")
+                fits[key] = solved.reshape(n_feat, 2 + m, gdim * gdim)
+            return fits[key]
+
+        chain = np.stack([np.stack([fit(i, right) for right in rights]) for i in range(groups)])  # (G, nb', F, 2+m, d*d)
+        if np.allclose(chain, chain[:, :1]):
+            chain = chain[:, 0]  # the same on every block: (G, F, 2 + m, d*d)
+        # the derivative slots' operands: the derivative (output 2 + a) on the slot's group, else V (output 1)
+        which = np.ones((groups, groups * m), dtype=np.int64)
+        for i in range(groups):
+            which[i, i * m : (i + 1) * m] = 2 + np.arange(m)
+        slots = np.stack([chain[i][..., which[i], :] for i in range(groups)])  # (G, [nb,] F, n_slots, d*d)
+        # U^T[c, r] = prod_i V_i^T[c_i, r_i] (c_i, r_i: group i's bits of the column and row indices)
+        dim = 2**n
+        bits = (np.arange(dim)[:, None] >> (n - 1 - np.arange(n))[None, :]) & 1  # (D, n), qubit 0 most significant
+        gbits = bits.reshape(dim, groups, size) @ (2 ** np.arange(size)[::-1])  # (D, G): group i's part of an index
+        wide = np.stack(
+            [chain[i][..., 0, (gbits[:, None, i] * gdim + gbits[None, :, i]).reshape(-1)] for i in range(groups)]
+        )  # (G, [nb,] F, D * D): entry (c, r) of U^T
+        # the weights to the feature arguments of each (group, block): angle a of group i in block b is weight
+        # weight_index[b, i g + a // r, a % r]
+        nb = item.weight_index.shape[0]
+        feat_map = np.zeros((self.n_weights, groups, nb, n_feat))
+        for b in range(nb):
+            for i in range(groups):
+                for a, wi in enumerate(item.weight_index[b, i * size : (i + 1) * size].reshape(-1)):
+                    feat_map[wi, i, b] += angle_map[a]
+        interleave = lambda c: np.stack([c.real, c.imag], axis=-1).reshape(*c.shape[:-1], -1)  # noqa: E731
+        return dict(
+            feat_map=feat_map.reshape(self.n_weights, -1),
+            feat_offset=np.tile(offset, groups * nb),
+            value=interleave(chain[..., 0, :]),
+            value_wide=interleave(wide) if groups > 1 and dim * dim * groups * n_feat <= 2**16 else None,
+            slots=interleave(slots).reshape(*slots.shape[:-2], -1),
+            groups=(groups, m, gdim, n_feat),
+        )
 
     # ------------------------------------------------------------------ constants per dtype and device
     def _runtime(self, dtype: th.dtype, device: th.device) -> dict:
@@ -307,8 +381,9 @@ class CircuitKernel:
         if rt is not None:
             return rt
         cdtype = th.complex128 if dtype == th.float64 else th.complex64
-        real = lambda a: th.as_tensor(np.array(a, dtype=np.float64), dtype=dtype, device=device)  # noqa: E731
-        cplx = lambda a: th.as_tensor(np.asarray(a, dtype=np.complex128), dtype=cdtype, device=device)  # noqa: E731
+        # contiguous copies: a transposed constant makes every product with it slower
+        real = lambda a: th.as_tensor(np.array(a, dtype=np.float64), dtype=dtype, device=device).contiguous()  # noqa: E731
+        cplx = lambda a: th.as_tensor(np.array(a, dtype=np.complex128), dtype=cdtype, device=device).contiguous()  # noqa: E731
         index = lambda a: th.as_tensor(np.asarray(a, dtype=np.int64), device=device)  # noqa: E731
         rot90 = np.array([[0.0, 1.0], [-1.0, 0.0]])  # [c, s] @ rot90 = [-s, c]: R(t + pi) = 2 dR/dt, so that
         # [c, s] @ (0.5 rot90 @ basis) is dR/dt
@@ -349,36 +424,24 @@ class CircuitKernel:
         layered = None
         if self._layered:
             item = self.groups[0].items[0]
-            chain = self._layered_chain(item)
-            depth = item.q.shape[1]
-            # factor slot 0: the unitary (chain output 0 on every qubit); slot 1 + k r + j: the conjugate of its
-            # derivative in angle j of qubit k (output 2 + j on qubit k, the conjugate value 1 on the others)
-            outputs = np.ones((1 + self.n_qubits * depth, self.n_qubits), dtype=np.int64)
-            outputs[0] = 0
-            for k in range(self.n_qubits):
-                outputs[1 + k * depth : 1 + (k + 1) * depth, k] = 2 + np.arange(depth)
-            slot_index = np.arange(self.n_qubits)[None, :] * (2 + depth) + outputs
             n, dim = self.n_qubits, self.dim
-            # Kronecker factors are multiplied as flat outer products (4x cheaper than in the matrix layout), indexed
-            # (r_0, c_0, r_1, c_1, ...); gathers on the interleaved real view turn that layout into the transposed
-            # matrix layout (c_0 ... c_{n-1}, r_0 ... r_{n-1}) and bring a gradient, a matrix, into it
+            consts = self._layered_chain(item)
+            # the derivatives are multiplied as flat outer products, indexed (r_0, c_0, r_1, c_1, ...): one gather on
+            # the interleaved real view brings a gradient, a matrix, into that layout
             bits = np.arange(dim * dim).reshape([2] * (2 * n))
-            to_matrix = bits.transpose([2 * k for k in range(n)] + [2 * k + 1 for k in range(n)]).reshape(-1)
             to_outer = bits.transpose([v for k in range(n) for v in (k, n + k)]).reshape(-1)
-            shared = chain.reshape(-1, *chain.shape[-2:])
-            if np.allclose(shared, shared[:1]):  # the same rotations (and fold) on every qubit of every block
-                chain = shared[0]
             layered = dict(
                 shape=item.weight_index.shape,  # (n_blocks, n, r)
-                to_matrix_t=index(_real_gather(to_matrix.reshape(dim, dim).T)),
+                groups=consts["groups"],  # number of groups, angles per group, group dimension, features per group
+                n_slots=item.weight_index[0].size,
                 to_outer=index(_real_gather(to_outer)),
                 identity=np.array_equal(item.weight_index.reshape(-1), np.arange(self.n_weights)),  # a view, no gather
                 flat_index=index(item.weight_index.reshape(-1)),
-                offset=real([0.0, -math.pi / 2, math.pi / 2, 0.0]),  # cos(t/2 + offset) = [c, s, -s, c]
-                chain=real(chain),
-                chain_value=real(np.ascontiguousarray(chain[..., :8])),
-                slot_index=index(slot_index.reshape(-1)),
-                n_slots=len(slot_index),
+                feat_map=real(consts["feat_map"]),
+                feat_offset=real(consts["feat_offset"]),
+                value=real(consts["value"]),
+                value_wide=None if consts["value_wide"] is None else real(consts["value_wide"]),
+                slots=real(consts["slots"]),
                 post_t=cplx(np.swapaxes(self._post, -1, -2)),
                 # (basis state, re | im) columns per encoding: exp(-i h) = cos(h) + i cos(h + pi/2)
                 enc_single=real(np.repeat(self._enc_half, 2, -1)),
@@ -463,102 +526,78 @@ class CircuitKernel:
         return unitary, cache
 
     @staticmethod
-    def _outer_tree(vectors: th.Tensor) -> th.Tensor:
-        """Outer product ``(..., 4**n)`` of ``(..., n, 4)`` vectors (vector 0 slowest), taken in pairs: two broadcast
-        products for four qubits; an odd one out joins at the end."""
-        odd = []
-        while vectors.shape[-2] > 1:
-            if vectors.shape[-2] % 2:
-                odd.append(vectors[..., -1, :])
-                vectors = vectors[..., :-1, :]
-            vectors = (vectors[..., 0::2, :, None] * vectors[..., 1::2, None, :]).flatten(-2)
-        out = vectors[..., 0, :]
-        for last in reversed(odd):  # the odd ones out, in qubit order
-            out = (out[..., :, None] * last[..., None, :]).flatten(-2)
+    def _kron_pieces(pieces: th.Tensor) -> th.Tensor:
+        """Kronecker product ``(..., D, D)`` of the matrices ``(G, ..., d, d)`` along the leading dimension (piece 0
+        most significant)."""
+        first, *rest = pieces.unbind(0)
+        out = first
+        for p in rest:
+            a, b = out.shape[-1], p.shape[-1]
+            lead = out.shape[:-2]
+            out = (out.reshape(*lead, a, 1, a, 1) * p.reshape(*lead, 1, b, 1, b)).view(*lead, a * b, a * b)
         return out
 
     @staticmethod
-    def _kron_tree(factors: th.Tensor) -> th.Tensor:
-        """Kronecker product ``(..., 2**n, 2**n)`` of ``(..., n, 2, 2)`` matrices (qubit 0 most significant), taken in
-        pairs; an odd one out joins at the end."""
-        odd = []
-        while factors.shape[-3] > 1:
-            if factors.shape[-3] % 2:
-                odd.append(factors[..., -1, :, :])
-                factors = factors[..., :-1, :, :]
-            m, d = factors.shape[-3], factors.shape[-1]
-            pairs = factors[..., 0::2, :, None, :, None] * factors[..., 1::2, None, :, None, :]
-            factors = pairs.reshape(*factors.shape[:-3], m // 2, d * d, d * d)
-        out = factors[..., 0, :, :]
-        for last in reversed(odd):
-            size = out.shape[-1] * last.shape[-1]
-            out = (out[..., :, None, :, None] * last[..., None, :, None, :]).reshape(*out.shape[:-2], size, size)
+    def _outer_pieces(pieces: th.Tensor) -> th.Tensor:
+        """Flat outer product ``(..., k**G)`` of the vectors ``(G, ..., k)`` along the leading dimension (piece 0
+        slowest)."""
+        first, *rest = pieces.unbind(0)
+        out = first
+        for p in rest:
+            out = (out.unsqueeze(-1) * p.unsqueeze(-2)).flatten(-2)
         return out
 
     @staticmethod
-    def _chain_products(lay: dict, angles: th.Tensor, matrix: th.Tensor) -> th.Tensor:
-        """Per qubit the real chain outputs ``(..., n, 8 k)`` (:meth:`_layered_chain`) for the angles ``(..., n, r, 1)``
-        of its rotations: the outer product of their ``[c, s, -s, c]`` vectors times ``matrix`` (2-d when shared,
-        else broadcast against ``(..., n, 4**r, 8 k)``)."""
-        vec = th.cos(th.add(lay["offset"], angles, alpha=0.5))  # (..., n, r, 4): [c, s, -s, c]
-        outer = vec[..., 0, :]
-        for j in range(1, vec.shape[-2]):
-            outer = (outer[..., :, None] * vec[..., j, None, :]).flatten(-2)  # (..., n, 4**r)
-        return outer @ matrix if matrix.dim() == 2 else (outer.unsqueeze(-2) @ matrix).squeeze(-2)
+    def _apply_chain(feats: th.Tensor, matrix: th.Tensor, nb: int) -> th.Tensor:
+        """The chain outputs ``(G, nb S, k)`` (block-major) of the features ``(G, nb S, F)`` for a chain matrix shared
+        by the blocks ``(G, F, k)`` or per block ``(G, nb, F, k)``."""
+        if matrix.dim() == 3:
+            return th.bmm(feats, matrix)
+        groups, rows, n_feat = feats.shape
+        return (feats.view(groups, nb, rows // nb, n_feat) @ matrix).view(groups, rows, -1)
 
-    def _build_layered(self, lay: dict, weights: th.Tensor, save: bool):
-        """The layered form's dense steps, transposed and contiguous, ``(..., n_blocks, D, D)`` (the state is a row
-        vector: ``psi @ mt``); with ``save`` also the conjugated derivatives of the block unitaries in every angle,
-        ``(..., n_blocks, n r, D * D)`` in the order of the weights, flattened in the outer-product layout."""
+    def _build_layered(self, lay: dict, weights: th.Tensor, save: bool = False, wide: bool = True):
+        """The layered form's dense steps for weights ``(..., n_weights)``, block-major, transposed and contiguous
+        (the state is a row vector: ``psi @ mt[v]``): ``(n_blocks, ..., D, D)``; with ``save`` also the slot
+        operands of the derivatives (:meth:`_layered_chain`), ``(G, n_blocks S, n r, d**2)``. ``wide``: build ``U^T``
+        from the spread-out group entries (one elementwise product, best for a few parameter sets) where available,
+        else as a Kronecker product of the groups' factors (far less arithmetic for many sets). Written for few
+        torch calls: at batch 32 each costs more than its arithmetic."""
         lead = weights.shape[:-1]
-        w = weights if lay["identity"] else weights[..., lay["flat_index"]]
-        chain = self._chain_products(lay, w.view(*lead, *lay["shape"], 1), lay["chain"] if save else lay["chain_value"])
-        chain = th.view_as_complex(chain.view(*chain.shape[:-1], -1, 4, 2))  # (..., nb, n, 2 + r, 4): flat 2 x 2 factors
-        dim = self.dim
-        if save:
-            shape = chain.shape
-            factors = chain.flatten(-3, -2).index_select(-2, lay["slot_index"]).view(*shape[:-3], lay["n_slots"], shape[-3], 4)
-            flat = self._outer_tree(factors)  # (..., nb, 1 + n r, D * D)
-            value = flat[..., 0, :]
-        else:
-            value = self._outer_tree(chain[..., 0, :])
-        blocks_t = th.view_as_real(value).flatten(-2).index_select(-1, lay["to_matrix_t"])
-        blocks_t = th.view_as_complex(blocks_t.view(*value.shape[:-1], dim, dim, 2))
-        mt = th.bmm(blocks_t, lay["post_t"]) if blocks_t.dim() == 3 else blocks_t @ lay["post_t"]
-        return (mt, flat[..., 1:, :]) if save else mt
-
-    def _build_layered_sets(self, lay: dict, weights: th.Tensor) -> th.Tensor:
-        """The dense steps of several parameter sets ``(..., n_weights)`` without derivatives (parameter-shift, SPSA),
-        block-major: ``(n_blocks, ..., D, D)``, transposed and contiguous. Laid out by block, each block's fixed
-        matrix multiplies all sets in one large product, and the Kronecker factors are multiplied in the matrix
-        layout (at many sets the gather's cost per element outgrows the broadcast product's)."""
-        lead = weights.shape[:-1]
-        nb, n, r = lay["shape"]
         sets = lead.numel()
-        w = weights if lay["identity"] else weights[..., lay["flat_index"]]
-        w = w.reshape(sets, nb, n, r, 1).transpose(0, 1).contiguous()  # (nb, S, n, r, 1)
-        matrix = lay["chain_value"]
-        if matrix.dim() == 4:  # per block (nb, n, 4**r, 8): broadcast over the sets
-            matrix = matrix.unsqueeze(1)
-        chain = self._chain_products(lay, w, matrix)  # (nb, S, n, 8)
-        factors = th.view_as_complex(chain.view(nb, sets, n, 2, 2, 2)).mT  # F_k^T: kron of the F_k^T is K^T
-        blocks_t = self._kron_tree(factors)  # (nb, S, D, D)
+        nb = self.n_blocks
+        groups, _, gdim, n_feat = lay["groups"]
         dim = self.dim
-        mt = th.bmm(blocks_t.reshape(nb, sets * dim, dim), lay["post_t"])
-        return mt.view(nb, *lead, dim, dim)
+        feats = th.cos(th.addmm(lay["feat_offset"], weights.reshape(sets, -1), lay["feat_map"]))
+        if sets == 1:
+            feats = feats.view(groups, nb, n_feat)
+        else:  # (S, G, nb, F) -> (G, nb S, F)
+            feats = feats.view(sets, groups, nb, n_feat).permute(1, 2, 0, 3).reshape(groups, nb * sets, n_feat)
+        if wide and lay["value_wide"] is not None:
+            pieces = self._apply_chain(feats, lay["value_wide"], nb)
+            first, *rest = th.view_as_complex(pieces.view(groups, nb * sets, dim * dim, 2)).unbind(0)
+            for p in rest:
+                first = first * p  # U^T, entry by entry
+        else:
+            pieces = self._apply_chain(feats, lay["value"], nb)
+            first = self._kron_pieces(th.view_as_complex(pieces.view(groups, nb * sets, gdim, gdim, 2)))  # U^T
+        mt = th.bmm(first.view(nb, sets * dim, dim), lay["post_t"])
+        if lead:
+            mt = mt.view(nb, *lead, dim, dim)
+        if not save:
+            return mt
+        slots = self._apply_chain(feats, lay["slots"], nb).view(groups, nb * sets, lay["n_slots"], gdim * gdim, 2)
+        return mt, th.view_as_complex(slots)
 
     def _layered_statevector(self, rt: dict, angles: th.Tensor, weights: th.Tensor, save: bool, mt: th.Tensor | None):
-        """Final state of the layered form; with ``save`` also what :meth:`_layered_backward` needs."""
+        """Final state of the layered form; with ``save`` also what :meth:`_layered_backward` needs. ``mt``: the
+        block-major dense steps if already made."""
         lay = rt["layered"]
         if save:
-            mt, d_blocks = self._build_layered(lay, weights, save=True)
-            dense = mt.unbind(-3)
-        elif mt is not None:
-            dense = mt.unbind(-3)
-        elif weights.dim() > 1:
-            dense = self._build_layered_sets(lay, weights).unbind(0)
-        else:
-            dense = self._build_layered(lay, weights, save=False).unbind(-3)
+            mt, slots = self._build_layered(lay, weights, save=True)
+        elif mt is None:
+            mt = self._build_layered(lay, weights, wide=weights.dim() == 1)
+        dense = mt.unbind(0)
         batch, dim = angles.shape[0], self.dim
         diags = ()
         if self.n_encodings:
@@ -576,19 +615,24 @@ class CircuitKernel:
             psi = psi @ dense[v]
         if not save:
             return psi, None
-        return psi, (mt, d_blocks, diags, ins)
+        return psi, (mt, slots, diags, ins)
 
     def _layered_backward(self, rt: dict, grad_out: th.Tensor, psi: th.Tensor, saved, weights: th.Tensor, need_angles: bool):
         """The layered form's backward pass with the conjugated state gradient ``h = conj(g)``: its recursion needs no
-        conjugate (``h <- (h @ U) * diag``), and ``conj(dL/dU) = sum_b h_b^T in_b`` is one batched product."""
+        conjugate (``h <- (h @ U) * diag``), and ``conj(dL/dU) = sum_b h_b^T in_b`` is one batched product.
+
+        Each angle's gradient ``Re <conj(dL/dK), dK/dt>`` is a bilinear form: with ``K`` split into group 0 and the
+        rest, ``dK/dt = a (x) b`` (the saved slot operands, :meth:`_layered_chain`), it is ``Re a^T G b`` for
+        ``G = conj(dL/dK)`` in the outer layout, so the derivatives of ``K`` are never formed."""
         lay = rt["layered"]
-        mt, d_blocks, diags, ins = saved
+        mt, slots, diags, ins = saved
         lead = psi.shape[:-2]
         batch, dim = psi.shape[-2:]
+        nb, sets = self.n_blocks, lead.numel()
         h = th.view_as_complex(th.view_as_real(psi) * (grad_out @ lay["signs_grad"]).view(*lead, batch, dim, 2))
-        dense = mt.mT.contiguous().unbind(-3)
+        dense = mt.mT.contiguous().unbind(0)
         plan = lay["plan"]
-        hys = [None] * self.n_blocks
+        hys = [None] * nb
         gph = [None] * self.n_encodings
         for pos in range(len(plan) - 1, -1, -1):
             e, v = plan[pos]
@@ -600,14 +644,22 @@ class CircuitKernel:
                 if need_angles:
                     gph[e] = (h * ins[pos]).imag  # dL/dphase = Im(conj(g) * out)
                 h = h * diags[e]
-        ins_all = th.stack([x.expand_as(psi) for x in ins] if lead else ins, dim=-3).view(-1, batch, dim)
-        hys_all = th.stack(hys, dim=-3).view(-1, batch, dim)
-        g_conj = th.bmm(hys_all.mT, ins_all).view(*lead, self.n_blocks, dim, dim)  # conj(dL/dU), summed over the batch
-        g_conj = th.bmm(lay["post_t"], g_conj) if g_conj.dim() == 3 else lay["post_t"] @ g_conj  # conj(dL/dK)
-        g_outer = th.view_as_real(g_conj).reshape(-1, 2 * dim * dim).index_select(-1, lay["to_outer"])
-        # dL/dt = Re sum(conj(g) dK/dt): the real inner product of conj(g) and the saved conj(dK/dt)
-        grad = th.bmm(th.view_as_real(d_blocks).reshape(g_outer.shape[0], d_blocks.shape[-2], -1), g_outer.unsqueeze(-1))
-        grad = grad.view(*weights.shape[:-1], -1)
+        ins_all = th.stack([x.expand_as(psi) for x in ins] if lead else ins).view(nb * sets, batch, dim)
+        g_conj = th.bmm(th.stack(hys).view(nb * sets, batch, dim).mT, ins_all)  # conj(dL/dU), summed over the batch
+        if sets == 1:
+            g_conj = th.bmm(lay["post_t"], g_conj)  # conj(dL/dK)
+        else:
+            g_conj = lay["post_t"].unsqueeze(1) @ g_conj.view(nb, sets, dim, dim)
+        g_outer = th.view_as_real(g_conj).reshape(nb * sets, 2 * dim * dim).index_select(-1, lay["to_outer"])
+        g_outer = th.view_as_complex(g_outer.view(nb * sets, dim * dim, 2))
+        first, *rest = slots.unbind(0)  # (nb S, n_slots, d**2) per group
+        if rest:
+            other = self._outer_pieces(th.stack(rest)) if len(rest) > 1 else rest[0]
+            g_outer = th.bmm(other, g_outer.view(nb * sets, first.shape[-1], -1).mT)  # (nb S, n_slots, d**2)
+        else:
+            g_outer = g_outer.unsqueeze(-2)
+        grad = (first * g_outer).real.sum(-1).view(nb, sets, -1)
+        grad = (grad.view(nb, -1) if sets == 1 else grad.transpose(0, 1)).reshape(*lead, -1)
         if not lay["identity"]:
             grad = th.zeros_like(weights).index_add_(-1, lay["flat_index"], grad)
         return self._angle_gradient(rt, gph, psi) if need_angles else None, grad
@@ -617,9 +669,7 @@ class CircuitKernel:
         flattened weights ``(..., n_weights)``; with ``save`` also the per-group caches of the backward pass."""
         rt = self._runtime(weights.dtype, weights.device)
         if rt["layered"] is not None and not save:  # views of contiguous transposes
-            if weights.dim() > 1:
-                return self._build_layered_sets(rt["layered"], weights).movedim(0, -3).mT
-            return self._build_layered(rt["layered"], weights, save=False).mT
+            return self._build_layered(rt["layered"], weights, wide=weights.dim() == 1).movedim(0, -3).mT
         caches = []
         built = [None] * self.n_blocks
         for gi, group in enumerate(self.groups):
@@ -647,7 +697,7 @@ class CircuitKernel:
             raise ValueError(f"Expected weights of shape (..., {self.n_weights}), got {tuple(weights.shape)}")
         rt = self._runtime(weights.dtype, weights.device)
         if rt["layered"] is not None:
-            return self._layered_statevector(rt, angles, weights, save, None if mats is None else mats.mT)
+            return self._layered_statevector(rt, angles, weights, save, None if mats is None else mats.mT.movedim(-3, 0))
         if save:
             mats, caches = self.unitaries(weights, save=True)
         elif mats is None:
