@@ -83,12 +83,6 @@ def _z_signs(n_qubits: int) -> np.ndarray:
     return 1.0 - 2.0 * bits
 
 
-def _real_gather(order: np.ndarray) -> np.ndarray:
-    """Indices into an interleaved (re, im) real view that reorder its complex entries as ``order`` (flattened)."""
-    order = order.reshape(-1)
-    return np.stack([2 * order, 2 * order + 1], axis=1).reshape(-1)
-
-
 class _FixedItem:
     """A run of fixed gates inside a variational block: one constant matrix."""
 
@@ -380,6 +374,8 @@ class CircuitKernel:
         rt = self._runtimes.get(key)
         if rt is not None:
             return rt
+        if dtype.is_complex:  # the same constants, found by a state's dtype
+            return self._runtime(th.float64 if dtype == th.complex128 else th.float32, device)
         cdtype = th.complex128 if dtype == th.float64 else th.complex64
         # contiguous copies: a transposed constant makes every product with it slower
         real = lambda a: th.as_tensor(np.array(a, dtype=np.float64), dtype=dtype, device=device).contiguous()  # noqa: E731
@@ -430,11 +426,14 @@ class CircuitKernel:
             # the interleaved real view brings a gradient, a matrix, into that layout
             bits = np.arange(dim * dim).reshape([2] * (2 * n))
             to_outer = bits.transpose([v for k in range(n) for v in (k, n + k)]).reshape(-1)
+            # the gradient is used transposed, (group 0's index, the rest's) -> (the rest's, group 0's)
+            size0 = 4 ** self._group_size(n)
+            to_outer = to_outer.reshape(size0, -1).T.reshape(-1)
             layered = dict(
                 shape=item.weight_index.shape,  # (n_blocks, n, r)
                 groups=consts["groups"],  # number of groups, angles per group, group dimension, features per group
                 n_slots=item.weight_index[0].size,
-                to_outer=index(_real_gather(to_outer)),
+                to_outer=index(to_outer),
                 identity=np.array_equal(item.weight_index.reshape(-1), np.arange(self.n_weights)),  # a view, no gather
                 flat_index=index(item.weight_index.reshape(-1)),
                 feat_map=real(consts["feat_map"]),
@@ -446,8 +445,8 @@ class CircuitKernel:
                 # (basis state, re | im) columns per encoding: exp(-i h) = cos(h) + i cos(h + pi/2)
                 enc_single=real(np.repeat(self._enc_half, 2, -1)),
                 offset_single=real(np.tile([0.0, math.pi / 2], self.n_encodings * dim)),
-                # (n_obs, 2 D): the conjugated output gradient 2 (grad @ signs^T) conj(psi) on the real view
-                signs_grad=real(np.stack([2.0 * self._obs.T, -2.0 * self._obs.T], axis=-1).reshape(len(self._obs.T), -1)),
+                # (n_obs, D): the conjugated state gradient is 2 (grad @ signs^T) conj(psi)
+                signs_grad=real(2.0 * self._obs.T),
                 plan=self._layered_plan(),
             )
         rt = dict(
@@ -455,7 +454,7 @@ class CircuitKernel:
             enc=real(self._enc_half),
             signs=real(self._obs),
             signs_real=real(np.repeat(self._obs, 2, 0)),  # (2 D, n_obs): the readout on the interleaved real view
-            idle=index(self.idle_weights) if self.idle_weights else None,
+            idle=real(np.isin(np.arange(self.n_weights), self.idle_weights, invert=True)) if self.idle_weights else None,
             start=cplx(self._start),
             post=cplx(self._post),
             post_h=cplx(np.conj(np.swapaxes(self._post, -1, -2))),
@@ -463,7 +462,7 @@ class CircuitKernel:
             single=len(self.groups) == 1 and self.groups[0].blocks == list(range(self.n_blocks)),
             layered=layered,
         )
-        self._runtimes[key] = rt
+        self._runtimes[key] = self._runtimes[(cdtype, device)] = rt
         return rt
 
     # ------------------------------------------------------------------ forward
@@ -629,8 +628,8 @@ class CircuitKernel:
         lead = psi.shape[:-2]
         batch, dim = psi.shape[-2:]
         nb, sets = self.n_blocks, lead.numel()
-        h = th.view_as_complex(th.view_as_real(psi) * (grad_out @ lay["signs_grad"]).view(*lead, batch, dim, 2))
-        dense = mt.mT.contiguous().unbind(0)
+        h = th.conj_physical(psi) * (grad_out @ lay["signs_grad"])
+        dense = th.transpose_copy(mt, -1, -2).unbind(0)
         plan = lay["plan"]
         hys = [None] * nb
         gph = [None] * self.n_encodings
@@ -644,24 +643,27 @@ class CircuitKernel:
                 if need_angles:
                     gph[e] = (h * ins[pos]).imag  # dL/dphase = Im(conj(g) * out)
                 h = h * diags[e]
-        ins_all = th.stack([x.expand_as(psi) for x in ins] if lead else ins).view(nb * sets, batch, dim)
-        g_conj = th.bmm(th.stack(hys).view(nb * sets, batch, dim).mT, ins_all)  # conj(dL/dU), summed over the batch
+        if lead:
+            ins_all = th.stack([x.expand_as(psi) for x in ins]).view(nb * sets, batch, dim)
+            hys_all = th.stack(hys).view(nb * sets, batch, dim)
+        else:
+            ins_all, hys_all = th.stack(ins), th.stack(hys)
+        g_conj = th.bmm(hys_all.mT, ins_all)  # conj(dL/dU), summed over the batch
         if sets == 1:
             g_conj = th.bmm(lay["post_t"], g_conj)  # conj(dL/dK)
         else:
             g_conj = lay["post_t"].unsqueeze(1) @ g_conj.view(nb, sets, dim, dim)
-        g_outer = th.view_as_real(g_conj).reshape(nb * sets, 2 * dim * dim).index_select(-1, lay["to_outer"])
-        g_outer = th.view_as_complex(g_outer.view(nb * sets, dim * dim, 2))
+        g_outer = g_conj.view(nb * sets, dim * dim).index_select(-1, lay["to_outer"])
         first, *rest = slots.unbind(0)  # (nb S, n_slots, d**2) per group
         if rest:
             other = self._outer_pieces(th.stack(rest)) if len(rest) > 1 else rest[0]
-            g_outer = th.bmm(other, g_outer.view(nb * sets, first.shape[-1], -1).mT)  # (nb S, n_slots, d**2)
+            g_outer = th.bmm(other, g_outer.view(nb * sets, -1, first.shape[-1]))  # (nb S, n_slots, d**2)
         else:
             g_outer = g_outer.unsqueeze(-2)
-        grad = (first * g_outer).real.sum(-1).view(nb, sets, -1)
-        grad = (grad.view(nb, -1) if sets == 1 else grad.transpose(0, 1)).reshape(*lead, -1)
+        grad = (first * g_outer).real.sum(-1)
+        grad = grad.view(-1) if sets == 1 else grad.view(nb, sets, -1).transpose(0, 1).reshape(*lead, -1)
         if not lay["identity"]:
-            grad = th.zeros_like(weights).index_add_(-1, lay["flat_index"], grad)
+            grad = weights.new_zeros(*lead, self.n_weights).index_add_(-1, lay["flat_index"], grad)
         return self._angle_gradient(rt, gph, psi) if need_angles else None, grad
 
     def unitaries(self, weights: th.Tensor, save: bool = False):
@@ -726,25 +728,33 @@ class CircuitKernel:
     def readout(self, psi: th.Tensor) -> th.Tensor:
         """Expectation values ``(..., B, n_obs)`` of the observables in the state ``psi`` ``(..., B, D)``:
         ``sum_b |psi_b|^2 sign_b``, on the interleaved real view."""
-        signs = self._runtime(psi.real.dtype, psi.device)["signs_real"]
+        signs = self._runtime(psi.dtype, psi.device)["signs_real"]
         return th.view_as_real(psi).flatten(-2).square() @ signs
 
     def signs(self, like: th.Tensor) -> th.Tensor:
         """``(D, n_obs)`` eigenvalues of the observables on the basis states."""
         return self._runtime(like.dtype, like.device)["signs"]
 
-    def expectations(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
+    def expectations(self, angles: th.Tensor, weights: th.Tensor, single_set: bool = False) -> th.Tensor:
         """Exact expectation values ``(..., B, n_obs)``, differentiable (hand-written backward), also for weights with
         leading dimensions ``(P, n_weights)``: ``P`` parameter sets in one call (the Q-network, generator and target
         of a BCQQ step). Under ``torch.func`` transforms (``vmap``, ``jacrev``, ...) plain autograd ops are used
-        instead, so that per-sample and per-parameter-set derivatives (the Fisher information) compose."""
+        instead, so that per-sample and per-parameter-set derivatives (the Fisher information) compose.
+
+        :param angles: input angles ``(B, n_features)``
+        :param weights: ``(..., n_weights)``, or with ``single_set`` one parameter set in any shape (e.g. a VQC's
+            ``(n_layers, n_qubits, 2)``: no reshape node in the autograd graph; the gradient keeps the shape)
+        :param single_set: see ``weights``
+        :return: ``(..., B, n_obs)``, or ``(B, n_obs)`` with ``single_set``"""
+        if single_set and weights.numel() != self.n_weights:
+            raise ValueError(f"Expected one parameter set of {self.n_weights} weights, got shape {tuple(weights.shape)}")
         if th._C._are_functorch_transforms_active():
-            psi, _ = self.statevector(angles, weights)
+            psi, _ = self.statevector(angles, weights.reshape(-1) if single_set else weights)
             return th.view_as_real(psi).square().sum(-1) @ self.signs(weights)
         if th.is_grad_enabled() and (angles.requires_grad or weights.requires_grad):
-            return _ExactExpectation.apply(angles, weights, self)
+            return _ExactExpectation.apply(angles, weights, self, single_set)
         with th.no_grad():
-            psi, _ = self.statevector(angles, weights)
+            psi, _ = self.statevector(angles, weights.reshape(-1) if single_set else weights)
             return self.readout(psi)
 
     # ------------------------------------------------------------------ backward
@@ -769,14 +779,15 @@ class CircuitKernel:
 
     def backward_pass(self, grad_out: th.Tensor, psi: th.Tensor, saved, weights: th.Tensor, need_angles: bool):
         """Gradients ``(angles, weights)`` from the output gradient ``(..., B, n_obs)`` and the forward's
-        intermediates; leading dimensions are parameter sets (the angles' gradient is summed over them)."""
+        intermediates; leading dimensions are parameter sets (the angles' gradient is summed over them). ``weights``
+        (the forward's, in any shape) gives the dtype and device; the weights' gradient is ``(..., n_weights)``."""
         rt = self._runtime(weights.dtype, weights.device)
         if rt["layered"] is not None:
             grad_angles, grad_w = self._layered_backward(rt, grad_out, psi, saved, weights, need_angles)
         else:
             grad_angles, grad_w = self._general_backward(rt, grad_out, psi, saved, weights, need_angles)
         if rt["idle"] is not None:
-            grad_w = grad_w.index_fill(-1, rt["idle"], 0.0)  # exactly 0, not round-off (Circuit.idle_weights)
+            grad_w.mul_(rt["idle"])  # exactly 0 (a mask of zeros), not round-off (Circuit.idle_weights)
         return grad_angles, grad_w
 
     def _angle_gradient(self, rt: dict, phase_grads: list, psi: th.Tensor) -> th.Tensor:
@@ -809,7 +820,7 @@ class CircuitKernel:
         grad_angles = self._angle_gradient(rt, gph, psi) if need_angles else None
         g_mats = th.stack(gys, dim=-3).mT @ th.stack(ins, dim=-3).conj()  # (..., n_blocks, D, D), summed over the batch
         g_blocks = rt["post_h"] @ g_mats
-        grad_w = th.zeros_like(weights)
+        grad_w = weights.new_zeros(*psi.shape[:-2], self.n_weights)
         for gi in range(len(self.groups)):
             g_group = g_blocks if rt["single"] else g_blocks[..., rt["groups"][gi][0], :, :]
             item_caches, unitary = group_caches[gi]
@@ -819,10 +830,10 @@ class CircuitKernel:
 
 class _ExactExpectation(th.autograd.Function):
     @staticmethod
-    def forward(ctx, angles, weights, kernel):
-        psi, saved = kernel.statevector(angles, weights, save=True)
-        ctx.kernel = kernel
-        ctx.saved = saved
+    def forward(ctx, angles, weights, kernel, single_set):
+        flat = weights.reshape(-1) if single_set else weights
+        psi, saved = kernel.statevector(angles, flat, save=True)
+        ctx.kernel, ctx.saved, ctx.single_set = kernel, saved, single_set
         ctx.save_for_backward(psi, weights)
         return kernel.readout(psi)
 
@@ -833,4 +844,4 @@ class _ExactExpectation(th.autograd.Function):
             grad_out.contiguous(), psi, ctx.saved, weights, need_angles=ctx.needs_input_grad[0]
         )
         ctx.saved = None
-        return grad_angles, grad_w, None
+        return grad_angles, grad_w.view(weights.shape) if ctx.single_set else grad_w, None, None
