@@ -66,27 +66,38 @@ def test_general_gate_lists_match_reference():
     _check_against_reference(circuit, seed=1, sets=2)
 
 
-def test_layered_fast_path_matches_reference_beyond_the_paper_circuit():
-    """The layered form (one run of rotations per block) has its own build and backward: check it where it departs
-    from the paper's circuit: three rotations per qubit, different rotations on different qubits, weights in another
-    order and shared, a variational block before the first encoding, an odd number of qubits."""
+def _beyond_paper_circuit(n: int) -> Circuit:
+    """Two layered blocks unlike the paper's: three rotations per qubit, different rotations on different qubits,
+    weights out of order, one used twice and one unused, a variational block before the first encoding."""
     gates = []
-    order = [7, 2, 5, 0, 3, 6, 1, 0, 8]  # the 9 slots of a block: weights out of order, 0 used twice, 4 unused
+    order = list(np.random.default_rng(n).permutation(3 * n))
+    order[order.index(3 * n - 1)] = order[0]  # the last weight unused, the first used twice
+    names = [("rx", "ry", "rz"), ("ry", "rz", "ry"), ("rz", "rx", "rz"), ("ry", "ry", "rx")]
     for block in range(2):
         if block:
-            gates += [Gate("rx", (k,), feature=(k + block) % 3) for k in range(3)]
-        names = [("rx", "ry", "rz"), ("ry", "rz", "ry"), ("rz", "rx", "rz")]
+            gates += [Gate("rx", (k,), feature=(k + block) % n) for k in range(n)]
         slot = iter(order)
-        for k in range(3):
-            for name in names[k]:
-                gates.append(Gate(name, (k,), weight=9 * block + next(slot)))
-        gates += [Gate("cz", (0, 1)), Gate("cz", (1, 2))]
-    circuit = Circuit(n_qubits=3, gates=tuple(gates), observables=((0,), (1, 2)), n_weights=18, n_features=3)
+        for k in range(n):
+            for name in names[k % len(names)]:
+                gates.append(Gate(name, (k,), weight=3 * n * block + int(next(slot))))
+        gates += [Gate("cz", (k, k + 1)) for k in range(n - 1)]
+    return Circuit(n_qubits=n, gates=tuple(gates), observables=((0,), (1, 2)), n_weights=6 * n, n_features=n)
+
+
+@pytest.mark.parametrize("n", [3, 4])  # qubits one by one, and in pairs (64 features per pair)
+def test_layered_fast_path_matches_reference_beyond_the_paper_circuit(n):
+    """The layered form (one run of rotations per block) has its own build and backward: check it where it departs
+    from the paper's circuit (:func:`_beyond_paper_circuit`), with an odd and an even number of qubits."""
+    circuit = _beyond_paper_circuit(n)
     assert CircuitKernel(circuit)._layered and CircuitKernel(build_circuit(4, 5, 2, "cyclic"))._layered
     _check_against_reference(circuit)
     _check_against_reference(circuit, seed=1, sets=2)
-    # several parameter sets without gradient (parameter-shift, SPSA) are built block-major: the same values
-    no_encoding = Circuit(  # one block, no Hadamard folded in: the per-qubit chain has no block dimension
+
+
+def test_layered_multi_set_build_matches_single_sets():
+    """Several parameter sets without gradient (parameter-shift, SPSA) are built as Kronecker products of the groups'
+    factors, one set from the spread-out entries: the same values."""
+    no_encoding = Circuit(  # one block, no Hadamard folded in
         n_qubits=2,
         gates=(
             Gate("ry", (0,), weight=0),
@@ -99,7 +110,7 @@ def test_layered_fast_path_matches_reference_beyond_the_paper_circuit():
         n_weights=4,
         n_features=0,
     )
-    for c in (circuit, no_encoding):
+    for c in (_beyond_paper_circuit(3), _beyond_paper_circuit(4), build_circuit(4, 5, 2, "cyclic"), no_encoding):
         kernel = CircuitKernel(c)
         assert kernel._layered
         sets = th.rand(5, c.n_weights, dtype=th.float64) * 6
@@ -110,6 +121,23 @@ def test_layered_fast_path_matches_reference_beyond_the_paper_circuit():
     # a fixed gate between rotations leaves the layered form: the general path (tested above) runs
     split = (Gate("ry", (0,), weight=0), Gate("x", (0,)), Gate("ry", (0,), weight=0))
     assert not CircuitKernel(Circuit(n_qubits=1, gates=split, observables=((0,),), n_weights=1, n_features=0))._layered
+
+
+def test_single_set_weights_keep_their_shape():
+    """``expectations(..., single_set=True)`` takes one parameter set in any shape (a VQC's ``(L, n, 2)``): the same
+    values and gradient as the flat weights, the gradient in the given shape; a wrong size is refused."""
+    kernel = CircuitKernel(build_circuit(4, 3, 2, "cyclic"))
+    w = th.rand(3, 4, 2, dtype=th.float64, requires_grad=True)
+    flat = w.detach().reshape(-1).clone().requires_grad_()
+    x = th.rand(6, 4, dtype=th.float64)
+    upstream = th.rand(6, 2, dtype=th.float64)
+    out = kernel.expectations(x, w, single_set=True)
+    (out * upstream).sum().backward()
+    (kernel.expectations(x, flat) * upstream).sum().backward()
+    assert out.shape == (6, 2) and w.grad.shape == (3, 4, 2)
+    th.testing.assert_close(w.grad.reshape(-1), flat.grad, rtol=0, atol=1e-14)
+    with pytest.raises(ValueError, match="one parameter set of 24 weights"):
+        kernel.expectations(x, th.rand(2, 24, dtype=th.float64), single_set=True)
 
 
 def test_idle_weights_get_exactly_zero_gradient():
