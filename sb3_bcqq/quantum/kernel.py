@@ -422,15 +422,14 @@ class CircuitKernel:
             item = self.groups[0].items[0]
             n, dim = self.n_qubits, self.dim
             consts = self._layered_chain(item)
-            # the derivatives are multiplied as flat outer products, indexed (r_0, c_0, r_1, c_1, ...): one gather on
-            # the interleaved real view brings a gradient, a matrix, into that layout
+            # the derivatives' factors are in the outer layout, indexed (r_0, c_0, r_1, c_1, ...): one gather brings
+            # a block's gradient, a matrix, into that layout
             bits = np.arange(dim * dim).reshape([2] * (2 * n))
             to_outer = bits.transpose([v for k in range(n) for v in (k, n + k)]).reshape(-1)
             # the gradient is used transposed, (group 0's index, the rest's) -> (the rest's, group 0's)
             size0 = 4 ** self._group_size(n)
             to_outer = to_outer.reshape(size0, -1).T.reshape(-1)
             layered = dict(
-                shape=item.weight_index.shape,  # (n_blocks, n, r)
                 groups=consts["groups"],  # number of groups, angles per group, group dimension, features per group
                 n_slots=item.weight_index[0].size,
                 to_outer=index(to_outer),
