@@ -554,19 +554,22 @@ class CircuitKernel:
         groups, rows, n_feat = feats.shape
         return (feats.view(groups, nb, rows // nb, n_feat) @ matrix).view(groups, rows, -1)
 
-    def _build_layered(self, lay: dict, weights: th.Tensor, save: bool = False, wide: bool = True):
+    def _build_layered(self, lay: dict, weights: th.Tensor, save: bool = False, wide: bool = True, lead: tuple | None = None):
         """The layered form's dense steps for weights ``(..., n_weights)``, block-major, transposed and contiguous
         (the state is a row vector: ``psi @ mt[v]``): ``(n_blocks, ..., D, D)``; with ``save`` also the slot
         operands of the derivatives (:meth:`_layered_chain`), ``(G, n_blocks S, n r, d**2)``. ``wide``: build ``U^T``
         from the spread-out group entries (one elementwise product, best for a few parameter sets) where available,
         else as a Kronecker product of the groups' factors (far less arithmetic for many sets). Written for few
-        torch calls: at batch 32 each costs more than its arithmetic."""
-        lead = weights.shape[:-1]
-        sets = lead.numel()
+        torch calls: at batch 32 each costs more than its arithmetic. ``lead``: the set dimensions if not
+        ``weights.shape[:-1]`` (``()`` for one set given as ``(1, n_weights)``)."""
+        if lead is None:
+            lead = weights.shape[:-1]
+        sets = math.prod(lead)
         nb = self.n_blocks
         groups, _, gdim, n_feat = lay["groups"]
         dim = self.dim
-        feats = th.cos(th.addmm(lay["feat_offset"], weights.reshape(sets, -1), lay["feat_map"]))
+        w2 = weights if weights.dim() == 2 else weights.reshape(sets, -1)
+        feats = th.cos(th.addmm(lay["feat_offset"], w2, lay["feat_map"]))
         if sets == 1:
             feats = feats.view(groups, nb, n_feat)
         else:  # (S, G, nb, F) -> (G, nb S, F)
@@ -587,14 +590,17 @@ class CircuitKernel:
         slots = self._apply_chain(feats, lay["slots"], nb).view(groups, nb * sets, lay["n_slots"], gdim * gdim, 2)
         return mt, th.view_as_complex(slots)
 
-    def _layered_statevector(self, rt: dict, angles: th.Tensor, weights: th.Tensor, save: bool, mt: th.Tensor | None):
-        """Final state of the layered form; with ``save`` also what :meth:`_layered_backward` needs. ``mt``: the
-        block-major dense steps if already made."""
+    def _layered_statevector(
+        self, rt: dict, angles: th.Tensor, weights: th.Tensor, save: bool, mt: th.Tensor | None, lead: tuple
+    ):
+        """Final state of the layered form for weights ``(*lead, n_weights)`` (or ``(1, n_weights)`` with
+        ``lead = ()``); with ``save`` also what :meth:`_layered_backward` needs. ``mt``: the block-major dense steps if
+        already made."""
         lay = rt["layered"]
         if save:
-            mt, slots = self._build_layered(lay, weights, save=True)
+            mt, slots = self._build_layered(lay, weights, save=True, lead=lead)
         elif mt is None:
-            mt = self._build_layered(lay, weights, wide=weights.dim() == 1)
+            mt = self._build_layered(lay, weights, wide=not lead, lead=lead)
         dense = mt.unbind(0)
         batch, dim = angles.shape[0], self.dim
         diags = ()
@@ -689,16 +695,27 @@ class CircuitKernel:
         half = half.view(angles.shape[0], self.n_encodings, self.dim)
         return th.complex(th.cos(half), -th.sin(half))
 
-    def statevector(self, angles: th.Tensor, weights: th.Tensor, save: bool = False, mats: th.Tensor | None = None):
-        """Final state ``(..., B, D)`` for input angles ``(B, n_features)`` and weights ``(..., n_weights)``; with
-        ``save`` also the intermediates the backward pass needs; ``mats`` are ``unitaries(weights)`` if already made."""
+    def statevector(
+        self,
+        angles: th.Tensor,
+        weights: th.Tensor,
+        save: bool = False,
+        mats: th.Tensor | None = None,
+        single_set: bool = False,
+    ):
+        """Final state ``(..., B, D)`` for input angles ``(B, n_features)`` and weights ``(..., n_weights)`` (with
+        ``single_set``: one set in any shape, as in :meth:`expectations`); with ``save`` also the intermediates the
+        backward pass needs; ``mats`` are ``unitaries(weights)`` if already made."""
         if angles.dim() != 2 or angles.shape[1] != self.n_features:
             raise ValueError(f"Expected input angles of shape (batch, {self.n_features}), got {tuple(angles.shape)}")
-        if weights.shape[-1] != self.n_weights:
-            raise ValueError(f"Expected weights of shape (..., {self.n_weights}), got {tuple(weights.shape)}")
         rt = self._runtime(weights.dtype, weights.device)
+        if single_set:
+            weights = weights.reshape((1, self.n_weights) if rt["layered"] is not None else (self.n_weights,))
+        elif weights.shape[-1] != self.n_weights:
+            raise ValueError(f"Expected weights of shape (..., {self.n_weights}), got {tuple(weights.shape)}")
         if rt["layered"] is not None:
-            return self._layered_statevector(rt, angles, weights, save, None if mats is None else mats.mT.movedim(-3, 0))
+            mt = None if mats is None else mats.mT.movedim(-3, 0)
+            return self._layered_statevector(rt, angles, weights, save, mt, () if single_set else weights.shape[:-1])
         if save:
             mats, caches = self.unitaries(weights, save=True)
         elif mats is None:
@@ -830,8 +847,7 @@ class CircuitKernel:
 class _ExactExpectation(th.autograd.Function):
     @staticmethod
     def forward(ctx, angles, weights, kernel, single_set):
-        flat = weights.reshape(-1) if single_set else weights
-        psi, saved = kernel.statevector(angles, flat, save=True)
+        psi, saved = kernel.statevector(angles, weights, save=True, single_set=single_set)
         ctx.kernel, ctx.saved, ctx.single_set = kernel, saved, single_set
         ctx.save_for_backward(psi, weights)
         return kernel.readout(psi)
@@ -839,8 +855,6 @@ class _ExactExpectation(th.autograd.Function):
     @staticmethod
     def backward(ctx, grad_out):
         psi, weights = ctx.saved_tensors
-        grad_angles, grad_w = ctx.kernel.backward_pass(
-            grad_out.contiguous(), psi, ctx.saved, weights, need_angles=ctx.needs_input_grad[0]
-        )
+        grad_angles, grad_w = ctx.kernel.backward_pass(grad_out, psi, ctx.saved, weights, need_angles=ctx.needs_input_grad[0])
         ctx.saved = None
         return grad_angles, grad_w.view(weights.shape) if ctx.single_set else grad_w, None, None
