@@ -3,7 +3,7 @@ batch 32 and 1024, one thread: our kernel, an MLP 4-256-256-2 for scale, and the
 (``pip install -e .[benchmarks]``): PennyLane default.qubit (backprop, broadcasting) and lightning.qubit (adjoint),
 and qiskit-machine-learning's ``EstimatorQNN`` + ``TorchConnector`` (batch 32 only: about 20 s per call).
 
-    python scripts/bench_simulator.py [--repeats 200] [--no-qiskit]
+    python scripts/bench_simulator.py [--repeats 1000] [--no-qiskit]
 
 All figures come from one run; compare the ratios. Each figure is the median of 5 trials (3 for PennyLane, 1 for
 Qiskit), each trial the mean over its repeats. Every peer runs the same circuit on the same weights and inputs as
@@ -98,7 +98,7 @@ def qiskit_peer(vqc: VQC, x: th.Tensor):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=1000, help="calls per trial of our kernel and the MLP")
     parser.add_argument("--no-qiskit", action="store_true", help="skip qiskit-machine-learning (about 1 min)")
     args = parser.parse_args()
     th.set_num_threads(1)
@@ -130,7 +130,9 @@ def main() -> None:
         peers = []
         for name, method in (("default.qubit", "backprop"), ("lightning.qubit", "adjoint")):
             peer = pennylane_peer(vqc, x, name, method)
-            repeats = max(3, args.repeats // (20 if batch == 32 else 100))
+            repeats = max(3, args.repeats // (50 if batch == 32 else 500))
+            if name == "lightning.qubit":
+                repeats = 3  # about 0.16 s and 5 s per call
             peers.append(None if peer is None else timeit(peer[0], repeats, trials=3))
             if peer is not None:
                 agreement.append((f"PennyLane {name}, batch {batch}", float((peer[1] - reference).abs().max())))
