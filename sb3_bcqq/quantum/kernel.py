@@ -471,17 +471,6 @@ class CircuitKernel:
         flat = (cs.unsqueeze(-1) * basis).sum(dim=-2)  # (..., n, r, 8)
         return th.view_as_complex(flat.view(*flat.shape[:-1], 2, 2, 2))
 
-    @staticmethod
-    def _kron(factors: th.Tensor) -> th.Tensor:
-        """Kronecker product ``(..., 2**n, 2**n)`` of ``(..., n, 2, 2)`` factors (qubit 0 most significant)."""
-        lead = factors.shape[:-3]
-        first, *rest = factors.unbind(-3)
-        out = first
-        for f in rest:  # plain views, not indexing: at these sizes the Python-side indexing costs more than the product
-            rows, cols = out.shape[-2], out.shape[-1]
-            out = (out.reshape(*lead, rows, 1, cols, 1) * f.reshape(*lead, 1, 2, 1, 2)).view(*lead, 2 * rows, 2 * cols)
-        return out
-
     def _build_group(self, rt: dict, gi: int, weights: th.Tensor, save: bool = False):
         """Unitaries ``(..., n_blocks, D, D)`` of group ``gi`` for flattened weights ``(..., n_weights)``; with ``save``
         also, per item, the derivative unitaries ``(n_blocks, n r, D, D)`` and the running products (backward)."""
@@ -506,7 +495,7 @@ class CircuitKernel:
             for j in range(1, depth):
                 prefix.append(rot[..., j, :, :] @ prefix[-1])
             factors = prefix[-1]  # (..., nb, n, 2, 2)
-            kron = self._kron(factors)
+            kron = self._kron_pieces(factors.unbind(-3))
             if save:
                 # du/dt_j = (R_{r-1} ... R_{j+1}) R'_j (R_{j-1} ... R_0)
                 shifted = self._rotations(cs, basis_shift)
@@ -520,26 +509,24 @@ class CircuitKernel:
             before = unitary
             unitary = kron if unitary is None else kron @ unitary
             if save:
-                cache.append((self._kron(slots), before, unitary))
+                cache.append((self._kron_pieces(slots.unbind(-3)), before, unitary))
         return unitary, cache
 
     @staticmethod
-    def _kron_pieces(pieces: th.Tensor) -> th.Tensor:
-        """Kronecker product ``(..., D, D)`` of the matrices ``(G, ..., d, d)`` along the leading dimension (piece 0
-        most significant)."""
-        first, *rest = pieces.unbind(0)
+    def _kron_pieces(pieces) -> th.Tensor:
+        """Kronecker product ``(..., D, D)`` of a sequence of matrices ``(..., d, d)`` (piece 0 most significant)."""
+        first, *rest = pieces
         out = first
-        for p in rest:
+        for p in rest:  # plain views, not indexing: at these sizes the Python-side indexing costs more than the product
             a, b = out.shape[-1], p.shape[-1]
             lead = out.shape[:-2]
             out = (out.reshape(*lead, a, 1, a, 1) * p.reshape(*lead, 1, b, 1, b)).view(*lead, a * b, a * b)
         return out
 
     @staticmethod
-    def _outer_pieces(pieces: th.Tensor) -> th.Tensor:
-        """Flat outer product ``(..., k**G)`` of the vectors ``(G, ..., k)`` along the leading dimension (piece 0
-        slowest)."""
-        first, *rest = pieces.unbind(0)
+    def _outer_pieces(pieces) -> th.Tensor:
+        """Flat outer product ``(..., k**G)`` of a sequence of ``G`` vectors ``(..., k)`` (piece 0 slowest)."""
+        first, *rest = pieces
         out = first
         for p in rest:
             out = (out.unsqueeze(-1) * p.unsqueeze(-2)).flatten(-2)
@@ -581,7 +568,7 @@ class CircuitKernel:
                 first = first * p  # U^T, entry by entry
         else:
             pieces = self._apply_chain(feats, lay["value"], nb)
-            first = self._kron_pieces(th.view_as_complex(pieces.view(groups, nb * sets, gdim, gdim, 2)))  # U^T
+            first = self._kron_pieces(th.view_as_complex(pieces.view(groups, nb * sets, gdim, gdim, 2)).unbind(0))  # U^T
         mt = th.bmm(first.view(nb, sets * dim, dim), lay["post_t"])
         if lead:
             mt = mt.view(nb, *lead, dim, dim)
@@ -661,7 +648,7 @@ class CircuitKernel:
         g_outer = g_conj.view(nb * sets, dim * dim).index_select(-1, lay["to_outer"])
         first, *rest = slots.unbind(0)  # (nb S, n_slots, d**2) per group
         if rest:
-            other = self._outer_pieces(th.stack(rest)) if len(rest) > 1 else rest[0]
+            other = self._outer_pieces(rest)
             g_outer = th.bmm(other, g_outer.view(nb * sets, -1, first.shape[-1]))  # (nb S, n_slots, d**2)
         else:
             g_outer = g_outer.unsqueeze(-2)

@@ -165,7 +165,7 @@ class VQC(nn.Module):
     def expectations(self, angles: th.Tensor) -> th.Tensor:
         """``<O_a>`` ``(B, n_outputs)`` with the gradient of ``gradient_method`` (no output weights)."""
         needs_grad = th.is_grad_enabled() and (self.weights.requires_grad or angles.requires_grad)
-        if self.gradient_method == "backprop" and needs_grad and self.exact_backprop:
+        if needs_grad and self.exact_backprop:
             return self.kernel.expectations(angles, self.weights, single_set=True)  # no reshape node in the graph
         weights = self.weights.reshape(-1)
         if not needs_grad:
