@@ -361,7 +361,7 @@ class CircuitKernel:
             value=interleave(chain[..., 0, :]),
             value_wide=interleave(wide) if groups > 1 and dim * dim * groups * n_feat <= 2**16 else None,
             slots=interleave(slots).reshape(*slots.shape[:-2], -1),
-            groups=(groups, m, gdim, n_feat),
+            groups=(groups, gdim, n_feat),
         )
 
     # ------------------------------------------------------------------ constants per dtype and device
@@ -427,10 +427,10 @@ class CircuitKernel:
             bits = np.arange(dim * dim).reshape([2] * (2 * n))
             to_outer = bits.transpose([v for k in range(n) for v in (k, n + k)]).reshape(-1)
             # the gradient is used transposed, (group 0's index, the rest's) -> (the rest's, group 0's)
-            size0 = 4 ** self._group_size(n)
-            to_outer = to_outer.reshape(size0, -1).T.reshape(-1)
+            gdim = consts["groups"][1]
+            to_outer = to_outer.reshape(gdim * gdim, -1).T.reshape(-1)
             layered = dict(
-                groups=consts["groups"],  # number of groups, angles per group, group dimension, features per group
+                groups=consts["groups"],  # number of groups, group dimension, features per group
                 n_slots=item.weight_index[0].size,
                 to_outer=index(to_outer),
                 identity=np.array_equal(item.weight_index.reshape(-1), np.arange(self.n_weights)),  # a view, no gather
@@ -541,19 +541,19 @@ class CircuitKernel:
         groups, rows, n_feat = feats.shape
         return (feats.view(groups, nb, rows // nb, n_feat) @ matrix).view(groups, rows, -1)
 
-    def _build_layered(self, lay: dict, weights: th.Tensor, save: bool = False, wide: bool = True, lead: tuple | None = None):
+    def _build_layered(self, lay: dict, weights: th.Tensor, save: bool = False, lead: tuple | None = None):
         """The layered form's dense steps for weights ``(..., n_weights)``, block-major, transposed and contiguous
         (the state is a row vector: ``psi @ mt[v]``): ``(n_blocks, ..., D, D)``; with ``save`` also the slot
-        operands of the derivatives (:meth:`_layered_chain`), ``(G, n_blocks S, n r, d**2)``. ``wide``: build ``U^T``
-        from the spread-out group entries (one elementwise product, best for a few parameter sets) where available,
-        else as a Kronecker product of the groups' factors (far less arithmetic for many sets). Written for few
+        operands of the derivatives (:meth:`_layered_chain`), ``(G, n_blocks S, n r, d**2)``. Up to 4 sets build
+        ``U^T`` from the spread-out group entries (one elementwise product) where available, more sets as a Kronecker
+        product of the groups' factors (far less arithmetic for many sets). Written for few
         torch calls: at batch 32 each costs more than its arithmetic. ``lead``: the set dimensions if not
         ``weights.shape[:-1]`` (``()`` for one set given as ``(1, n_weights)``)."""
         if lead is None:
             lead = weights.shape[:-1]
         sets = math.prod(lead)
         nb = self.n_blocks
-        groups, _, gdim, n_feat = lay["groups"]
+        groups, gdim, n_feat = lay["groups"]
         dim = self.dim
         w2 = weights if weights.dim() == 2 else weights.reshape(sets, -1)
         feats = th.cos(th.addmm(lay["feat_offset"], w2, lay["feat_map"]))
@@ -561,7 +561,7 @@ class CircuitKernel:
             feats = feats.view(groups, nb, n_feat)
         else:  # (S, G, nb, F) -> (G, nb S, F)
             feats = feats.view(sets, groups, nb, n_feat).permute(1, 2, 0, 3).reshape(groups, nb * sets, n_feat)
-        if wide and lay["value_wide"] is not None:
+        if sets <= 4 and lay["value_wide"] is not None:
             pieces = self._apply_chain(feats, lay["value_wide"], nb)
             first, *rest = th.view_as_complex(pieces.view(groups, nb * sets, dim * dim, 2)).unbind(0)
             for p in rest:
@@ -587,7 +587,7 @@ class CircuitKernel:
         if save:
             mt, slots = self._build_layered(lay, weights, save=True, lead=lead)
         elif mt is None:
-            mt = self._build_layered(lay, weights, wide=not lead, lead=lead)
+            mt = self._build_layered(lay, weights, lead=lead)
         dense = mt.unbind(0)
         batch, dim = angles.shape[0], self.dim
         diags = ()
@@ -663,7 +663,7 @@ class CircuitKernel:
         flattened weights ``(..., n_weights)``; with ``save`` also the per-group caches of the backward pass."""
         rt = self._runtime(weights.dtype, weights.device)
         if rt["layered"] is not None and not save:  # views of contiguous transposes
-            return self._build_layered(rt["layered"], weights, wide=weights.dim() == 1).movedim(0, -3).mT
+            return self._build_layered(rt["layered"], weights).movedim(0, -3).mT
         caches = []
         built = [None] * self.n_blocks
         for gi, group in enumerate(self.groups):
@@ -697,6 +697,8 @@ class CircuitKernel:
             raise ValueError(f"Expected input angles of shape (batch, {self.n_features}), got {tuple(angles.shape)}")
         rt = self._runtime(weights.dtype, weights.device)
         if single_set:
+            if weights.numel() != self.n_weights:
+                raise ValueError(f"Expected one parameter set of {self.n_weights} weights, got shape {tuple(weights.shape)}")
             weights = weights.reshape((1, self.n_weights) if rt["layered"] is not None else (self.n_weights,))
         elif weights.shape[-1] != self.n_weights:
             raise ValueError(f"Expected weights of shape (..., {self.n_weights}), got {tuple(weights.shape)}")
@@ -749,15 +751,13 @@ class CircuitKernel:
             ``(n_layers, n_qubits, 2)``: no reshape node in the autograd graph; the gradient keeps the shape)
         :param single_set: see ``weights``
         :return: ``(..., B, n_obs)``, or ``(B, n_obs)`` with ``single_set``"""
-        if single_set and weights.numel() != self.n_weights:
-            raise ValueError(f"Expected one parameter set of {self.n_weights} weights, got shape {tuple(weights.shape)}")
         if th._C._are_functorch_transforms_active():
-            psi, _ = self.statevector(angles, weights.reshape(-1) if single_set else weights)
+            psi, _ = self.statevector(angles, weights, single_set=single_set)
             return th.view_as_real(psi).square().sum(-1) @ self.signs(weights)
         if th.is_grad_enabled() and (angles.requires_grad or weights.requires_grad):
             return _ExactExpectation.apply(angles, weights, self, single_set)
         with th.no_grad():
-            psi, _ = self.statevector(angles, weights.reshape(-1) if single_set else weights)
+            psi, _ = self.statevector(angles, weights, single_set=single_set)
             return self.readout(psi)
 
     # ------------------------------------------------------------------ backward
