@@ -1,11 +1,21 @@
 """sb3-bcqq: offline discrete BCQ with variational quantum circuits (BCQQ) for Stable-Baselines3."""
 
-from sb3_bcqq.bcqq import BCQQ
-from sb3_bcqq.data import CartPoleExpert, collect_transitions, load_npz, save_npz
-from sb3_bcqq.policies import BCQQPolicy, MlpPolicy, VQCPolicy
-from sb3_bcqq.quantum import VQC
+from sb3_bcqq.bcqq import BCQQ, BCQQPolicy, MlpPolicy, VQCPolicy
+from sb3_bcqq.data import (
+    CartPoleExpert,
+    collect_transitions,
+    from_arrays,
+    from_d3rlpy,
+    from_minari,
+    load_npz,
+    noisy_expert_transitions,
+    save_npz,
+    to_minari,
+)
+from sb3_bcqq.evaluation import evaluate_seeded
+from sb3_bcqq.quantum import VQC, set_estimates
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "BCQQ",
@@ -15,6 +25,13 @@ __all__ = [
     "MlpPolicy",
     "VQCPolicy",
     "collect_transitions",
+    "evaluate_seeded",
+    "from_arrays",
+    "from_d3rlpy",
+    "from_minari",
     "load_npz",
+    "noisy_expert_transitions",
     "save_npz",
+    "set_estimates",
+    "to_minari",
 ]

@@ -19,20 +19,20 @@ from sb3_bcqq import BCQQ, collect_transitions
 from sb3_bcqq.data import buffer_arrays
 
 
-def time_bcqq(
-    buffer, steps: int, policy: str, policy_kwargs: dict, lr: float, plain: bool = False, adam_step: bool = False
-) -> float:
-    """Gradient steps per second; ``plain``: without the fast paths (the MLP's hand-written backward, the VQCs'
-    joint kernel call, :class:`~sb3_bcqq.optim.FusedAdamStep`), i.e. autograd through one network at a time and
-    ``optimizer.step()``; ``adam_step``: only the last of these off."""
+def time_bcqq(buffer, steps: int, policy: str, policy_kwargs: dict, lr: float, plain: bool = False) -> float:
+    """Gradient steps per second; ``plain``: ``fast_paths=False`` (no hand-written MLP backward, no joint kernel call
+    for the VQCs, ``optimizer.step()`` instead of the fused Adam step): autograd through one network at a time."""
     model = BCQQ(
-        policy, None, replay_buffer=buffer, learning_rate=lr, batch_size=32, seed=0, device="cpu", policy_kwargs=policy_kwargs
+        policy,
+        None,
+        replay_buffer=buffer,
+        learning_rate=lr,
+        batch_size=32,
+        seed=0,
+        device="cpu",
+        policy_kwargs=policy_kwargs,
+        fast_paths=not plain,
     )
-    if plain:
-        model._analytic_mlp_backward = False
-        model._uses_joint_vqc = lambda: False
-    if plain or adam_step:
-        model._optimizer_step = lambda: model.policy.optimizer.step()
     model.learn(200, log_interval=0)
     start = time.perf_counter()
     model.learn(steps, log_interval=0, reset_num_timesteps=False)
@@ -72,11 +72,10 @@ def main() -> None:
     buffer = collect_transitions("CartPole-v1", 10_000, seed=0)
     rows = [
         ("BCQQ MlpPolicy 256x256 (Adam)", time_bcqq(buffer, args.steps, "MlpPolicy", {}, 1e-3)),
-        ("  the same, with Adam.step()", time_bcqq(buffer, args.steps, "MlpPolicy", {}, 1e-3, adam_step=True)),
-        ("  the same, autograd and Adam.step()", time_bcqq(buffer, args.steps, "MlpPolicy", {}, 1e-3, plain=True)),
+        ("  the same, fast_paths=False", time_bcqq(buffer, args.steps, "MlpPolicy", {}, 1e-3, plain=True)),
         ("BCQQ VQCPolicy backprop (Adam)", time_bcqq(buffer, args.steps, "VQCPolicy", {}, 1e-2)),
         (
-            "  the same, one call per network, Adam.step()",
+            "  the same, fast_paths=False",
             time_bcqq(buffer, args.steps, "VQCPolicy", {}, 1e-2, plain=True),
         ),
         (

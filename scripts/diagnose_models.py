@@ -19,7 +19,7 @@ import torch as th
 
 from sb3_bcqq import BCQQ, CartPoleExpert, collect_transitions, load_npz
 from sb3_bcqq.data import buffer_arrays
-from sb3_bcqq.policies import allowed_actions
+from sb3_bcqq.bcqq.losses import allowed_actions
 
 
 def main() -> None:
@@ -43,7 +43,7 @@ def main() -> None:
             x = th.as_tensor(obs, dtype=th.float32)
             with th.no_grad():
                 q, logits = policy.q_net(x), policy.generator(x)
-                greedy = policy._predict(x).numpy()
+                greedy = policy.constrained_actions(x).numpy()
             masked = (~allowed_actions(logits, model.threshold)).any(dim=1).float().mean().item()
             fit = f"{(logits.argmax(1).numpy() == data['action']).mean():.2f}" if label == "buffer" else ""
             agree = np.mean(greedy == np.array([expert(o) for o in obs]))

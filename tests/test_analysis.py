@@ -16,7 +16,7 @@ from sb3_bcqq.analysis import (
     parameter_names,
     sample_parameters,
 )
-from sb3_bcqq.policies import MlpNetwork, VQCNetwork
+from sb3_bcqq.bcqq.networks import MlpNetwork, VQCNetwork
 from sb3_bcqq.quantum import VQC
 
 

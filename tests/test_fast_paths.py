@@ -1,17 +1,19 @@
-"""The training step's fast paths give the plain paths' results: the MLP policy's hand-written backward (against
-autograd), the VQC policy's one-call evaluation of its three circuits (against one call per network) and the
-optimizer step (:class:`FusedAdamStep` against ``Adam.step``, bit for bit)."""
+"""The fast paths give the plain paths' results: the MLP policy's hand-written backward (against autograd), the VQC
+policy's one-call evaluation of its three circuits (against one call per network) and the optimizer step
+(:class:`FusedAdamStep` against ``Adam.step``, bit for bit); ``fast_paths=False`` turns all of them off."""
 
 import copy
 
 import numpy as np
 import pytest
 import torch as th
+from conftest import capture_logs
 from torch import nn
 
 from sb3_bcqq import BCQQ
-from sb3_bcqq.optim import FusedAdamStep
-from sb3_bcqq.policies import MlpNetwork
+from sb3_bcqq.bcqq.networks import MlpNetwork
+from sb3_bcqq.bcqq.steps import AutogradStep, ManualMlpStep, SpsaStep, make_gradient_step
+from sb3_bcqq.common.optim import FusedAdamStep
 
 
 @pytest.mark.parametrize("activation", [nn.ReLU, nn.Tanh])
@@ -31,15 +33,39 @@ def test_backward_from_equals_autograd(activation, net_arch):
         th.testing.assert_close(got, want, rtol=1e-10, atol=1e-12)
 
 
-def test_unsupported_activation_falls_back_to_autograd(cartpole_buffer):
+def test_the_strategy_is_chosen_by_the_policy_and_the_switch(cartpole_buffer):
+    def step(policy="MlpPolicy", fast_paths=True, **kwargs):
+        model = BCQQ(policy, None, replay_buffer=cartpole_buffer, seed=0, fast_paths=fast_paths, policy_kwargs=kwargs)
+        return make_gradient_step(model.policy, fast_paths=fast_paths)
+
+    assert isinstance(step(net_arch=[8]), ManualMlpStep)
+    assert isinstance(step(net_arch=[8], fast_paths=False), AutogradStep)
+    assert isinstance(step(net_arch=[8], activation_fn=nn.ELU), AutogradStep)  # no hand-written backward for ELU
     assert not MlpNetwork(4, 2, [8], nn.ELU).has_analytic_backward
+    joint = step("VQCPolicy")
+    assert isinstance(joint, AutogradStep) and joint.joint
+    assert not step("VQCPolicy", fast_paths=False).joint
+    assert isinstance(step("VQCPolicy", vqc_kwargs=dict(gradient_method="spsa")), SpsaStep)
+    assert isinstance(step("VQCPolicy", generator_network="mlp", vqc_kwargs=dict(gradient_method="spsa")), SpsaStep)
+
+
+def test_an_mlp_without_the_hand_written_backward_trains(cartpole_buffer):
     model = BCQQ(
         "MlpPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=dict(net_arch=[8], activation_fn=nn.ELU)
     )
-    assert not model._uses_analytic_backward()
     before = [p.clone() for p in model.policy.q_net.parameters()]
     model.learn(5, log_interval=0)
     assert all(not th.equal(a, b) for a, b in zip(before, model.policy.q_net.parameters(), strict=True))
+
+
+def _fast_and_plain(policy, buffer, kwargs, steps):
+    models, logs = [], []
+    for fast in (True, False):
+        model = BCQQ(policy, None, replay_buffer=buffer, fast_paths=fast, **copy.deepcopy(kwargs))
+        logs.append(capture_logs(model))
+        model.learn(steps, log_interval=0)
+        models.append(model)
+    return models, logs
 
 
 @pytest.mark.parametrize(
@@ -51,81 +77,26 @@ def test_unsupported_activation_falls_back_to_autograd(cartpole_buffer):
         dict(policy_kwargs=dict(net_arch=[16], activation_fn=nn.Tanh)),
     ],
 )
-def test_analytic_and_autograd_training_runs_agree(cartpole_buffer, kwargs):
-    kwargs = dict(dict(policy_kwargs=dict(net_arch=[32, 32])), **kwargs)
-    models = []
-    for analytic in (True, False):
-        model = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, learning_rate=1e-3, seed=1, **copy.deepcopy(kwargs))
-        model._analytic_mlp_backward = analytic
-        assert model._uses_analytic_backward() is analytic
-        model.learn(40, log_interval=0)
-        models.append(model)
-    fast, slow = (m.policy.state_dict() for m in models)
-    for name in fast:
-        th.testing.assert_close(fast[name], slow[name], rtol=1e-4, atol=1e-5, msg=name)
+def test_mlp_training_with_and_without_the_fast_paths_agrees(cartpole_buffer, kwargs):
+    kwargs = dict(dict(learning_rate=1e-3, seed=1, policy_kwargs=dict(net_arch=[32, 32])), **kwargs)
+    (fast, plain), (fast_logs, plain_logs) = _fast_and_plain("MlpPolicy", cartpole_buffer, kwargs, 40)
+    a, b = fast.policy.state_dict(), plain.policy.state_dict()
+    for name in a:
+        th.testing.assert_close(a[name], b[name], rtol=1e-4, atol=1e-5, msg=name)
     for key in ("train/q_loss", "train/generator_loss", "train/q_mean", "train/allowed_actions"):
-        assert np.isclose(models[0].logger.name_to_value[key], models[1].logger.name_to_value[key], rtol=1e-4), key
+        assert np.isclose(fast_logs.last(key), plain_logs.last(key), rtol=1e-4), key
 
 
-@pytest.mark.parametrize("angle_scaling", ["arctan", "minmax"])
-def test_joint_vqc_step_equals_one_call_per_network(cartpole_buffer, angle_scaling):
+@pytest.mark.parametrize("angle_scaling", ["fitted", "minmax", "arctan"])
+def test_vqc_training_with_one_kernel_call_equals_one_call_per_network(cartpole_buffer, angle_scaling):
     policy_kwargs = dict(vqc_kwargs=dict(n_layers=3), angle_scaling=angle_scaling)
     kwargs = dict(learning_rate=0.01, seed=2, tau=0.1, policy_kwargs=policy_kwargs)
-    models = []
-    for joint in (True, False):
-        model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, **copy.deepcopy(kwargs))
-        model._setup_data()
-        assert model._uses_joint_vqc()
-        if not joint:
-            model._uses_joint_vqc = lambda: False
-        model.learn(30, log_interval=0)
-        models.append(model)
-    fast, slow = (m.policy.state_dict() for m in models)
-    assert not th.equal(
-        fast["q_net.vqc.weights"], BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, **kwargs).q_net.vqc.weights
-    )
-    for name in fast:
-        th.testing.assert_close(fast[name], slow[name], rtol=1e-4, atol=1e-5, msg=name)
-
-
-@pytest.mark.parametrize(
-    "policy_kwargs",
-    [
-        dict(generator_network="mlp"),
-        dict(vqc_kwargs=dict(gradient_method="parameter-shift")),
-        dict(vqc_kwargs=dict(gradient_method="spsa")),
-    ],
-)
-def test_joint_vqc_step_only_where_it_applies(cartpole_buffer, policy_kwargs):
-    model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=policy_kwargs)
-    model._setup_data()
-    assert not model._uses_joint_vqc()
-    model.policy.q_net.vqc.set_estimator(shots=100)
-    assert not model._uses_joint_vqc()
-
-
-def test_joint_vqc_step_needs_identical_scalings(cartpole_buffer):
-    model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=dict(angle_scaling="minmax"))
-    model._setup_data()
-    assert model._uses_joint_vqc()
-    model.policy.generator.scaling.data_max += 1.0
-    assert not model._uses_joint_vqc()
-
-
-def test_step_path_is_chosen_per_learn_call_and_follows_estimator_changes(cartpole_buffer):
-    model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0)
-    model._setup_data()
-    assert model._step_kind() == "joint"
-    model.policy.q_net_target.vqc.set_estimator(shots=100)  # what a callback calling set_estimates does
-    assert model._step_kind() == "autograd"
-    model.policy.q_net_target.vqc.set_estimator()
-    assert model._step_kind() == "joint"
-    mlp = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=dict(net_arch=[8]))
-    mlp.learn(2, log_interval=0)
-    assert mlp._step_kind() == "analytic"
-    mlp._analytic_mlp_backward = False
-    mlp.learn(2, log_interval=0)
-    assert mlp._step_kind() == "autograd"
+    (fast, plain), _ = _fast_and_plain("VQCPolicy", cartpole_buffer, kwargs, 30)
+    a, b = fast.policy.state_dict(), plain.policy.state_dict()
+    start = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, **kwargs).policy.state_dict()
+    assert not th.equal(a["q_net.vqc.weights"], start["q_net.vqc.weights"])
+    for name in a:
+        th.testing.assert_close(a[name], b[name], rtol=1e-4, atol=1e-5, msg=name)
 
 
 def _adam_runs(make_optimizer, steps=25, between=None):

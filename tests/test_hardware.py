@@ -7,7 +7,7 @@ import pytest
 import torch as th
 
 from sb3_bcqq.hardware import statevector_expectations, to_qiskit
-from sb3_bcqq.hardware.qiskit_export import require
+from sb3_bcqq.common.imports import require
 from sb3_bcqq.quantum import VQC
 
 
@@ -40,7 +40,7 @@ def test_the_papers_readout_in_qiskit_labels():
 
 def test_missing_extra_names_what_to_install(monkeypatch):
     with pytest.raises(ImportError, match=r"pip install 'sb3-bcqq\[hardware\]'"):
-        require("not_installed_backend")
+        require("not_installed_backend", "pip install 'sb3-bcqq[hardware]'")
     monkeypatch.setitem(sys.modules, "qiskit", None)  # as if qiskit were not installed
     with pytest.raises(ImportError, match=r"qiskit is not installed.*sb3-bcqq\[hardware\]"):
         to_qiskit(VQC())
@@ -85,7 +85,7 @@ def test_fake_device_without_the_runtime_extra_is_named(monkeypatch):
 
 def test_fake_device_noise_and_policy_estimates(cartpole_buffer):
     from sb3_bcqq import BCQQ
-    from sb3_bcqq.evaluation import set_estimates
+    from sb3_bcqq.quantum import set_estimates
     from sb3_bcqq.hardware.backends import BackendEstimator, noisy_simulator
     from sb3_bcqq.quantum.noise import NoiseModel
 

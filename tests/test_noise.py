@@ -7,7 +7,7 @@ import pytest
 import reference
 import torch as th
 
-from sb3_bcqq.quantum import VQC, build_circuit
+from sb3_bcqq.quantum import VQC, CircuitKernel, build_circuit
 from sb3_bcqq.quantum.noise import DensityMatrixKernel, NoiseModel, richardson_extrapolate, zne_expectations
 
 PAULIS = [np.eye(2), np.array([[0, 1], [1, 0]]), np.array([[0, -1j], [1j, 0]]), np.diag([1.0, -1.0])]
@@ -58,13 +58,14 @@ def reference_noisy(circuit, weights, angles, noise):
     return np.array(out)
 
 
+@pytest.mark.parametrize("path", ["fused", "statevector"])
 @pytest.mark.parametrize("encoding", ["cyclic", "none"])
-def test_density_matrix_noise_equals_the_gate_by_gate_reference(encoding):
+def test_density_matrix_noise_equals_the_gate_by_gate_reference(encoding, path):
     circuit = build_circuit(3, 2, 2, encoding, "ring", None)
     rng = np.random.default_rng(0)
     weights, angles = rng.uniform(0, 2 * np.pi, circuit.n_weights), rng.uniform(-np.pi, np.pi, (4, 3))
     noise = NoiseModel(depolarizing_1q=0.02, depolarizing_2q=0.05, readout=(0.03, 0.07))
-    kernel = DensityMatrixKernel(circuit, noise)
+    kernel = DensityMatrixKernel(circuit, noise, kernel=CircuitKernel(circuit, path))
     ours = kernel.expectations(th.as_tensor(angles), th.as_tensor(weights)).numpy()
     np.testing.assert_allclose(ours, reference_noisy(circuit, weights, angles, noise), atol=1e-10)
     exact = kernel.kernel.expectations(th.as_tensor(angles), th.as_tensor(weights)).numpy()
@@ -112,3 +113,14 @@ def test_noisy_vqc_trains_by_backprop_and_samples_shots():
     assert ((sampled - out.detach()).abs() < 4 * (1 / 4000) ** 0.5 + 1e-9).all()
     with pytest.raises(ValueError, match="depolarizing_1q"):
         NoiseModel(depolarizing_1q=1.5)
+
+
+def test_the_noise_kernel_on_a_circuit_of_the_statevector_path():
+    """Seven qubits (the statevector path), four segments, more inputs than qubits, against the reference."""
+    circuit = build_circuit(7, 2, 3, "cyclic", "chain", n_inputs=9)
+    assert CircuitKernel(circuit).path_name == "statevector"
+    rng = np.random.default_rng(4)
+    weights, angles = rng.uniform(0, 2 * np.pi, circuit.n_weights), rng.uniform(-np.pi, np.pi, (2, 9))
+    noise = NoiseModel(depolarizing_1q=0.01, depolarizing_2q=0.03, readout=0.02)
+    ours = DensityMatrixKernel(circuit, noise).expectations(th.as_tensor(angles), th.as_tensor(weights)).numpy()
+    np.testing.assert_allclose(ours, reference_noisy(circuit, weights, angles, noise), atol=1e-10)

@@ -1,22 +1,23 @@
-"""BCQQ training with each gradient method: loss-level SPSA and parameter-shift against their definitions, fresh and
-seeded SPSA directions, the authors'-code options."""
+"""BCQQ training with each gradient method: loss-level SPSA and parameter-shift against their definitions (with the
+dense reference), fresh and seeded SPSA directions, the paper's authors'-code options."""
 
 import numpy as np
 import pytest
 import reference
 import torch as th
+from conftest import capture_logs
 from gymnasium import spaces
-from stable_baselines3.common.logger import configure
 
-from sb3_bcqq import BCQQ, collect_transitions
-from sb3_bcqq.data.buffers import arrays_to_buffer
+from sb3_bcqq import BCQQ, from_arrays
+from sb3_bcqq.data import PackedTransitions, TransitionBatch, buffer_arrays
+from sb3_bcqq.quantum.estimators import spsa_directions
 
 OBS2 = spaces.Box(-10.0, 10.0, (2,), np.float32)
 
 
-def tiny_buffer(n=6, seed=0):
+def tiny_data(n=6, seed=0):
     rng = np.random.default_rng(seed)
-    data = dict(
+    return dict(
         obs=rng.normal(size=(n, 2)).astype(np.float32),
         action=rng.integers(0, 2, size=n),
         reward=rng.normal(size=n).astype(np.float32),
@@ -24,11 +25,11 @@ def tiny_buffer(n=6, seed=0):
         terminated=rng.random(n) < 0.3,
         truncated=np.zeros(n, dtype=bool),
     )
-    return arrays_to_buffer(data, OBS2, spaces.Discrete(2)), data
 
 
 def tiny_model(method, **kwargs):
-    buffer, data = tiny_buffer()
+    data = tiny_data()
+    buffer = from_arrays(**data, n_actions=2, observation_space=OBS2)
     vqc = dict(n_layers=2, gradient_method=method, spsa_directions=4, spsa_epsilon=0.2)
     model = BCQQ(
         "VQCPolicy",
@@ -41,13 +42,9 @@ def tiny_model(method, **kwargs):
         policy_kwargs=dict(angle_scaling="identity", vqc_kwargs=vqc, optimizer_class=th.optim.SGD),
         **kwargs,
     )
-    model._setup_data()
-    model.set_logger(configure(None, []))
-    order = th.arange(6)
-    model._sample = lambda batch_size: tuple(
-        model._data[k][order] for k in ("obs", "action", "reward", "next_obs", "terminated")
-    )
-    return model, data
+    packed = PackedTransitions(buffer_arrays(buffer))
+    batch = TransitionBatch(packed.observations, packed.actions, packed.packed[:, 4], packed.packed[:, 2:4], packed.terminated)
+    return model, data, batch
 
 
 def reference_values(net, obs):
@@ -57,7 +54,7 @@ def reference_values(net, obs):
     return values * net.vqc.output_weights.detach().double().numpy()
 
 
-def q_residual_target(model, data):
+def reference_target(model, data):
     """The TD target y of the tiny batch, from the dense reference."""
     policy = model.policy
     nxt = data["next_obs"]
@@ -71,143 +68,137 @@ def q_residual_target(model, data):
 def reference_losses(model, data, q_weights, g_weights):
     """Q and generator loss of the tiny batch with the dense reference, for given circuit weights."""
     policy = model.policy
-    obs, act = data["obs"], data["action"]
-    circ = policy.q_net.vqc.circuit
+    obs, act = data["obs"].astype(np.float64), data["action"]
     ow_q = policy.q_net.vqc.output_weights.detach().double().numpy()
     ow_g = policy.generator.vqc.output_weights.detach().double().numpy()
-    y = q_residual_target(model, data)
-    q = reference.batch_expectations(circ, q_weights, obs.astype(np.float64)) * ow_q
-    logits = reference.batch_expectations(policy.generator.vqc.circuit, g_weights, obs.astype(np.float64)) * ow_g
+    y = reference_target(model, data)
+    q = reference.batch_expectations(policy.q_net.vqc.circuit, q_weights, obs) * ow_q
+    logits = reference.batch_expectations(policy.generator.vqc.circuit, g_weights, obs) * ow_g
     log_p = logits - np.log(np.exp(logits).sum(1, keepdims=True))
     return np.mean((q[np.arange(6), act] - y) ** 2), -np.mean(log_p[np.arange(6), act])
 
 
+def circuit_weights(model):
+    return [n.vqc.weights.detach().double().reshape(-1).numpy().copy() for n in (model.policy.q_net, model.policy.generator)]
+
+
+def test_the_batch_is_the_data_in_order():
+    model, data, batch = tiny_model("backprop")
+    np.testing.assert_array_equal(batch.observations.numpy(), data["obs"])
+    np.testing.assert_array_equal(batch.next_observations.numpy(), data["next_obs"])
+    np.testing.assert_array_equal(batch.actions.numpy(), data["action"])
+    np.testing.assert_array_equal(batch.rewards.numpy(), data["reward"])
+    np.testing.assert_array_equal(batch.terminated.numpy(), data["terminated"].astype(np.float32))
+
+
 def test_spsa_step_matches_its_definition():
-    model, data = tiny_model("spsa")
-    recorded = []
-    draw = model._spsa_directions
-    model._spsa_directions = lambda net: recorded.append(draw(net)) or recorded[-1]
-    wq = model.policy.q_net.vqc.weights.detach().double().reshape(-1).numpy().copy()
-    wg = model.policy.generator.vqc.weights.detach().double().reshape(-1).numpy().copy()
-    model.train(1, 6)
-    dq, dg = (d.double().numpy() for d in recorded)
-    assert dq.shape == (4, wq.size) and set(np.unique(dq)) == {-1.0, 1.0}
+    model, data, batch = tiny_model("spsa")
+    wq, wg = circuit_weights(model)
+    state = model.spsa_generator.get_state()
+    model.train_on_batch(batch)
+    # the directions the step drew: the Q-network's first, then the generator's, from the model's generator
+    replay = th.Generator().set_state(state)
+    like = model.policy.q_net.vqc.weights
+    dq = spsa_directions(4, wq.size, like, replay).double().numpy()
+    dg = spsa_directions(4, wg.size, like, replay).double().numpy()
     eps = 0.2
-    grad_q = np.mean(
-        [
-            (reference_losses(model, data, wq + eps * d, wg)[0] - reference_losses(model, data, wq - eps * d, wg)[0])
-            / (2 * eps)
-            * d
-            for d in dq
-        ],
-        axis=0,
-    )
-    grad_g = np.mean(
-        [
-            (reference_losses(model, data, wq, wg + eps * d)[1] - reference_losses(model, data, wq, wg - eps * d)[1])
-            / (2 * eps)
-            * d
-            for d in dg
-        ],
-        axis=0,
-    )
+
+    def estimate(index, weights, directions):
+        grads = []
+        for d in directions:
+            plus = [w.copy() for w in weights]
+            minus = [w.copy() for w in weights]
+            plus[index] += eps * d
+            minus[index] -= eps * d
+            slope = (reference_losses(model, data, *plus)[index] - reference_losses(model, data, *minus)[index]) / (2 * eps)
+            grads.append(slope * d)
+        return np.mean(grads, axis=0)
+
+    grad_q, grad_g = estimate(0, [wq, wg], dq), estimate(1, [wq, wg], dg)
     np.testing.assert_allclose(model.policy.q_net.vqc.weights.grad.reshape(-1).numpy(), grad_q, atol=2e-5)
     np.testing.assert_allclose(model.policy.generator.vqc.weights.grad.reshape(-1).numpy(), grad_g, atol=2e-5)
     # the output weights get their exact gradient: d/dw_c mean((w_a <O_a> - y)^2) over the rows with a = c
     q_ow = model.policy.q_net.vqc.output_weights
     e = reference.batch_expectations(model.policy.q_net.vqc.circuit, wq, data["obs"].astype(np.float64))
-    ow = q_ow.detach().double().numpy()
     rows = np.arange(6)
-    residual = (e * ow)[rows, data["action"]] - q_residual_target(model, data)
+    residual = (e * q_ow.detach().double().numpy())[rows, data["action"]] - reference_target(model, data)
     exact = [np.mean(np.where(data["action"] == c, 2 * residual * e[rows, c], 0.0)) for c in range(2)]
     np.testing.assert_allclose(q_ow.grad.numpy(), exact, atol=2e-5)
 
 
 def test_parameter_shift_step_is_the_exact_loss_gradient():
-    model, data = tiny_model("parameter-shift")
-    wq = model.policy.q_net.vqc.weights.detach().double().reshape(-1).numpy().copy()
-    wg = model.policy.generator.vqc.weights.detach().double().reshape(-1).numpy().copy()
-    model.train(1, 6)
+    model, data, batch = tiny_model("parameter-shift")
+    wq, wg = circuit_weights(model)
+    model.train_on_batch(batch)
     h = 1e-5
     eye = np.eye(wq.size)
-    fd_q = [
-        (reference_losses(model, data, wq + h * e, wg)[0] - reference_losses(model, data, wq - h * e, wg)[0]) / (2 * h)
-        for e in eye
-    ]
-    fd_g = [
-        (reference_losses(model, data, wq, wg + h * e)[1] - reference_losses(model, data, wq, wg - h * e)[1]) / (2 * h)
-        for e in eye
-    ]
+    fd_q = [(reference_losses(model, data, wq + h * e, wg)[0] - reference_losses(model, data, wq - h * e, wg)[0]) / (2 * h) for e in eye]
+    fd_g = [(reference_losses(model, data, wq, wg + h * e)[1] - reference_losses(model, data, wq, wg - h * e)[1]) / (2 * h) for e in eye]
     np.testing.assert_allclose(model.policy.q_net.vqc.weights.grad.reshape(-1).numpy(), fd_q, atol=5e-5)
     np.testing.assert_allclose(model.policy.generator.vqc.weights.grad.reshape(-1).numpy(), fd_g, atol=5e-5)
 
 
-def directions_of(model, steps):
-    recorded = []
-    draw = model._spsa_directions
-    model._spsa_directions = lambda net: recorded.append(draw(net).clone()) or recorded[-1]
-    model.train(steps, 6)
-    return recorded
+def test_spsa_directions_are_fresh_every_step_and_repeated_by_the_seed():
+    def states(**kwargs):
+        model, _, batch = tiny_model("spsa", **kwargs)
+        out = [model.spsa_generator.get_state().clone()]
+        for _ in range(3):
+            model.train_on_batch(batch)
+            out.append(model.spsa_generator.get_state().clone())
+        return out
 
-
-def test_spsa_directions_fresh_every_step_and_repeated_by_the_seed():
-    first = directions_of(tiny_model("spsa")[0], 2)
-    again = directions_of(tiny_model("spsa")[0], 2)
-    assert len(first) == 4  # Q-network and generator, two steps
-    assert not th.equal(first[0], first[2]) and not th.equal(first[1], first[3])
-    assert all(th.equal(a, b) for a, b in zip(first, again, strict=False))
-    frozen = directions_of(tiny_model("spsa", spsa_fixed_directions=True)[0], 3)
-    assert th.equal(frozen[0], frozen[2]) and th.equal(frozen[0], frozen[4]) and th.equal(frozen[1], frozen[5])
+    fresh = states()
+    assert all(not th.equal(a, b) for a, b in zip(fresh, fresh[1:]))  # new directions at every step
+    assert all(th.equal(a, b) for a, b in zip(fresh, states(), strict=True))  # the seed repeats them
+    frozen = states(spsa_fixed_directions=True)
+    assert not th.equal(frozen[0], frozen[1]) and all(th.equal(frozen[1], s) for s in frozen[2:])  # drawn once
 
 
 @pytest.mark.parametrize("method", ["backprop", "parameter-shift", "spsa"])
 def test_each_gradient_method_lowers_the_loss_on_a_fixed_batch(method):
-    model, data = tiny_model(method, learning_rate=0.05)
+    model, data, _ = tiny_model(method, learning_rate=0.05)
     model.gamma = 0.0  # a fixed regression target: the loss must fall
     model.policy.optimizer = th.optim.Adam(model.policy.parameters(), lr=0.05)
-    before = sum(
-        reference_losses(
-            model,
-            data,
-            *(n.vqc.weights.detach().double().reshape(-1).numpy() for n in (model.policy.q_net, model.policy.generator)),
-        )
-    )
+    before = sum(reference_losses(model, data, *circuit_weights(model)))
+    logs = capture_logs(model)
     model.learn(150, log_interval=0)
-    after = model.logger.name_to_value["train/q_loss"] + model.logger.name_to_value["train/generator_loss"]
+    after = logs.last("train/q_loss") + logs.last("train/generator_loss")
     assert after < 0.8 * before, (before, after)
 
 
-def test_target_action_from_current_state_option():
-    model, _ = tiny_model("backprop", target_action_state="current")
-    obs, _actions, rewards, next_obs, terminated = model._sample(6)
-    q, g = model.policy.q_net(obs), model.policy.generator(obs)
-    q_next, g_next = model.policy.q_net(next_obs), model.policy.generator(next_obs)
-    q_t = model.policy.q_net_target(next_obs).detach()
-    y, _ = model._td_target(q, g, q_next, g_next, q_t, rewards, terminated)
-    probs = th.softmax(g, dim=1)
-    allowed = probs / probs.max(1, keepdim=True).values > 0.3
-    a_from_s = q.masked_fill(~allowed, -th.inf).argmax(1)
-    th.testing.assert_close(y, rewards + 0.9 * (1 - terminated) * q_t.gather(1, a_from_s[:, None])[:, 0])
-    model.target_action_state = "next"
-    y_next, _ = model._td_target(q, g, q_next, g_next, q_t, rewards, terminated)
-    assert not th.allclose(y, y_next)
-    with pytest.raises(ValueError, match="target_action_state"):
-        tiny_model("backprop", target_action_state="previous")
+def test_target_action_from_the_current_state_option():
+    results = {}
+    for state in ("next", "current"):
+        model, _, batch = tiny_model("backprop", target_action_state=state)
+        policy = model.policy
+        with th.no_grad():
+            q, g = policy.q_net(batch.observations), policy.generator(batch.observations)
+            q_next, g_next = policy.q_net(batch.next_observations), policy.generator(batch.next_observations)
+            q_t = policy.q_net_target(batch.next_observations)
+        chooser_q, chooser_g = (q, g) if state == "current" else (q_next, g_next)
+        probs = th.softmax(chooser_g, dim=1)
+        allowed = probs / probs.max(1, keepdim=True).values > 0.3
+        chosen = chooser_q.masked_fill(~allowed, -th.inf).argmax(1)
+        expected = batch.rewards + 0.9 * (1 - batch.terminated) * q_t.gather(1, chosen[:, None])[:, 0]
+        results[state] = model.train_on_batch(batch).target
+        th.testing.assert_close(results[state], expected)
+    assert not th.allclose(results["next"], results["current"])
 
 
-def test_spsa_mixed_policy_and_amsgrad_train():
-    buffer = collect_transitions("CartPole-v1", 40, seed=1)
+def test_spsa_with_an_mlp_generator_and_amsgrad_trains():
+    data = tiny_data(40, seed=1)
     model = BCQQ(
         "VQCPolicy",
         None,
-        replay_buffer=buffer,
+        replay_buffer=from_arrays(**data, n_actions=2, observation_space=OBS2),
         learning_rate=0.01,
         seed=0,
         policy_kwargs=dict(
             generator_network="mlp", net_arch=[8], vqc_kwargs=dict(gradient_method="spsa"), optimizer_kwargs=dict(amsgrad=True)
         ),
     )
-    w0 = model.policy.q_net.vqc.weights.detach().clone()
+    before = {name: p.detach().clone() for name, p in model.policy.named_parameters()}
     model.learn(5, log_interval=0)
-    assert model.policy.optimizer.defaults["amsgrad"]
-    assert not th.equal(w0, model.policy.q_net.vqc.weights)
+    state = model.policy.optimizer.state[model.policy.q_net.vqc.weights]
+    assert "max_exp_avg_sq" in state and state["max_exp_avg_sq"].abs().sum() > 0  # AMSGrad's running maximum is used
+    assert all(not th.equal(p, before[name]) for name, p in model.policy.named_parameters())

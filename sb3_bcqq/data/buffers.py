@@ -1,6 +1,8 @@
-"""Replay-buffer helpers: validation, the dataset as tensors, and a documented ``.npz`` format.
+"""SB3 replay buffers as BCQQ's datasets: validation, conversion to and from flat arrays, and the packed tensors that
+training samples from.
 
-``.npz`` format (one row per transition, ``N`` rows):
+A dataset is an SB3 ``ReplayBuffer`` (``handle_timeout_termination=True``: a time-limit truncation is stored as a
+timeout and bootstrapped through). Its transitions as flat arrays (:func:`buffer_arrays`, :func:`arrays_to_buffer`):
 
 ============== ============== =====================================================
 key            dtype, shape   meaning
@@ -11,33 +13,34 @@ key            dtype, shape   meaning
 ``next_obs``   float32 (N, *) next observation ``s'``
 ``terminated`` bool (N,)      the episode ended in a terminal state (no bootstrap)
 ``truncated``  bool (N,)      the episode was cut by a time limit (bootstrap from ``s'``)
-``n_actions``  int64 ()       size of the discrete action space
-``obs_low``    float32 (*)    observation-space bounds
-``obs_high``   float32 (*)
 ============== ============== =====================================================
 """
 
 from __future__ import annotations
 
-import pathlib
+import math
+from typing import NamedTuple
 
 import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
+from sb3_bcqq.common.spaces import check_spaces
 
-def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
-    """Raise ``ValueError`` unless the spaces are a ``Box`` of observations and ``Discrete`` actions."""
-    if not isinstance(action_space, spaces.Discrete):
-        raise ValueError(
-            f"BCQQ needs a discrete action space (gymnasium.spaces.Discrete), got {action_space}. "
-            "Discrete BCQ chooses among a finite set of actions; for continuous control use a continuous offline algorithm."
-        )
-    if not isinstance(observation_space, spaces.Box):
-        raise ValueError(
-            f"BCQQ needs a Box observation space, got {observation_space}; flatten or encode the observations first "
-            "(e.g. gymnasium.wrappers.FlattenObservation)"
+ADAPTERS = (
+    "sb3_bcqq.data.from_arrays(obs=..., action=..., reward=..., terminated=..., n_actions=...), "
+    "sb3_bcqq.data.load_npz(path), sb3_bcqq.data.from_minari(dataset_or_id), sb3_bcqq.data.from_d3rlpy(dataset_or_path) "
+    "or sb3_bcqq.data.collect_transitions(env, n)"
+)
+
+
+def check_replay_buffer(buffer: object) -> None:
+    """Raise ``TypeError`` unless ``buffer`` is an SB3 ``ReplayBuffer``, naming the adapters that make one."""
+    if buffer is not None and not isinstance(buffer, ReplayBuffer):
+        raise TypeError(
+            f"replay_buffer must be a stable_baselines3 ReplayBuffer, got {type(buffer).__module__}.{type(buffer).__name__}; "
+            f"convert the data first with {ADAPTERS}"
         )
 
 
@@ -47,11 +50,14 @@ def n_transitions(buffer: ReplayBuffer) -> int:
 
 
 def buffer_arrays(buffer: ReplayBuffer) -> dict[str, np.ndarray]:
-    """The stored transitions as flat arrays ``obs, action, reward, next_obs, terminated, truncated``."""
+    """The stored transitions as flat arrays ``obs, action, reward, next_obs, terminated, truncated`` (a copy)."""
     size = buffer.buffer_size if buffer.full else buffer.pos
     if buffer.optimize_memory_usage:
         raise ValueError("Buffers with optimize_memory_usage=True are not supported: they do not keep next_observations")
-    flat = lambda a: a[:size].reshape(size * buffer.n_envs, *a.shape[2:])  # noqa: E731
+
+    def flat(a: np.ndarray) -> np.ndarray:
+        return a[:size].reshape(size * buffer.n_envs, *a.shape[2:])
+
     dones = flat(buffer.dones).astype(bool)
     timeouts = flat(buffer.timeouts).astype(bool) if buffer.handle_timeout_termination else np.zeros_like(dones)
     return dict(
@@ -64,21 +70,33 @@ def buffer_arrays(buffer: ReplayBuffer) -> dict[str, np.ndarray]:
     )
 
 
-def validate_buffer(buffer: ReplayBuffer, observation_space: spaces.Space, action_space: spaces.Space) -> dict:
+def check_matching_spaces(
+    buffer: ReplayBuffer, observation_space: spaces.Space, action_space: spaces.Space, owner: str = "model"
+) -> None:
+    """Raise ``ValueError`` unless the buffer's spaces have the observation shape and number of actions given (the
+    one check of a dataset against a model or an environment)."""
+    if (
+        buffer.observation_space.shape != observation_space.shape
+        or not isinstance(buffer.action_space, spaces.Discrete)
+        or not isinstance(action_space, spaces.Discrete)
+        or buffer.action_space.n != action_space.n
+    ):
+        raise ValueError(
+            f"The replay buffer's spaces ({buffer.observation_space}, {buffer.action_space}) do not match the {owner}'s "
+            f"({observation_space}, {action_space}); use data collected in the same environment"
+        )
+
+
+def validate_buffer(buffer: ReplayBuffer | None, observation_space: spaces.Space, action_space: spaces.Space) -> dict:
     """Check the data and return it as arrays (see :func:`buffer_arrays`); raise ``ValueError`` naming the problem."""
     if buffer is None or n_transitions(buffer) == 0:
         raise ValueError(
-            "The replay buffer is empty: BCQQ learns from a fixed dataset. Pass replay_buffer= to BCQQ(...), call "
-            "model.load_replay_buffer(path), or collect one with sb3_bcqq.data.collect_transitions(env, n)"
+            "The replay buffer is empty: BCQQ learns from a fixed dataset. Pass replay_buffer= to BCQQ(...) or to "
+            f"BCQQ.load(path, replay_buffer=...), or call model.load_replay_buffer(path); make one with {ADAPTERS}"
         )
+    check_replay_buffer(buffer)
     check_spaces(observation_space, action_space)
-    if buffer.observation_space.shape != observation_space.shape or (
-        isinstance(buffer.action_space, spaces.Discrete) and buffer.action_space.n != action_space.n
-    ):
-        raise ValueError(
-            f"The buffer's spaces ({buffer.observation_space}, {buffer.action_space}) do not match the model's "
-            f"({observation_space}, {action_space}); collect the data in the same environment"
-        )
+    check_matching_spaces(buffer, observation_space, action_space)
     data = buffer_arrays(buffer)
     for key in ("obs", "reward", "next_obs"):
         bad = ~np.isfinite(data[key])
@@ -93,34 +111,12 @@ def validate_buffer(buffer: ReplayBuffer, observation_space: spaces.Space, actio
     return data
 
 
-def arrays_to_tensors(data: dict[str, np.ndarray], device: th.device | str = "cpu") -> dict[str, th.Tensor]:
-    """The dataset as torch tensors for fast sampling (the buffer itself is left untouched): ``obs``, ``next_obs``,
-    ``reward`` and ``terminated`` (float32) are column views of one ``packed`` tensor ``(N, 2 F + 2)``, so that a
-    mini-batch is two index operations (``packed`` and ``action``, int64) instead of five."""
-    obs = data["obs"].reshape(len(data["obs"]), -1)
-    n_features = obs.shape[1]
-    columns = [
-        obs,
-        data["next_obs"].reshape(len(obs), -1),
-        data["reward"].reshape(-1, 1),
-        data["terminated"].reshape(-1, 1),
-    ]
-    packed = th.as_tensor(np.concatenate([c.astype(np.float32) for c in columns], axis=1), device=device)
-    shape = data["obs"].shape[1:]
-    return dict(
-        packed=packed,
-        obs=packed[:, :n_features].unflatten(1, shape),
-        next_obs=packed[:, n_features : 2 * n_features].unflatten(1, shape),
-        reward=packed[:, 2 * n_features],
-        terminated=packed[:, 2 * n_features + 1],
-        action=th.as_tensor(data["action"].reshape(-1).astype(np.int64), device=device),
-    )
-
-
 def arrays_to_buffer(
     data: dict[str, np.ndarray], observation_space: spaces.Box, action_space: spaces.Discrete, device: str = "cpu"
 ) -> ReplayBuffer:
-    """An SB3 ``ReplayBuffer`` (``handle_timeout_termination=True``) holding exactly the given transitions."""
+    """An SB3 ``ReplayBuffer`` (``handle_timeout_termination=True``) holding exactly the given transitions (arrays
+    already in the layout of the module docstring; :func:`~sb3_bcqq.data.adapters.from_arrays` checks and converts
+    user arrays)."""
     size = len(data["action"])
     if size == 0:
         raise ValueError("Cannot build a replay buffer from zero transitions")
@@ -128,43 +124,67 @@ def arrays_to_buffer(
     buffer.observations[:, 0] = data["obs"].reshape(size, *observation_space.shape)
     buffer.next_observations[:, 0] = data["next_obs"].reshape(size, *observation_space.shape)
     buffer.actions[:, 0] = np.asarray(data["action"]).reshape(size, *buffer.actions.shape[2:])
-    buffer.rewards[:, 0] = data["reward"]
-    terminated = np.asarray(data["terminated"], dtype=bool)
-    truncated = np.asarray(data["truncated"], dtype=bool)
+    buffer.rewards[:, 0] = np.asarray(data["reward"]).reshape(size)
+    terminated = np.asarray(data["terminated"], dtype=bool).reshape(size)
+    truncated = np.asarray(data["truncated"], dtype=bool).reshape(size)
     buffer.dones[:, 0] = terminated | truncated
-    buffer.timeouts[:, 0] = truncated
+    buffer.timeouts[:, 0] = truncated & ~terminated
     buffer.pos, buffer.full = 0, True
     return buffer
 
 
-def save_npz(buffer: ReplayBuffer, path: str | pathlib.Path) -> pathlib.Path:
-    """Write the buffer's transitions to a ``.npz`` file (format in the module docstring)."""
-    path = pathlib.Path(path)
-    if path.suffix != ".npz":
-        path = path.with_suffix(path.suffix + ".npz")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    data = buffer_arrays(buffer)
-    obs_space = buffer.observation_space
-    np.savez(
-        path,
-        **data,
-        n_actions=np.int64(buffer.action_space.n),
-        obs_low=np.asarray(obs_space.low, dtype=np.float32),
-        obs_high=np.asarray(obs_space.high, dtype=np.float32),
-    )
-    return path
+class TransitionBatch(NamedTuple):
+    """A mini-batch of transitions as tensors (``B`` rows)."""
+
+    observations: th.Tensor  # (B, *obs_shape) float32
+    actions: th.Tensor  # (B,) int64
+    rewards: th.Tensor  # (B,) float32
+    next_observations: th.Tensor  # (B, *obs_shape) float32
+    terminated: th.Tensor  # (B,) float32: 1 for a terminal transition (a truncation is 0: it bootstraps)
 
 
-def load_npz(path: str | pathlib.Path, device: str = "cpu") -> ReplayBuffer:
-    """Read a ``.npz`` dataset (format in the module docstring) into an SB3 ``ReplayBuffer``."""
-    with np.load(path) as f:
-        missing = {"obs", "action", "reward", "next_obs", "terminated", "truncated"} - set(f.files)
-        if missing:
-            raise ValueError(f"{path} is not a BCQQ dataset: missing arrays {sorted(missing)}")
-        data = {k: f[k] for k in f.files}
-    n_actions = int(data["n_actions"]) if "n_actions" in data else int(data["action"].max()) + 1
-    shape = data["obs"].shape[1:]
-    low = data.get("obs_low", np.full(shape, -np.inf, dtype=np.float32))
-    high = data.get("obs_high", np.full(shape, np.inf, dtype=np.float32))
-    obs_space = spaces.Box(low=low, high=high, shape=shape, dtype=np.float32)
-    return arrays_to_buffer(data, obs_space, spaces.Discrete(n_actions), device=device)
+class PackedTransitions:
+    """The dataset as torch tensors for fast sampling (the buffer itself is left untouched).
+
+    ``obs``, ``next_obs``, ``reward`` and ``terminated`` (float32) are the columns of one ``packed`` tensor
+    ``(N, 2 F + 2)`` (``F`` the flattened observation size), so that a mini-batch is two index operations
+    (``packed`` and the int64 actions) instead of five.
+
+    :param data: the transitions as arrays (:func:`buffer_arrays` or :func:`validate_buffer`)
+    :param device: device of the tensors
+    """
+
+    def __init__(self, data: dict[str, np.ndarray], device: th.device | str = "cpu"):
+        self.observation_shape = tuple(data["obs"].shape[1:])
+        n = len(data["obs"])
+        self.n_features = f = math.prod(self.observation_shape)
+        columns = [
+            data["obs"].reshape(n, f),
+            data["next_obs"].reshape(n, f),
+            np.asarray(data["reward"]).reshape(n, 1),
+            np.asarray(data["terminated"]).reshape(n, 1),
+        ]
+        self.packed = th.as_tensor(np.concatenate([c.astype(np.float32) for c in columns], axis=1), device=device)
+        self.actions = th.as_tensor(np.asarray(data["action"]).reshape(-1).astype(np.int64), device=device)
+
+    def __len__(self) -> int:
+        return int(self.actions.shape[0])
+
+    @property
+    def observations(self) -> th.Tensor:
+        """All observations ``(N, *obs_shape)`` (a view of the packed tensor)."""
+        return self.packed[:, : self.n_features].unflatten(1, self.observation_shape)
+
+    @property
+    def terminated(self) -> th.Tensor:
+        """The terminal flags ``(N,)`` as float32 (a view)."""
+        return self.packed[:, 2 * self.n_features + 1]
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> TransitionBatch:
+        """A mini-batch drawn uniformly with replacement (the row indices from ``rng``)."""
+        index = th.from_numpy(rng.integers(0, len(self), size=batch_size)).to(self.packed.device)
+        batch, f, shape = self.packed[index], self.n_features, self.observation_shape
+        obs, next_obs = batch[:, :f], batch[:, f : 2 * f]
+        if len(shape) > 1:
+            obs, next_obs = obs.unflatten(1, shape), next_obs.unflatten(1, shape)
+        return TransitionBatch(obs, self.actions[index], batch[:, 2 * f], next_obs, batch[:, 2 * f + 1])

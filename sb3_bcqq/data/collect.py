@@ -2,24 +2,15 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 
-from sb3_bcqq.data.buffers import arrays_to_buffer, check_spaces
-
-
-def _behaviour(policy: Any, env: gym.Env) -> Callable[[np.ndarray], int] | None:
-    if policy is None or (isinstance(policy, str) and policy == "random"):
-        return None
-    if hasattr(policy, "predict"):  # an SB3 model
-        return lambda obs: int(np.asarray(policy.predict(obs, deterministic=True)[0]).reshape(-1)[0])
-    if callable(policy):
-        return lambda obs: int(policy(obs))
-    raise ValueError(f"policy must be 'random', a callable obs -> action or an SB3 model, got {policy!r}")
+from sb3_bcqq.common.actions import action_function
+from sb3_bcqq.common.spaces import check_spaces
+from sb3_bcqq.data.buffers import arrays_to_buffer
 
 
 def collect_transitions(
@@ -50,7 +41,12 @@ def collect_transitions(
     env = gym.make(env) if own_env else env
     try:
         check_spaces(env.observation_space, env.action_space)
-        act = _behaviour(policy, env)
+        if policy is None or (isinstance(policy, str) and policy == "random"):
+            act = None
+        elif callable(policy) or hasattr(policy, "predict"):
+            act = action_function(policy)
+        else:
+            raise ValueError(f"policy must be 'random', a callable obs -> action or an SB3 model, got {policy!r}")
         rng = np.random.default_rng(seed)
         n_actions = int(env.action_space.n)
         obs_shape = env.observation_space.shape

@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 import torch as th
 
-from sb3_bcqq.hardware.qiskit_export import require, to_qiskit
+from sb3_bcqq.common.imports import require
+from sb3_bcqq.hardware.qiskit_export import to_qiskit
 from sb3_bcqq.quantum.noise import richardson_extrapolate
 
 FAKE_DEVICES = ("FakeMumbaiV2", "FakeKolkataV2", "FakeAlgiers")
@@ -164,7 +165,7 @@ class BackendEstimator:
         """Transpiled circuits (inputs still parameters), one per scale factor, cached per weights."""
         key = (id(vqc), weights.tobytes())
         if key not in self._templates:
-            qiskit = require("qiskit")
+            qiskit = require("qiskit", _RUNTIME_EXTRA)
             exported = to_qiskit(vqc, bind_weights=False, include_output_weights=False)
             qc = exported.circuit.assign_parameters(dict(zip(exported.weights, weights, strict=True)))
             measured = qc.copy()

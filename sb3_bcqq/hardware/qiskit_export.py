@@ -13,19 +13,10 @@ from typing import Any
 
 import numpy as np
 
+from sb3_bcqq.common.imports import require
 from sb3_bcqq.quantum.circuit import Circuit
 
 _EXTRA = "pip install 'sb3-bcqq[hardware]' (or: pip install qiskit qiskit-aer)"
-
-
-def require(module: str, extra: str = _EXTRA) -> Any:
-    """Import an optional dependency or raise an ImportError that names what to install."""
-    import importlib
-
-    try:
-        return importlib.import_module(module)
-    except ImportError as err:
-        raise ImportError(f"{module} is not installed; it comes with the optional extra: {extra}") from err
 
 
 @dataclass
@@ -60,7 +51,7 @@ class QiskitVQC:
 
 def circuit_to_qiskit(circuit: Circuit, weights: np.ndarray | None = None):
     """``(QuantumCircuit, inputs, weights)`` from a gate list; ``weights`` given are bound, else they stay parameters."""
-    qiskit = require("qiskit")
+    qiskit = require("qiskit", _EXTRA)
     inputs = qiskit.circuit.ParameterVector("x", circuit.n_features)
     trainable = qiskit.circuit.ParameterVector("w", 0 if weights is not None else circuit.n_weights)
     values = None if weights is None else np.asarray(weights, dtype=np.float64).reshape(-1)
@@ -81,7 +72,7 @@ def circuit_to_qiskit(circuit: Circuit, weights: np.ndarray | None = None):
 
 def observables_to_qiskit(circuit: Circuit, coefficients: np.ndarray | None = None) -> list:
     """One ``SparsePauliOp`` per observable (a Z-string on its wires), scaled by ``coefficients`` if given."""
-    quantum_info = require("qiskit.quantum_info")
+    quantum_info = require("qiskit.quantum_info", _EXTRA)
     coefficients = np.ones(len(circuit.observables)) if coefficients is None else np.asarray(coefficients, dtype=float)
     return [
         quantum_info.SparsePauliOp.from_sparse_list([("Z" * len(wires), list(wires), float(c))], num_qubits=circuit.n_qubits)
@@ -108,7 +99,7 @@ def to_qiskit(vqc, bind_weights: bool = True, include_output_weights: bool = Tru
 
 def statevector_expectations(exported: QiskitVQC, angles: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """Exact ``(B, n_outputs)`` expectations from Qiskit's ``Statevector`` (a reference, not fast)."""
-    quantum_info = require("qiskit.quantum_info")
+    quantum_info = require("qiskit.quantum_info", _EXTRA)
     rows = []
     for bound in exported.bind(angles, weights):
         state = quantum_info.Statevector(bound)

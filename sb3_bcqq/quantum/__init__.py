@@ -7,27 +7,33 @@ from sb3_bcqq.quantum.scaling import (
     AngleScaling,
     ArctanScaling,
     CartPoleScaling,
+    FittedScaling,
     IdentityScaling,
     MinMaxScaling,
     make_scaling,
 )
-from sb3_bcqq.quantum.vqc import VQC
+from sb3_bcqq.quantum.budget import MAX_AMPLITUDES, check_qubit_budget
+from sb3_bcqq.quantum.vqc import VQC, set_estimates
 
 __all__ = [
+    "MAX_AMPLITUDES",
     "VQC",
     "AngleScaling",
     "ArctanScaling",
     "CartPoleScaling",
     "Circuit",
     "CircuitKernel",
+    "FittedScaling",
     "Gate",
     "IdentityScaling",
     "MinMaxScaling",
     "build_circuit",
+    "check_qubit_budget",
     "default_observables",
     "make_scaling",
     "parameter_shift_jacobian",
     "parse_observables",
     "sample_expectations",
+    "set_estimates",
     "spsa_gradient",
 ]

@@ -12,6 +12,8 @@ Conventions
 
 from __future__ import annotations
 
+import itertools
+import math
 from dataclasses import dataclass, field
 
 ROTATIONS = ("rx", "ry", "rz")
@@ -114,24 +116,43 @@ class Circuit:
 
 
 def default_observables(n_qubits: int, n_outputs: int) -> tuple[tuple[int, ...], ...]:
-    """The readout rule: the qubits are cut into ``n_outputs`` consecutive groups and output ``a`` reads the product
-    of Z over group ``a``. Groups are as equal as possible, the first ``n_qubits % n_outputs`` one qubit larger.
+    """The readout rule: ``n_outputs`` distinct Z-strings on ``n_qubits`` qubits.
 
-    4 qubits, 2 outputs: ``Z0Z1, Z2Z3`` (the paper); 6 qubits, 3 outputs: ``Z0Z1, Z2Z3, Z4Z5``; 4 qubits, 3 outputs:
-    ``Z0Z1, Z2, Z3``.
+    * ``n_outputs <= n_qubits``: the qubits are cut into ``n_outputs`` consecutive groups and output ``a`` reads the
+      product of Z over group ``a``; groups are as equal as possible, the first ``n_qubits % n_outputs`` one qubit
+      larger. 4 qubits, 2 outputs: ``Z0Z1, Z2Z3`` (the paper); 6 qubits, 3 outputs: ``Z0Z1, Z2Z3, Z4Z5``;
+      4 qubits, 3 outputs: ``Z0Z1, Z2, Z3``.
+    * ``n_outputs > n_qubits``: every single ``Z_k``, then the pairs ``Z_j Z_k``, then the triples, ... in
+      lexicographic order, until there are ``n_outputs``. 2 qubits, 3 outputs: ``Z0, Z1, Z0Z1``; 3 qubits, 5 outputs:
+      ``Z0, Z1, Z2, Z0Z1, Z0Z2``. At most ``2**n_qubits - 1`` outputs (the non-trivial Z-strings).
     """
-    if not 1 <= n_outputs <= n_qubits:
+    if n_outputs < 1:
+        raise ValueError(f"The readout needs at least one output, got n_outputs={n_outputs}")
+    if n_outputs > 2**n_qubits - 1:
         raise ValueError(
-            f"The default readout needs 1 <= n_outputs <= n_qubits, got n_outputs={n_outputs}, n_qubits={n_qubits}; "
-            "pass observables= explicitly (Z-strings such as 'ZZII') for other shapes"
+            f"{n_qubits} qubits have only {2**n_qubits - 1} distinct Z-string observables, fewer than n_outputs={n_outputs}; "
+            f"use at least {max_outputs_qubits(n_outputs)} qubits (n_qubits=) or pass observables= explicitly"
         )
-    size, extra = divmod(n_qubits, n_outputs)
-    groups, start = [], 0
-    for a in range(n_outputs):
-        width = size + (1 if a < extra else 0)
-        groups.append(tuple(range(start, start + width)))
-        start += width
-    return tuple(groups)
+    if n_outputs <= n_qubits:
+        size, extra = divmod(n_qubits, n_outputs)
+        groups, start = [], 0
+        for a in range(n_outputs):
+            width = size + (1 if a < extra else 0)
+            groups.append(tuple(range(start, start + width)))
+            start += width
+        return tuple(groups)
+    strings: list[tuple[int, ...]] = []
+    for order in range(1, n_qubits + 1):
+        for wires in itertools.combinations(range(n_qubits), order):
+            strings.append(wires)
+            if len(strings) == n_outputs:
+                return tuple(strings)
+    raise AssertionError("unreachable: the count was checked above")
+
+
+def max_outputs_qubits(n_outputs: int) -> int:
+    """The fewest qubits whose distinct Z-strings can read ``n_outputs`` outputs (``2**n - 1 >= n_outputs``)."""
+    return max(1, math.ceil(math.log2(n_outputs + 1)))
 
 
 def parse_observables(observables: list | tuple, n_qubits: int) -> tuple[tuple[int, ...], ...]:
@@ -150,19 +171,27 @@ def parse_observables(observables: list | tuple, n_qubits: int) -> tuple[tuple[i
     return tuple(parsed)
 
 
-def layer_feature_map(encoding: str, n_qubits: int, layer: int) -> list[int] | None:
-    """Feature index uploaded to each qubit in ``layer``, or ``None`` for a layer without encoding.
+def layer_feature_map(encoding: str, n_qubits: int, layer: int, n_inputs: int | None = None) -> list[int] | None:
+    """Input index uploaded to each qubit in ``layer``, or ``None`` for a layer without encoding.
 
-    ``"standard"``: feature ``k`` to qubit ``k``; ``"cyclic"``: feature ``(k - layer) mod n`` to qubit ``k`` (the input
-    rolled by one position per layer); ``"none"``: layer 0 as standard, no encoding afterwards.
+    With ``F = n_inputs`` inputs (default: one per qubit) and ``n`` qubits:
+
+    * ``"cyclic"``: qubit ``k`` reads input ``(k - l s) mod F`` in layer ``l``, with the shift ``s = max(1, F - n)``.
+      For ``F = n`` (the paper) this rolls the input by one position per layer; for ``F < n`` too (each input on
+      several qubits); for ``F > n`` layer ``l`` uploads the consecutive inputs ``l n, ..., l n + n - 1`` (mod ``F``),
+      so that every input is uploaded once ``n_layers >= ceil(F / n)``.
+    * ``"standard"``: qubit ``k`` reads input ``k mod F`` in every layer (every input uploaded needs ``F <= n``).
+    * ``"none"``: layer 0 as standard, no encoding afterwards.
     """
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
+    n_inputs = n_qubits if n_inputs is None else n_inputs
     if encoding == "none" and layer > 0:
         return None
     if encoding == "cyclic":
-        return [(k - layer) % n_qubits for k in range(n_qubits)]
-    return list(range(n_qubits))
+        shift = max(1, n_inputs - n_qubits)
+        return [(k - layer * shift) % n_inputs for k in range(n_qubits)]
+    return [k % n_inputs for k in range(n_qubits)]
 
 
 def build_circuit(
@@ -172,35 +201,52 @@ def build_circuit(
     encoding: str = "cyclic",
     entanglement: str = "chain",
     observables: list | tuple | None = None,
+    n_inputs: int | None = None,
 ) -> Circuit:
-    """The paper's ansatz. Per layer ``l``: ``Rx(angle[f])`` on every qubit (the feature map of ``encoding``),
-    ``Ry(weights[l, k, 0])`` and ``Rz(weights[l, k, 1])`` on every qubit ``k``, then CZ on ``(0, 1), ..., (n-2, n-1)``
-    (plus ``(n-1, 0)`` for ``entanglement="ring"``). The flattened weight index of ``weights[l, k, j]`` is
-    ``(l * n_qubits + k) * 2 + j``.
+    """The paper's ansatz. Per layer ``l``: ``Rx(angle[f])`` on every qubit (the input map of
+    :func:`layer_feature_map`), ``Ry(weights[l, k, 0])`` and ``Rz(weights[l, k, 1])`` on every qubit ``k``, then CZ on
+    ``(0, 1), ..., (n-2, n-1)`` (plus ``(n-1, 0)`` for ``entanglement="ring"``). The flattened weight index of
+    ``weights[l, k, j]`` is ``(l * n_qubits + k) * 2 + j``. ``n_inputs`` input angles (default ``n_qubits``); every
+    input must be uploaded at least once. The readout is :func:`default_observables` unless ``observables`` is given.
     """
     if n_qubits < 1 or n_layers < 1:
         raise ValueError(f"n_qubits and n_layers must be >= 1, got {n_qubits} and {n_layers}")
     if entanglement not in ENTANGLEMENTS:
         raise ValueError(f"entanglement must be one of {ENTANGLEMENTS}, got {entanglement!r}")
+    n_inputs = n_qubits if n_inputs is None else int(n_inputs)
+    if n_inputs < 1:
+        raise ValueError(f"n_inputs must be >= 1, got {n_inputs}")
     gates: list[Gate] = []
+    uploaded: set[int] = set()
     for layer in range(n_layers):
-        fmap = layer_feature_map(encoding, n_qubits, layer)
+        fmap = layer_feature_map(encoding, n_qubits, layer, n_inputs)
         if fmap is not None:
             gates += [Gate("rx", (k,), feature=fmap[k], layer=layer) for k in range(n_qubits)]
+            uploaded.update(fmap)
         gates += [Gate("ry", (k,), weight=(layer * n_qubits + k) * 2, layer=layer) for k in range(n_qubits)]
         gates += [Gate("rz", (k,), weight=(layer * n_qubits + k) * 2 + 1, layer=layer) for k in range(n_qubits)]
         pairs = [(k, k + 1) for k in range(n_qubits - 1)]
         if entanglement == "ring" and n_qubits > 2:
             pairs.append((n_qubits - 1, 0))
         gates += [Gate("cz", pair, layer=layer) for pair in pairs]
+    if len(uploaded) < n_inputs:
+        missing = sorted(set(range(n_inputs)) - uploaded)
+        needed = math.ceil(n_inputs / n_qubits)
+        raise ValueError(
+            f"With {n_inputs} inputs on {n_qubits} qubits the {encoding!r} encoding over {n_layers} layer(s) never uploads "
+            f"inputs {missing[:8]}{'...' if len(missing) > 8 else ''}; use encoding='cyclic' with n_layers >= {needed}, "
+            "more qubits (n_qubits=), or a classical input map (input_map='linear')"
+        )
     obs = default_observables(n_qubits, n_outputs) if observables is None else parse_observables(observables, n_qubits)
     if len(obs) != n_outputs:
         raise ValueError(f"Got {len(obs)} observables for n_outputs={n_outputs}; give one observable per output")
+    if len({frozenset(o) for o in obs}) != len(obs):
+        raise ValueError(f"The observables {obs} are not distinct: two outputs would always be equal")
     return Circuit(
         n_qubits=n_qubits,
         gates=tuple(gates),
         observables=obs,
         n_weights=n_layers * n_qubits * 2,
-        n_features=n_qubits,
+        n_features=n_inputs,
         description=dict(n_layers=n_layers, encoding=encoding, entanglement=entanglement),
     )

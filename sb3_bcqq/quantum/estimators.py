@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import torch as th
 
@@ -53,6 +54,46 @@ def spsa_directions(n_directions: int, n_weights: int, like: th.Tensor, generato
     return (2 * signs - 1).to(like.dtype)
 
 
+@dataclass(frozen=True)
+class SPSAPerturbation:
+    """One SPSA estimate: ``K`` directions ``d_k`` and the perturbation size ``eps``.
+
+    The estimate of the gradient of ``f`` at ``w`` is ``mean_k (f(w + eps d_k) - f(w - eps d_k)) / (2 eps) d_k``:
+    :meth:`points` gives the ``2 K`` points ``w + eps d_k`` then ``w - eps d_k`` to evaluate (in one batched call),
+    :meth:`gradient` turns their values into the estimate.
+
+    :param directions: ``(K, n_weights)`` directions (Rademacher for SPSA)
+    :param epsilon: perturbation size (> 0)
+    """
+
+    directions: th.Tensor
+    epsilon: float
+
+    def __post_init__(self) -> None:
+        if self.epsilon <= 0:
+            raise ValueError(f"SPSA epsilon must be > 0, got {self.epsilon}")
+
+    @classmethod
+    def draw(
+        cls, weights: th.Tensor, epsilon: float, n_directions: int, generator: th.Generator | None = None
+    ) -> SPSAPerturbation:
+        """Fresh Rademacher directions for the flat ``weights`` ``(n_weights,)``."""
+        if n_directions < 1:
+            raise ValueError(f"SPSA needs at least one direction, got n_directions={n_directions}")
+        return cls(spsa_directions(n_directions, weights.shape[-1], weights, generator), float(epsilon))
+
+    def points(self, weights: th.Tensor) -> th.Tensor:
+        """The ``2 K`` perturbed parameter sets ``(2 K, n_weights)`` around the flat ``weights``."""
+        step = self.epsilon * self.directions
+        return th.cat([weights + step, weights - step], dim=0)
+
+    def gradient(self, values: th.Tensor) -> th.Tensor:
+        """The estimate ``(n_weights,)`` from the ``2 K`` values ``(2 K,)`` of :meth:`points`, in their order."""
+        k = self.directions.shape[0]
+        slopes = (values[:k] - values[k:]) / (2.0 * self.epsilon)
+        return (slopes[:, None] * self.directions).mean(dim=0)
+
+
 def spsa_gradient(
     fn: Callable[[th.Tensor], th.Tensor],
     weights: th.Tensor,
@@ -63,7 +104,7 @@ def spsa_gradient(
 ) -> th.Tensor:
     """SPSA estimate of the gradient of a scalar function, averaged over ``n_directions`` random directions:
     ``mean_k (f(w + eps d_k) - f(w - eps d_k)) / (2 eps) * d_k`` with Rademacher ``d_k``; all ``2 K`` perturbed
-    evaluations in one batched call.
+    evaluations in one batched call (:class:`SPSAPerturbation`).
 
     :param fn: batched evaluation ``(P, n_weights) -> (P,)``
     :param weights: the point ``(n_weights,)``
@@ -72,14 +113,8 @@ def spsa_gradient(
     :param generator: random generator for the directions (``None``: torch's global one)
     :param directions: explicit directions ``(K, n_weights)`` instead of random ones
     """
-    if epsilon <= 0:
-        raise ValueError(f"SPSA epsilon must be > 0, got {epsilon}")
     if directions is None:
-        if n_directions < 1:
-            raise ValueError(f"SPSA needs at least one direction, got n_directions={n_directions}")
-        directions = spsa_directions(n_directions, weights.shape[0], weights, generator)
-    perturbed = th.cat([weights + epsilon * directions, weights - epsilon * directions], dim=0)
-    values = fn(perturbed)
-    k = directions.shape[0]
-    slopes = (values[:k] - values[k:]) / (2.0 * epsilon)
-    return (slopes[:, None] * directions).mean(dim=0)
+        perturbation = SPSAPerturbation.draw(weights, epsilon, n_directions, generator)
+    else:
+        perturbation = SPSAPerturbation(directions, float(epsilon))
+    return perturbation.gradient(fn(perturbation.points(weights)))

@@ -1,7 +1,7 @@
 """Noisy simulation of the gate list with density matrices (tiny at 4 qubits), and zero-noise extrapolation.
 
-Noise model (block level): the circuit runs as the statevector kernel's steps (encoding blocks, variational blocks);
-after every step each qubit it touched gets a depolarizing channel, and after a variational block each pair of qubits
+Noise model (segment level): the circuit runs as the segments of its kernel plan (maximal runs of encoding gates and
+of the other gates); after every segment each qubit it touched gets a depolarizing channel, and each pair of qubits
 joined by a two-qubit gate in it gets a two-qubit depolarizing channel. A depolarizing channel of parameter
 ``lam`` on qubits ``S`` is ``rho -> (1 - lam) rho + lam Tr_S(rho) (x) I_S / 2^|S|`` (Qiskit's
 ``depolarizing_error(lam, |S|)``). Depolarizing channels commute with single-qubit unitaries on their qubits, so the
@@ -22,6 +22,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch as th
 
+from sb3_bcqq.quantum.budget import check_qubit_budget
 from sb3_bcqq.quantum.circuit import Circuit
 from sb3_bcqq.quantum.kernel import CircuitKernel
 
@@ -81,9 +82,10 @@ def depolarize(rho: th.Tensor, wires: tuple[int, ...], lam: float, n_qubits: int
 
 
 class DensityMatrixKernel:
-    """Density-matrix simulation of a :class:`~sb3_bcqq.quantum.circuit.Circuit` under a :class:`NoiseModel`,
-    reusing the statevector kernel's compiled steps (the same unitaries and encoding diagonals). Plain autograd ops:
-    differentiable, so noisy training works too.
+    """Density-matrix simulation of a :class:`~sb3_bcqq.quantum.circuit.Circuit` under a :class:`NoiseModel`, through
+    the statevector kernel's public plan (:class:`~sb3_bcqq.quantum.kernel.CircuitKernel`): its segments and, per
+    segment, the operators of whichever path it chose (dense unitaries and diagonals, or fused stages). Plain autograd
+    ops: differentiable, so noisy training works too.
 
     :param circuit: the gate list
     :param noise: the noise model
@@ -91,32 +93,25 @@ class DensityMatrixKernel:
     """
 
     def __init__(self, circuit: Circuit, noise: NoiseModel, kernel: CircuitKernel | None = None):
+        check_qubit_budget(circuit.n_qubits, density_matrix=True)
         self.circuit, self.noise = circuit, noise
         self.kernel = CircuitKernel(circuit) if kernel is None else kernel
         self.n_qubits, self.dim = circuit.n_qubits, 2**circuit.n_qubits
-        # the wires touched and the pairs entangled by each of the kernel's steps
-        segments = self.kernel.segments
-        self.step_wires = [sorted({w for g in gates for w in g.wires}) for _, gates in segments]
-        self.step_pairs = [sorted({tuple(g.wires) for g in gates if len(g.wires) == 2}) for _, gates in segments]
 
     def density_matrix(self, angles: th.Tensor, weights: th.Tensor, noise: NoiseModel | None = None) -> th.Tensor:
-        """Final state ``(B, D, D)`` in the kernel's working basis (equal to the computational basis at the end)."""
+        """Final state ``(B, D, D)`` in the computational basis."""
         noise = self.noise if noise is None else noise
         if weights.dim() != 1:
             raise ValueError("The density-matrix kernel takes one parameter set (weights of shape (n_weights,))")
-        mats = self.kernel.unitaries(weights)
-        diags = self.kernel.phases(angles).unbind(1) if self.kernel.n_encodings else ()
-        start = self.kernel._runtime(weights.dtype, weights.device)["start"]
+        start = self.kernel.initial_state(weights.dtype, weights.device)
         rho = (start[:, None] * start.conj()[None, :]).expand(angles.shape[0], self.dim, self.dim)
-        for pos, (kind, i) in enumerate(self.kernel.steps):
-            if kind == "diag":
-                d = diags[i]
-                rho = d[:, :, None] * rho * d.conj()[:, None, :]
-            else:
-                rho = mats[i] @ rho @ mats[i].conj().mT
-            for w in self.step_wires[pos]:
+        segments = self.kernel.plan.segments
+        for segment, operators in zip(segments, self.kernel.segment_operators(angles, weights), strict=True):
+            for op in operators:
+                rho = op.on_density(rho)
+            for w in segment.wires:
                 rho = depolarize(rho, (w,), noise.depolarizing_1q, self.n_qubits)
-            for pair in self.step_pairs[pos]:
+            for pair in segment.pairs:
                 rho = depolarize(rho, pair, noise.depolarizing_2q, self.n_qubits)
         return rho
 

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch as th
 from torch import nn
 
+from sb3_bcqq.quantum.budget import check_qubit_budget
 from sb3_bcqq.quantum.circuit import Circuit, build_circuit
 from sb3_bcqq.quantum.estimators import parameter_shift_jacobian, sample_expectations, spsa_gradient
 from sb3_bcqq.quantum.kernel import CircuitKernel
@@ -24,7 +26,7 @@ class VQC(nn.Module):
     ``"cyclic"``, feature ``k`` for ``"standard"``, layer 0 only for ``"none"``), ``Ry(weights[l, k, 0])`` and
     ``Rz(weights[l, k, 1])`` on every qubit, CZ on the nearest-neighbour chain (or ring).
 
-    :param n_qubits: number of qubits (= number of input features)
+    :param n_qubits: number of qubits
     :param n_layers: number of layers
     :param n_outputs: number of outputs (actions)
     :param encoding: ``"cyclic"``, ``"standard"`` or ``"none"`` re-uploading
@@ -41,6 +43,13 @@ class VQC(nn.Module):
     :param noise: a :class:`~sb3_bcqq.quantum.noise.NoiseModel` to simulate with density matrices (``None``: ideal)
     :param zne_scales: with ``noise``, estimate every value by zero-noise extrapolation over these noise scale
         factors (e.g. ``(1, 2, 3)``; each scaled circuit sampled with ``shots`` when given)
+    :param n_inputs: number of input angles (default ``n_qubits``); with more inputs than qubits the ``"cyclic"``
+        encoding spreads them over the layers (:func:`~sb3_bcqq.quantum.circuit.layer_feature_map`)
+    :param path: the simulation path, ``"fused"`` or ``"statevector"``; ``None`` lets
+        :func:`~sb3_bcqq.quantum.kernel.choose_path` decide by the number of qubits
+
+    A circuit too large to simulate (:func:`~sb3_bcqq.quantum.budget.check_qubit_budget`) is refused before anything
+    is built.
     """
 
     def __init__(
@@ -59,16 +68,20 @@ class VQC(nn.Module):
         generator: th.Generator | None = None,
         noise: NoiseModel | None = None,
         zne_scales: tuple[float, ...] | None = None,
+        n_inputs: int | None = None,
+        path: str | None = None,
     ):
         super().__init__()
+        check_qubit_budget(int(n_qubits), density_matrix=noise is not None)
         if gradient_method not in GRADIENT_METHODS:
             raise ValueError(f"gradient_method must be one of {GRADIENT_METHODS}, got {gradient_method!r}")
         if output_scaling not in OUTPUT_SCALINGS:
             raise ValueError(f"output_scaling must be one of {OUTPUT_SCALINGS}, got {output_scaling!r}")
-        self.circuit: Circuit = build_circuit(n_qubits, n_layers, n_outputs, encoding, entanglement, observables)
-        self.kernel = CircuitKernel(self.circuit)
+        self.circuit: Circuit = build_circuit(n_qubits, n_layers, n_outputs, encoding, entanglement, observables, n_inputs)
+        self.kernel = CircuitKernel(self.circuit, path)
         self.set_estimator(shots=shots, noise=noise, zne_scales=zne_scales)
         self.n_qubits, self.n_layers, self.n_outputs = n_qubits, n_layers, n_outputs
+        self.n_inputs = self.circuit.n_features
         self.encoding, self.entanglement, self.output_scaling = encoding, entanglement, output_scaling
         self.gradient_method = gradient_method
         self.spsa_epsilon, self.spsa_directions = float(spsa_epsilon), int(spsa_directions)
@@ -93,6 +106,8 @@ class VQC(nn.Module):
             raise ValueError(f"shots must be None (exact) or a positive integer, got {shots}")
         if zne_scales is not None and noise is None:
             raise ValueError("zne_scales extrapolates noisy values to zero noise: give a noise= model as well")
+        if noise is not None:
+            check_qubit_budget(self.circuit.n_qubits, density_matrix=True)
         self.shots = None if shots is None else int(shots)
         self.noise = noise
         self.zne_scales = None if zne_scales is None else tuple(float(c) for c in zne_scales)
@@ -115,13 +130,13 @@ class VQC(nn.Module):
             return out.reshape(*weights.shape[:-1], *out.shape[1:])
         if self.noisy_kernel is not None:
             return self._noisy_estimate(angles, weights)
-        mats = self._cached_unitaries(weights)
+        prepared = self._cached_preparation(weights)
         if self.shots is None:
             with th.no_grad():
-                if mats is None:
+                if prepared is None:
                     return self.kernel.expectations(angles, weights)
-                return self.kernel.probabilities(angles, weights, mats) @ self.kernel.signs(weights)
-        probs = self.kernel.probabilities(angles, weights, mats)
+                return self.kernel.probabilities(angles, weights, prepared) @ self.kernel.signs(weights)
+        probs = self.kernel.probabilities(angles, weights, prepared)
         return sample_expectations(probs, self.kernel.signs(weights), self.shots, self.generator)
 
     def _noisy_estimate(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
@@ -143,10 +158,11 @@ class VQC(nn.Module):
         out = th.stack(rows)
         return out.reshape(*weights.shape[:-1], *out.shape[1:])
 
-    def _cached_unitaries(self, weights: th.Tensor) -> th.Tensor | None:
-        """The block unitaries of the module's own current weights, rebuilt only when the weights change (an optimizer
-        step, a target update, ``load_state_dict``, any change): evaluation, acting and a frozen target pay for the
-        state evolution only. ``None`` for other weights (perturbed or shifted parameter sets)."""
+    def _cached_preparation(self, weights: th.Tensor) -> Any:
+        """The kernel's weight-dependent part (:meth:`~sb3_bcqq.quantum.kernel.CircuitKernel.prepare`: the dense
+        unitaries, or the stages' weight-side matrices) for the module's own current weights, rebuilt only when the
+        weights change (an optimizer step, a target update, ``load_state_dict``, any change): evaluation, acting and a
+        frozen target pay for the state evolution only. ``None`` for other weights (perturbed or shifted sets)."""
         own = self.weights
         if th._C._are_functorch_transforms_active() or weights.dim() != 1 or weights.data_ptr() != own.data_ptr():
             return None
@@ -158,7 +174,7 @@ class VQC(nn.Module):
             or not th.equal(cached[0], weights)
         ):  # compared by value: a change through .data does not bump the version counter
             with th.no_grad():
-                cached = (weights.detach().clone(), self.kernel.unitaries(weights.detach()))
+                cached = (weights.detach().clone(), self.kernel.prepare(weights.detach()))
             self.__dict__["_unitary_cache"] = cached
         return cached[1]
 
@@ -246,3 +262,17 @@ class _EstimatedExpectation(th.autograd.Function):
                 generator=vqc.generator,
             )
         return None, grad_w, None
+
+
+def set_estimates(model: Any, **estimator: Any) -> list[VQC]:
+    """Set how every VQC of a model, policy or module (a BCQQ model's Q-network, target and generator) estimates its
+    values, e.g. ``set_estimates(model, shots=1024)``, ``set_estimates(model, noise=NoiseModel(...), zne_scales=(1, 2,
+    3))`` or ``set_estimates(model, backend_estimator=BackendEstimator(...))``; no arguments: exact again. Returns the
+    VQCs. See :meth:`VQC.set_estimator`."""
+    module = getattr(model, "policy", model)
+    vqcs = [m for m in module.modules() if isinstance(m, VQC)]
+    if not vqcs:
+        raise ValueError("The model has no VQC: estimates apply to quantum networks only")
+    for vqc in vqcs:
+        vqc.set_estimator(**estimator)
+    return vqcs

@@ -1,3 +1,5 @@
+"""Collecting datasets: exactly N seeded transitions, the CartPole expert, SB3 models as behaviour policies, evaluation."""
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -36,20 +38,6 @@ def test_sb3_model_as_behaviour_policy(cartpole_buffer):
     model = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, policy_kwargs=dict(net_arch=[8]))
     data = buffer_arrays(collect_transitions("CartPole-v1", 20, policy=model, seed=0))
     assert np.array_equal(data["action"], model.predict(data["obs"])[0])
-
-
-def test_npz_round_trip(tmp_path, cartpole_buffer):
-    path = save_npz(cartpole_buffer, tmp_path / "data.npz")
-    loaded = load_npz(path)
-    original, back = buffer_arrays(cartpole_buffer), buffer_arrays(loaded)
-    for key in original:
-        assert np.array_equal(original[key], back[key])
-    with np.load(path) as f:
-        assert set(f.files) >= {"obs", "action", "reward", "next_obs", "terminated", "truncated", "n_actions"}
-        assert f["obs"].shape == (300, 4) and f["action"].dtype == np.int64
-    np.savez(tmp_path / "bad.npz", obs=np.zeros((2, 4)))
-    with pytest.raises(ValueError, match="missing arrays"):
-        load_npz(tmp_path / "bad.npz")
 
 
 def test_collect_rejects_bad_input():

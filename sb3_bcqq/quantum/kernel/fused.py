@@ -1,4 +1,4 @@
-"""Gate list -> fused torch statevector kernel.
+"""The fused path: a circuit's segments as dense unitaries and diagonals (few qubits).
 
 The circuit is compiled into two kinds of steps acting on a ``(batch, 2**n)`` complex state:
 
@@ -40,7 +40,8 @@ import math
 import numpy as np
 import torch as th
 
-from sb3_bcqq.quantum.circuit import ROTATIONS, Circuit
+from sb3_bcqq.quantum.circuit import ROTATIONS
+from sb3_bcqq.quantum.kernel.plan import KernelPlan, z_signs
 
 # -i P for P = X, Y, Z: R_P(t) = cos(t/2) I + sin(t/2) (-i P)
 _MINUS_I_PAULI = {
@@ -76,13 +77,6 @@ def _embed(local: np.ndarray, wires: tuple[int, ...], n_qubits: int) -> np.ndarr
     return out.reshape(dim, dim)
 
 
-def _z_signs(n_qubits: int) -> np.ndarray:
-    """``(2**n, n)`` matrix of Z eigenvalues: entry ``[b, k]`` is ``+1`` if bit ``k`` of ``b`` is 0, else ``-1``."""
-    b = np.arange(2**n_qubits)[:, None]
-    bits = (b >> (n_qubits - 1 - np.arange(n_qubits))[None, :]) & 1
-    return 1.0 - 2.0 * bits
-
-
 class _FixedItem:
     """A run of fixed gates inside a variational block: one constant matrix."""
 
@@ -109,18 +103,21 @@ class _BlockGroup:
         self.items = items  # _RotationItem | _FixedItem, in the order they act
 
 
-class CircuitKernel:
-    """Compiled statevector simulator of a :class:`~sb3_bcqq.quantum.circuit.Circuit`.
+class FusedPath:
+    """The fused simulation path of a :class:`~sb3_bcqq.quantum.kernel.plan.KernelPlan` (see the module docstring).
 
-    The kernel holds no parameters and no state: its constants follow the dtype and device of the tensors it is
-    called with (float32 -> complex64, float64 -> complex128).
-    :meth:`expectations` gives exact expectation values with a hand-written backward; :meth:`probabilities` the outcome
-    distribution (for shot sampling).
+    It holds no parameters and no state: its constants follow the dtype and device of the tensors it is called with
+    (float32 -> complex64, float64 -> complex128). :meth:`expectations` gives exact expectation values with a
+    hand-written backward; :meth:`probabilities` the outcome distribution (for shot sampling).
 
-    :param circuit: the gate list to compile
+    :param plan: the compiled plan
     """
 
-    def __init__(self, circuit: Circuit):  # noqa: C901  (one compilation pass, kept in one place)
+    name = "fused"
+
+    def __init__(self, plan: KernelPlan):  # noqa: C901  (one compilation pass, kept in one place)
+        circuit = plan.circuit
+        self.plan = plan
         self.circuit = circuit
         self.idle_weights = circuit.idle_weights()  # their gradient is set to exactly 0
         n = circuit.n_qubits
@@ -128,7 +125,7 @@ class CircuitKernel:
         self.dim = dim = 2**n
         self.n_weights = circuit.n_weights
         self.n_features = circuit.n_features
-        z = _z_signs(n)
+        z = z_signs(n)
         hadamard = _embed(_local_fixed("h"), (0,), 1)
         h_all = np.array([[1.0]])
         for _ in range(n):
@@ -829,6 +826,53 @@ class CircuitKernel:
             item_caches, unitary = group_caches[gi]
             self._group_backward(rt, gi, item_caches, unitary, g_group, grad_w)
         return grad_angles, grad_w
+
+
+    # ------------------------------------------------------------------ the public plan API (noise, caching)
+    def prepare(self, weights: th.Tensor) -> th.Tensor:
+        """The weight-dependent part of a no-gradient evaluation, to reuse while the weights stay (the dense steps)."""
+        with th.no_grad():
+            return self.unitaries(weights)
+
+    def initial_state(self, dtype: th.dtype, device: th.device) -> th.Tensor:
+        """The state ``(D,)`` the steps start from, in the path's working basis (``|+...+>`` when the circuit starts with
+        an encoding: its Hadamards are folded into the steps)."""
+        return self._runtime(dtype, device)["start"]
+
+    def segment_operators(self, angles: th.Tensor, weights: th.Tensor) -> list:
+        """One operator per segment of the plan, in order (:class:`DiagonalOp` for an encoding, :class:`DenseOp` for a
+        variational segment), acting in the path's working basis, which equals the computational basis after the last
+        segment. Depolarizing noise between them is exact: it commutes with the folded single-qubit basis changes."""
+        mats = self.unitaries(weights)
+        diags = self.phases(angles).unbind(1) if self.n_encodings else ()
+        return [DiagonalOp(diags[i]) if kind == "diag" else DenseOp(mats[..., i, :, :]) for kind, i in self.steps]
+
+
+class DiagonalOp:
+    """A diagonal operator per input: ``psi -> d * psi``, ``rho -> d rho d^H``.
+
+    :param diagonal: ``(B, D)`` complex
+    """
+
+    def __init__(self, diagonal: th.Tensor):
+        self.diagonal = diagonal
+
+    def on_density(self, rho: th.Tensor) -> th.Tensor:
+        d = self.diagonal
+        return d[:, :, None] * rho * d.conj()[:, None, :]
+
+
+class DenseOp:
+    """One dense unitary for every input: ``rho -> U rho U^H``.
+
+    :param matrix: ``(D, D)`` complex
+    """
+
+    def __init__(self, matrix: th.Tensor):
+        self.matrix = matrix
+
+    def on_density(self, rho: th.Tensor) -> th.Tensor:
+        return self.matrix @ rho @ self.matrix.conj().mT
 
 
 class _ExactExpectation(th.autograd.Function):

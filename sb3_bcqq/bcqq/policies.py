@@ -1,0 +1,271 @@
+"""BCQQ policies: a Q-network, its target and a behaviour-cloning generator, each an MLP or a VQC."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.preprocessing import preprocess_obs
+from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
+from torch import nn
+
+from sb3_bcqq.bcqq.losses import allowed_actions, constrained_argmax
+from sb3_bcqq.bcqq.networks import NETWORK_KINDS, VQCNetwork, joint_forward, make_network
+from sb3_bcqq.common.spaces import check_spaces
+
+
+class BCQValues(NamedTuple):
+    """The network values of one training step on a mini-batch ``(s, s')``."""
+
+    q_values: th.Tensor  # Q(s) (B, A), differentiable
+    logits: th.Tensor  # the generator's logits at s (B, A), differentiable
+    next_q_values: th.Tensor  # Q(s') (B, A), no gradient
+    next_logits: th.Tensor  # the generator's logits at s' (B, A), no gradient
+    next_q_target: th.Tensor  # the target network's Q(s') (B, A), no gradient
+
+
+class BCQQPolicy(BasePolicy):
+    """Policy of discrete BCQ: Q-network ``Q_theta``, target ``Q_theta'`` and generator ``G_omega``, each an MLP or a
+    VQC. ``predict`` returns the batch-constrained greedy action ``argmax_{a in A~(s)} Q_theta(s, a)``. With
+    ``deterministic=False`` it explores as DQN does, but within the batch constraint: with probability
+    ``exploration_rate`` (default 0, i.e. the greedy action) an action drawn uniformly from ``A~(s)``.
+
+    :param observation_space: observation space (``Box``)
+    :param action_space: action space (``Discrete``)
+    :param lr_schedule: learning rate schedule
+    :param q_network: ``"mlp"`` or ``"vqc"``
+    :param generator_network: ``"mlp"`` or ``"vqc"`` (default: as ``q_network``)
+    :param net_arch: hidden layers of the MLP networks (``[256, 256]``: 4-256-256-2 = 67,586 parameters on CartPole)
+    :param activation_fn: activation of the MLP networks
+    :param angle_scaling: observation -> angle scaling of the VQC networks: ``"fitted"`` (default: each feature's
+        range in the buffer spread over ``[-0.9 pi, 0.9 pi]``, never wrapping), ``"arctan"``, ``"cartpole"`` (the
+        paper's authors'), ``"minmax"`` (the paper's algorithm box, ``[-pi, pi]``), ``"identity"``, or an
+        :class:`~sb3_bcqq.quantum.scaling.AngleScaling`
+    :param vqc_kwargs: arguments of the VQCs (``n_qubits``, ``n_layers``, ``encoding``, ``entanglement``,
+        ``observables``, ``output_scaling``, ``shots``, ``gradient_method``, ``spsa_epsilon``, ``spsa_directions``)
+    :param input_map: ``None`` or ``"linear"``: a trainable map from the scaled features to the circuit's inputs
+        (:class:`~sb3_bcqq.bcqq.networks.VQCNetwork`)
+    :param output_lr_scale: the VQC output weights learn at ``output_lr_scale`` times the learning rate
+    :param threshold: the BCQ threshold tau used by ``predict`` (set by the algorithm)
+    :param exploration_rate: probability of a uniformly random allowed action in ``predict(deterministic=False)``
+    :param normalize_images: unused (kept for SB3's signature)
+    :param optimizer_class: optimizer (``th.optim.Adam``); ``optimizer_kwargs=dict(amsgrad=True)`` gives AMSGrad
+    :param optimizer_kwargs: optimizer arguments (Adam and AdamW get ``fused=True`` unless ``fused`` or ``foreach``
+        is given)
+    """
+
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule: Schedule,
+        q_network: str = "mlp",
+        generator_network: str | None = None,
+        net_arch: list[int] | None = None,
+        activation_fn: type[nn.Module] = nn.ReLU,
+        angle_scaling: Any = "fitted",
+        vqc_kwargs: dict[str, Any] | None = None,
+        input_map: str | None = None,
+        output_lr_scale: float = 1.0,
+        threshold: float = 0.3,
+        exploration_rate: float = 0.0,
+        normalize_images: bool = True,
+        optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
+        optimizer_kwargs: dict[str, Any] | None = None,
+    ):
+        check_spaces(observation_space, action_space)
+        optimizer_kwargs = dict(optimizer_kwargs or {})
+        if optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & set(optimizer_kwargs):
+            optimizer_kwargs["fused"] = True  # the same update, one kernel for all parameters
+        super().__init__(
+            observation_space,
+            action_space,
+            optimizer_class=optimizer_class,
+            optimizer_kwargs=optimizer_kwargs,
+            normalize_images=normalize_images,
+        )
+        generator_network = q_network if generator_network is None else generator_network
+        for kind in (q_network, generator_network):
+            if kind not in NETWORK_KINDS:
+                raise ValueError(f"Unknown network kind {kind!r}; use one of {NETWORK_KINDS}")
+        self.q_network, self.generator_network = q_network, generator_network
+        self.net_arch = [256, 256] if net_arch is None else list(net_arch)
+        self.activation_fn = activation_fn
+        self.angle_scaling = angle_scaling
+        self.vqc_kwargs = dict(vqc_kwargs or {})
+        self.input_map = input_map
+        self.output_lr_scale = float(output_lr_scale)
+        self.threshold = float(threshold)
+        if not 0.0 <= exploration_rate <= 1.0:
+            raise ValueError(f"exploration_rate must lie in [0, 1], got {exploration_rate}")
+        self.exploration_rate = float(exploration_rate)
+        assert isinstance(action_space, spaces.Discrete)
+        self.n_features = int(math.prod(observation_space.shape or ()))
+        self.n_actions = int(action_space.n)
+        self._joint_structure: bool | None = None
+        self._build(lr_schedule)
+
+    def _make(self, kind: str) -> nn.Module:
+        return make_network(
+            kind,
+            self.n_features,
+            self.n_actions,
+            self.net_arch,
+            self.activation_fn,
+            self.angle_scaling,
+            self.vqc_kwargs,
+            self.input_map,
+            self.observation_space,
+        )
+
+    def _build(self, lr_schedule: Schedule) -> None:
+        self.q_net = self._make(self.q_network)
+        self.q_net_target = self._make(self.q_network)
+        self.q_net_target.load_state_dict(self.q_net.state_dict())
+        self.q_net_target.requires_grad_(False)
+        self.q_net_target.train(False)
+        self.generator = self._make(self.generator_network)
+        output_params, other_params = [], []
+        for module in (self.q_net, self.generator):
+            for name, param in module.named_parameters():
+                (output_params if name.endswith("output_weights") else other_params).append(param)
+        groups = [dict(params=other_params, lr_scale=1.0)]
+        if output_params:
+            groups.append(dict(params=output_params, lr_scale=self.output_lr_scale))
+        self.optimizer = self.optimizer_class(groups, lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(
+            dict(
+                q_network=self.q_network,
+                generator_network=self.generator_network,
+                net_arch=self.net_arch,
+                activation_fn=self.activation_fn,
+                angle_scaling=self.angle_scaling,
+                vqc_kwargs=self.vqc_kwargs,
+                input_map=self.input_map,
+                output_lr_scale=self.output_lr_scale,
+                threshold=self.threshold,
+                exploration_rate=self.exploration_rate,
+                optimizer_class=self.optimizer_class,
+                optimizer_kwargs=self.optimizer_kwargs,
+                lr_schedule=self._dummy_schedule,
+            )
+        )
+        return data
+
+    # ------------------------------------------------------------------ data
+    def features(self, obs: PyTorchObs) -> th.Tensor:
+        """Observations as a flat float tensor ``(B, n_features)``."""
+        return preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images).reshape(-1, self.n_features)
+
+    def prepare(self, observations: np.ndarray | th.Tensor) -> None:
+        """Get ready to train on a dataset: fit the data-dependent angle scalings on its observations (once: a fitted
+        scaling is kept, and saved with the model) and choose how :meth:`evaluate` runs its networks."""
+        for net in (self.q_net, self.q_net_target, self.generator):
+            if isinstance(net, VQCNetwork) and not net.scaling.is_fitted:
+                net.scaling.fit(observations)
+        self._joint_structure = None
+
+    def angles(self, obs: np.ndarray | th.Tensor, network: str = "q_net") -> np.ndarray:
+        """The rotation angles ``(B, n_features)`` (radians) that a VQC network uploads for a batch of observations
+        (``(B, n_qubits)`` after a linear input map).
+
+        :param obs: observations ``(B, *obs_shape)`` (or one observation)
+        :param network: ``"q_net"`` or ``"generator"``
+        """
+        net = getattr(self, network, None)
+        if network not in ("q_net", "generator") or not isinstance(net, VQCNetwork):
+            raise ValueError(f"network must name a VQC network of this policy ('q_net' or 'generator'), got {network!r}")
+        x = th.as_tensor(np.asarray(obs), dtype=th.float32, device=self.device)
+        with th.no_grad():
+            return net.angles(self.features(x.reshape(-1, *self.observation_space.shape))).cpu().numpy()
+
+    # ------------------------------------------------------------------ training values
+    def _joins(self) -> bool:
+        """One kernel call can evaluate the Q-network, generator and target (:meth:`VQCNetwork.joins`); the structure
+        is checked once per :meth:`prepare`, the estimators (which a callback may change) at every call."""
+        q, g, target = self.q_net, self.generator, self.q_net_target
+        if self._joint_structure is None:
+            self._joint_structure = (
+                all(isinstance(n, VQCNetwork) for n in (q, g, target)) and q.joins(g) and q.joins(target)
+            )
+        return self._joint_structure and q.vqc.exact_backprop and g.vqc.exact_backprop and target.vqc.exact_backprop
+
+    @property
+    def joint_evaluation(self) -> bool:
+        """Whether :meth:`evaluate` runs the Q-network, generator and target in one kernel call now (VQCs of one circuit
+        with the same angles and exact gradients)."""
+        return self._joins()
+
+    @staticmethod
+    def _with_next(net: nn.Module, obs: th.Tensor, next_obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """``net(s)`` with gradient and ``net(s')`` without. A VQC takes both in one batched call (its cost is per
+        call, and the rows of ``s'`` add nothing to its backward); an MLP's cost is per row, so ``s'`` goes alone."""
+        if isinstance(net, VQCNetwork):
+            both = net(th.cat([obs, next_obs], dim=0))
+            return both[: obs.shape[0]], both[obs.shape[0] :].detach()
+        with th.no_grad():
+            next_values = net(next_obs)
+        return net(obs), next_values
+
+    def evaluate(self, obs: th.Tensor, next_obs: th.Tensor, joint: bool = True) -> BCQValues:
+        """Q(s), G(s) (differentiable), Q(s'), G(s') and the target's Q(s') of a mini-batch. When the three networks
+        are VQCs of one circuit with exact gradients and ``joint`` is on, they run in one kernel call on the ``2B``
+        rows (the kernel's cost is per call, not per parameter set).
+
+        :param obs: observations ``(B, *obs_shape)``
+        :param next_obs: next observations ``(B, *obs_shape)``
+        :param joint: allow the joint kernel call (``False``: one call per network)
+        """
+        obs, next_obs = self.features(obs), self.features(next_obs)
+        if joint and self._joins():
+            n = obs.shape[0]
+            q_all, g_all, t_all = joint_forward([self.q_net, self.generator, self.q_net_target], th.cat([obs, next_obs]))
+            return BCQValues(q_all[:n], g_all[:n], q_all[n:].detach(), g_all[n:].detach(), t_all[n:].detach())
+        q_values, next_q_values = self._with_next(self.q_net, obs, next_obs)
+        logits, next_logits = self._with_next(self.generator, obs, next_obs)
+        with th.no_grad():
+            next_q_target = self.q_net_target(next_obs)
+        return BCQValues(q_values, logits, next_q_values, next_logits, next_q_target)
+
+    # ------------------------------------------------------------------ acting
+    def constrained_actions(self, obs: th.Tensor, deterministic: bool = True) -> th.Tensor:
+        """The batch-constrained greedy actions ``(B,)`` for observations ``(B, *obs_shape)``; with
+        ``deterministic=False`` each replaced, with probability :attr:`exploration_rate`, by an action drawn
+        uniformly from its ``A~(s)`` (torch's random generator)."""
+        features = self.features(obs)
+        with th.no_grad():
+            mask = allowed_actions(self.generator(features), self.threshold)
+            greedy = constrained_argmax(self.q_net(features), mask)
+            if deterministic or self.exploration_rate == 0.0:
+                return greedy
+            explore = th.rand(greedy.shape[0], device=greedy.device) < self.exploration_rate
+            return th.where(explore, th.multinomial(mask.to(features.dtype), 1)[:, 0], greedy)
+
+    def forward(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
+        return self._predict(obs, deterministic=deterministic)
+
+    def _predict(self, obs: PyTorchObs, deterministic: bool = True) -> th.Tensor:
+        return self.constrained_actions(obs, deterministic)  # type: ignore[arg-type]
+
+    def set_training_mode(self, mode: bool) -> None:
+        self.q_net.train(mode)
+        self.generator.train(mode)
+        self.training = mode
+
+
+MlpPolicy = BCQQPolicy
+
+
+class VQCPolicy(BCQQPolicy):
+    """:class:`BCQQPolicy` whose Q-network and generator are both VQCs (the paper's "42x2" on CartPole).
+    Mixed policies: ``policy_kwargs=dict(generator_network="mlp")``."""
+
+    def __init__(self, *args: Any, q_network: str = "vqc", **kwargs: Any):
+        super().__init__(*args, q_network=q_network, **kwargs)

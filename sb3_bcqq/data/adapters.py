@@ -1,0 +1,417 @@
+"""Datasets in and out: arrays, ``.npz`` files, Minari datasets and d3rlpy datasets to SB3 ``ReplayBuffer`` objects, and
+our data to a local Minari dataset.
+
+Every adapter returns a ``ReplayBuffer`` with ``handle_timeout_termination=True`` (time-limit truncations bootstrap)
+that BCQQ takes as ``replay_buffer=``. The number of actions is never guessed from the data (a dataset that never used
+the last action would give a model with too few): it comes from the dataset's own action space or from
+``n_actions=`` / ``action_space=``.
+
+``.npz`` format (one row per transition, ``N`` rows): the arrays of :mod:`sb3_bcqq.data.buffers` (``obs``,
+``action``, ``reward``, ``next_obs``, ``terminated``, ``truncated``) plus ``n_actions`` (int64 scalar) and optionally
+``obs_low``, ``obs_high`` (the observation-space bounds) and ``env_id`` (a string).
+"""
+
+from __future__ import annotations
+
+import pathlib
+import warnings
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+
+from sb3_bcqq.common.imports import require
+from sb3_bcqq.common.spaces import check_spaces
+from sb3_bcqq.data.buffers import arrays_to_buffer, buffer_arrays
+
+_MINARI_EXTRA = "pip install 'sb3-bcqq[data]' (or: pip install 'minari[hdf5,create]')"
+_H5_EXTRA = "pip install 'sb3-bcqq[data]' (or: pip install h5py)"
+
+
+def _column(name: str, values: Any, n: int | None, dtype: Any) -> np.ndarray:
+    """``(N,)`` from an ``(N,)`` or ``(N, 1)`` array (SB3's own column layout)."""
+    array = np.asarray(values)
+    if array.ndim == 2 and array.shape[1] == 1:
+        array = array[:, 0]
+    if array.ndim != 1:
+        raise ValueError(f"{name} must have shape (N,) or (N, 1), got {array.shape}")
+    if n is not None and array.shape[0] != n:
+        raise ValueError(f"{name} has {array.shape[0]} rows, obs has {n}: give one row per transition")
+    return array.astype(dtype)
+
+
+def _action_space(n_actions: int | None, action_space: spaces.Space | None) -> spaces.Discrete:
+    if action_space is not None:
+        if n_actions is not None and (not isinstance(action_space, spaces.Discrete) or int(action_space.n) != n_actions):
+            raise ValueError(f"n_actions={n_actions} and action_space={action_space} disagree; give one of them")
+        if not isinstance(action_space, spaces.Discrete):
+            check_spaces(spaces.Box(-1, 1), action_space)  # raises the discrete-actions error
+        return action_space  # type: ignore[return-value]
+    if n_actions is None:
+        raise ValueError(
+            "The number of actions is unknown: pass n_actions= (or action_space=gymnasium.spaces.Discrete(n)). It is not "
+            "taken from the data, where an action that never occurs would give a model with too few actions"
+        )
+    if int(n_actions) < 1:
+        raise ValueError(f"n_actions must be >= 1, got {n_actions}")
+    return spaces.Discrete(int(n_actions))
+
+
+def from_arrays(
+    obs: Any,
+    action: Any,
+    reward: Any,
+    next_obs: Any = None,
+    terminated: Any = None,
+    truncated: Any = None,
+    n_actions: int | None = None,
+    action_space: spaces.Space | None = None,
+    observation_space: spaces.Box | None = None,
+    device: str = "cpu",
+) -> ReplayBuffer:
+    """Transitions given as arrays -> SB3 ``ReplayBuffer``.
+
+    Columns may be ``(N,)`` or ``(N, 1)`` (SB3's layout). Without ``next_obs`` the rows are taken as consecutive steps
+    of episodes: the next observation of row ``i`` is ``obs[i + 1]`` unless row ``i`` ends an episode. A terminal
+    row needs no next observation (it is not bootstrapped); a row whose next observation is unknown (a truncated row,
+    or the last row when it ends no episode) is left out, with a warning that says how many.
+
+    :param obs: observations ``(N, *obs_shape)``
+    :param action: integer actions ``(N,)`` or ``(N, 1)``
+    :param reward: rewards ``(N,)`` or ``(N, 1)``
+    :param next_obs: next observations ``(N, *obs_shape)``, or ``None`` to derive them from the episode order
+    :param terminated: episode ended in a terminal state ``(N,)`` (default: never; needed without ``next_obs``)
+    :param truncated: episode cut by a time limit ``(N,)`` (default: never)
+    :param n_actions: number of discrete actions (or give ``action_space``); required
+    :param action_space: a ``gymnasium.spaces.Discrete`` action space
+    :param observation_space: a ``Box`` (default: unbounded, float32, the observations' shape)
+    :param device: device of the buffer
+    """
+    observations = np.asarray(obs, dtype=np.float32)
+    if observations.ndim < 2:
+        observations = observations.reshape(-1, 1)
+    n = observations.shape[0]
+    if n == 0:
+        raise ValueError("obs is empty: a dataset needs at least one transition")
+    actions = _column("action", action, n, np.float64)
+    if not np.all(np.isfinite(actions)) or not np.all(actions == np.round(actions)):
+        raise ValueError("action must hold integer action indices (discrete actions)")
+    actions = actions.astype(np.int64)
+    rewards = _column("reward", reward, n, np.float32)
+    terminal = np.zeros(n, dtype=bool) if terminated is None else _column("terminated", terminated, n, bool)
+    cut = np.zeros(n, dtype=bool) if truncated is None else _column("truncated", truncated, n, bool)
+    cut &= ~terminal
+    space = _action_space(n_actions, action_space)
+    if actions.min() < 0 or actions.max() >= space.n:
+        raise ValueError(f"actions must lie in 0..{space.n - 1} for {space.n} actions, got {actions.min()}..{actions.max()}")
+    if next_obs is None:
+        if terminated is None and truncated is None:
+            raise ValueError(
+                "Without next_obs the episodes' ends must be known: pass terminated= (and truncated=), or next_obs="
+            )
+        next_observations = np.empty_like(observations)
+        next_observations[:-1] = observations[1:]
+        next_observations[-1] = observations[-1]
+        next_observations[terminal] = observations[terminal]  # not used: a terminal row is not bootstrapped
+        known = terminal | ~(cut | (np.arange(n) == n - 1))
+        if not known.all():
+            warnings.warn(
+                f"{int((~known).sum())} of {n} rows have no known next observation (truncated, or the last row) and are "
+                "left out; pass next_obs= to keep them",
+                stacklevel=2,
+            )
+        keep = np.flatnonzero(known)
+        if keep.size == 0:
+            raise ValueError("No row has a known next observation; pass next_obs=")
+        observations, next_observations = observations[keep], next_observations[keep]
+        actions, rewards, terminal, cut = actions[keep], rewards[keep], terminal[keep], cut[keep]
+    else:
+        next_observations = np.asarray(next_obs, dtype=np.float32).reshape(observations.shape[0], *observations.shape[1:])
+    if observation_space is None:
+        shape = observations.shape[1:]
+        observation_space = spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.float32)
+    check_spaces(observation_space, space)
+    if observation_space.shape != observations.shape[1:]:
+        raise ValueError(f"observation_space has shape {observation_space.shape}, the observations {observations.shape[1:]}")
+    data = dict(obs=observations, action=actions, reward=rewards, next_obs=next_observations, terminated=terminal, truncated=cut)
+    return arrays_to_buffer(data, observation_space, space, device=device)
+
+
+def save_npz(buffer: ReplayBuffer, path: str | pathlib.Path, env_id: str | None = None) -> pathlib.Path:
+    """Write the buffer's transitions to a ``.npz`` file (format in the module docstring); returns the path written
+    (``.npz`` is appended when missing)."""
+    path = pathlib.Path(path)
+    if path.suffix != ".npz":
+        path = path.with_suffix(path.suffix + ".npz")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    data = buffer_arrays(buffer)
+    obs_space = buffer.observation_space
+    extra = {} if env_id is None else dict(env_id=np.array(env_id))
+    np.savez(
+        path,
+        **data,
+        n_actions=np.int64(buffer.action_space.n),
+        obs_low=np.asarray(obs_space.low, dtype=np.float32),
+        obs_high=np.asarray(obs_space.high, dtype=np.float32),
+        **extra,
+    )
+    return path
+
+
+def npz_env_id(path: str | pathlib.Path) -> str | None:
+    """The environment id recorded in a ``.npz`` dataset, if any."""
+    with np.load(path) as f:
+        return str(f["env_id"]) if "env_id" in f.files else None
+
+
+def load_npz(
+    path: str | pathlib.Path, n_actions: int | None = None, action_space: spaces.Space | None = None, device: str = "cpu"
+) -> ReplayBuffer:
+    """Read a ``.npz`` dataset (format in the module docstring) into an SB3 ``ReplayBuffer``. A file without
+    ``n_actions`` needs ``n_actions=`` or ``action_space=``; without ``next_obs`` the episode order is used
+    (:func:`from_arrays`)."""
+    with np.load(path) as f:
+        missing = {"obs", "action", "reward"} - set(f.files)
+        if missing:
+            raise ValueError(f"{path} is not a BCQQ dataset: missing arrays {sorted(missing)}")
+        data = {k: f[k] for k in f.files}
+    if "n_actions" in data:
+        stored = int(data["n_actions"])
+        if n_actions is not None and int(n_actions) != stored:
+            raise ValueError(f"{path} records n_actions={stored}, got n_actions={n_actions}")
+        if action_space is None:
+            n_actions = stored
+    elif n_actions is None and action_space is None:
+        raise ValueError(
+            f"{path} does not record the number of actions: pass n_actions= (or action_space=); it is not taken from "
+            "max(action) + 1, which is too small when an action never occurs"
+        )
+    shape = data["obs"].shape[1:]
+    low = data.get("obs_low", np.full(shape, -np.inf, dtype=np.float32))
+    high = data.get("obs_high", np.full(shape, np.inf, dtype=np.float32))
+    return from_arrays(
+        data["obs"],
+        data["action"],
+        data["reward"],
+        next_obs=data.get("next_obs"),
+        terminated=data.get("terminated"),
+        truncated=data.get("truncated"),
+        n_actions=n_actions,
+        action_space=action_space,
+        observation_space=spaces.Box(low=low, high=high, shape=shape, dtype=np.float32),
+        device=device,
+    )
+
+
+# ---------------------------------------------------------------------------------------------------------- Minari
+def _episode_arrays(
+    observations: np.ndarray, actions: np.ndarray, rewards: np.ndarray, terminations: np.ndarray, truncations: np.ndarray
+) -> dict[str, np.ndarray]:
+    """The transitions of one Minari episode (``T + 1`` observations, ``T`` of everything else)."""
+    return dict(
+        obs=observations[:-1],
+        next_obs=observations[1:],
+        action=actions,
+        reward=rewards,
+        terminated=terminations,
+        truncated=truncations,
+    )
+
+
+def from_minari(dataset: Any, device: str = "cpu", download: bool = False) -> ReplayBuffer:
+    """A Minari dataset -> SB3 ``ReplayBuffer`` (every transition of every episode, in order).
+
+    :param dataset: a ``minari.MinariDataset``, a dataset id in the local Minari store (``minari list local``) or the
+        path of a dataset folder (the one holding ``data/``)
+    :param device: device of the buffer
+    :param download: for an id not in the local store, download it from the Farama server first
+    """
+    minari = require("minari", _MINARI_EXTRA)
+    if isinstance(dataset, (str, pathlib.Path)):
+        path = pathlib.Path(dataset)
+        if path.is_dir():
+            dataset = minari.MinariDataset(path / "data" if (path / "data").is_dir() else path)
+        else:
+            dataset = minari.load_dataset(str(dataset), download=download)
+    check_spaces(dataset.observation_space, dataset.action_space)
+    parts = [
+        _episode_arrays(
+            np.asarray(ep.observations), ep.actions, ep.rewards, np.asarray(ep.terminations), np.asarray(ep.truncations)
+        )
+        for ep in dataset.iterate_episodes()
+    ]
+    if not parts:
+        raise ValueError(f"The Minari dataset {dataset.spec.dataset_id!r} has no episodes")
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return from_arrays(
+        data["obs"],
+        data["action"],
+        data["reward"],
+        next_obs=data["next_obs"],
+        terminated=data["terminated"],
+        truncated=data["truncated"],
+        action_space=dataset.action_space,
+        observation_space=dataset.observation_space,
+        device=device,
+    )
+
+
+def buffer_episodes(buffer: ReplayBuffer) -> list[dict[str, np.ndarray]]:
+    """The buffer's transitions cut into episodes: a new episode starts after a terminal or truncated row and wherever a
+    row's next observation is not the following row's observation. Each episode has ``T + 1`` observations."""
+    data = buffer_arrays(buffer)
+    n = len(data["action"])
+    done = data["terminated"] | data["truncated"]
+    chained = np.zeros(n, dtype=bool)
+    if n > 1:
+        chained[:-1] = ~done[:-1] & np.all((data["next_obs"][:-1] == data["obs"][1:]).reshape(n - 1, -1), axis=1)
+    episodes, start = [], 0
+    for i in range(n):
+        if not chained[i]:
+            rows = slice(start, i + 1)
+            episodes.append(
+                dict(
+                    observations=np.concatenate([data["obs"][rows], data["next_obs"][i : i + 1]]),
+                    actions=data["action"][rows],
+                    rewards=data["reward"][rows],
+                    terminations=data["terminated"][rows],
+                    truncations=data["truncated"][rows],
+                )
+            )
+            start = i + 1
+    return episodes
+
+
+def to_minari(
+    buffer: ReplayBuffer,
+    dataset_id: str,
+    env: Any = None,
+    algorithm_name: str | None = None,
+    author: str | None = None,
+    description: str | None = None,
+) -> Any:
+    """Our transitions as a local Minari dataset (``minari.create_dataset_from_buffers``); returns the
+    ``MinariDataset``. The episodes are rebuilt from the rows (:func:`buffer_episodes`); a partial last episode is
+    kept as it is (neither terminated nor truncated at its end).
+
+    :param buffer: the data
+    :param dataset_id: Minari id, e.g. ``"cartpole/noisy-expert-v0"`` (namespace/name-version)
+    :param env: the gymnasium env, its id or its ``EnvSpec`` (recorded as the dataset's env spec); ``None`` records
+        only the spaces
+    :param algorithm_name: the behaviour policy's name, recorded in the metadata
+    :param author: recorded in the metadata
+    :param description: recorded in the metadata
+    """
+    minari = require("minari", _MINARI_EXTRA)
+    kwargs: dict[str, Any] = dict(
+        observation_space=buffer.observation_space,
+        action_space=buffer.action_space,
+        algorithm_name=algorithm_name,
+        author=author,
+        description=description,
+    )
+    if env is not None:
+        kwargs["env"] = env
+    episodes = buffer_episodes(buffer)
+    for ep in episodes:
+        ep["observations"] = ep["observations"].astype(buffer.observation_space.dtype)
+    return minari.create_dataset_from_buffers(dataset_id, episodes, **{k: v for k, v in kwargs.items() if v is not None})
+
+
+# ---------------------------------------------------------------------------------------------------------- d3rlpy
+def _d3rlpy_episodes_from_file(path: pathlib.Path) -> list[dict[str, Any]]:
+    """Episodes of a file written by d3rlpy's ``dataset.dump(path)`` (its HDF5 layout, version 2.x), read with h5py
+    (d3rlpy itself is not needed)."""
+    h5py = require("h5py", _H5_EXTRA)
+    episodes = []
+    with h5py.File(path, "r") as h5:
+        if "columns" not in h5 or "num_episodes" not in h5:
+            raise ValueError(f"{path} is not a d3rlpy dataset file (no 'columns' / 'num_episodes'); write it with dataset.dump")
+        columns = [c.decode() if isinstance(c, bytes) else str(c) for c in h5["columns"][()]]
+        for key in ("observations", "actions", "rewards", "terminated"):
+            if key not in columns:
+                raise ValueError(f"{path} has no '{key}' column; it is not a d3rlpy episode dataset")
+        for i in range(int(h5["num_episodes"][()])):
+            if f"observations_{i}" not in h5:
+                raise ValueError(f"{path}: tuple observations are not supported (flatten them into one array first)")
+            episodes.append({key: h5[f"{key}_{i}"][()] for key in ("observations", "actions", "rewards", "terminated")})
+    return episodes
+
+
+def from_d3rlpy(
+    dataset: Any, n_actions: int | None = None, observation_space: spaces.Box | None = None, device: str = "cpu"
+) -> ReplayBuffer:
+    """A d3rlpy dataset (``MDPDataset`` / ``ReplayBuffer`` object, or the file its ``dump`` wrote) -> SB3
+    ``ReplayBuffer``, without importing d3rlpy.
+
+    d3rlpy keeps ``T`` observations per episode and no next observation: row ``t`` gets ``obs[t + 1]``; the last row
+    of a terminated episode is terminal; the last row of an episode that was not terminated (a time limit) has no
+    next observation and is left out, as d3rlpy's own transition picker does.
+
+    :param dataset: the dataset object, or the path of a file written by ``dataset.dump(path)``
+    :param n_actions: number of discrete actions (an object knows it: ``dataset.dataset_info.action_size``; a file
+        does not record it, so it is required there)
+    :param observation_space: a ``Box`` (default: unbounded)
+    :param device: device of the buffer
+    """
+    if isinstance(dataset, (str, pathlib.Path)):
+        episodes = _d3rlpy_episodes_from_file(pathlib.Path(dataset))
+    elif hasattr(dataset, "episodes"):
+        episodes = [
+            dict(observations=e.observations, actions=e.actions, rewards=e.rewards, terminated=e.terminated)
+            for e in dataset.episodes
+        ]
+        info = getattr(dataset, "dataset_info", None)
+        known = None if info is None else getattr(info, "action_size", None)
+        if known is not None:
+            if n_actions is not None and int(n_actions) != int(known):
+                raise ValueError(f"The dataset has action_size={known}, got n_actions={n_actions}")
+            n_actions = int(known)
+    else:
+        raise TypeError(f"Expected a d3rlpy dataset (with .episodes) or the path of its dump file, got {type(dataset)}")
+    if not episodes:
+        raise ValueError("The d3rlpy dataset has no episodes")
+    parts = []
+    for ep in episodes:
+        obs = np.asarray(ep["observations"])
+        if isinstance(ep["observations"], (list, tuple)):
+            raise ValueError("Tuple observations are not supported: flatten them into one array first")
+        t = obs.shape[0]
+        terminal = bool(np.asarray(ep["terminated"]).reshape(-1)[0])
+        rows = t if terminal else t - 1
+        if rows <= 0:
+            continue
+        next_obs = np.concatenate([obs[1:], obs[-1:]])[:rows]
+        flags = np.zeros(rows, dtype=bool)
+        if terminal:
+            flags[-1] = True
+        parts.append(
+            dict(
+                obs=obs[:rows],
+                next_obs=next_obs,
+                action=np.asarray(ep["actions"]).reshape(t, -1)[:rows, 0],
+                reward=np.asarray(ep["rewards"]).reshape(t, -1)[:rows, 0],
+                terminated=flags,
+            )
+        )
+    if not parts:
+        raise ValueError("Every episode of the d3rlpy dataset is a single non-terminal step: no transition is complete")
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    dropped = sum(1 for ep in episodes if not bool(np.asarray(ep["terminated"]).reshape(-1)[0]))
+    if dropped:
+        warnings.warn(
+            f"{dropped} episode(s) end without termination: their last row has no next observation and is left out "
+            "(as d3rlpy does)",
+            stacklevel=2,
+        )
+    return from_arrays(
+        data["obs"],
+        data["action"],
+        data["reward"],
+        next_obs=data["next_obs"],
+        terminated=data["terminated"],
+        n_actions=n_actions,
+        observation_space=observation_space,
+        device=device,
+    )

@@ -1,0 +1,514 @@
+"""The statevector path: gates applied to the state vector, ``O(batch x 2**n)`` work per gate (more qubits).
+
+The gate list is compiled into *stages*. A stage is, per qubit, a run of single-qubit gates with at most one
+data-encoding rotation, followed by two-qubit gates; a single-qubit gate joins the current stage unless a two-qubit
+gate of the stage already acts on its qubit (or it is a second encoding on that qubit), so that the paper's layer
+``Rx(x) Ry Rz`` + CZ chain is one stage. Per stage:
+
+* each qubit's gates multiply into one ``2 x 2`` matrix ``M = A F C`` (``F`` the encoding rotation, ``A`` and ``C`` the
+  trainable and fixed gates after and before it). With ``F = cos(x/2) I + sin(x/2) (-iP)``,
+  ``M = cos(x/2) E0 + sin(x/2) E1`` with the weight-only ``E0 = A C``, ``E1 = A (-iP) C``, which are linear in
+  trigonometric features of the weights (one ``addmm`` + ``cos`` and a fitted map for all stages and qubits);
+* the qubits are cut into consecutive groups of at most 4, and each group's matrices into one Kronecker factor
+  ``K = sum_t (prod_k cos or sin of x_k / 2) (E_t0 (x) E_t1 (x) ...)``: the weight-only Kronecker products ``T_t`` are
+  built once per call, and the input-dependent products of ``cos`` and ``sin`` are again linear in trigonometric
+  features of the inputs, so that every factor of every stage and input is one batched matrix product
+  ``features @ T``; the factors then act on the state viewed as a tensor, one batched matrix product each;
+* the two-qubit gates (``cz``, ``cx``, ``swap``: each maps a basis state to a signed basis state) combine into one
+  signed permutation of the amplitudes: a sign vector (the CZ chain) and, if any gate moves amplitudes, a gather.
+
+The first stage acts on ``|0...0>``: the state after it is the outer product of its factors' first columns.
+Gradients come from autograd (at these sizes the arithmetic outweighs its per-op cost); the weights the readout cannot
+depend on get an exact zero gradient. Parameter sets ``(P, n_weights)`` run together like the batch, forward and
+backward, and under ``torch.func`` transforms the same ops compose.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch as th
+
+from sb3_bcqq.quantum.circuit import Gate
+from sb3_bcqq.quantum.kernel.plan import KernelPlan
+
+# -i P for the rotations R_P(t) = cos(t/2) I + sin(t/2) (-i P)
+MINUS_I_PAULI = {
+    "rx": np.array([[0, -1j], [-1j, 0]]),
+    "ry": np.array([[0, -1], [1, 0]], dtype=complex),
+    "rz": np.array([[-1j, 0], [0, 1j]]),
+}
+FIXED_1Q = {
+    "h": np.array([[1, 1], [1, -1]], dtype=complex) / math.sqrt(2),
+    "x": np.array([[0, 1], [1, 0]], dtype=complex),
+    "z": np.array([[1, 0], [0, -1]], dtype=complex),
+}
+
+
+@dataclass
+class Stage:
+    """Single-qubit gates per qubit (in order, at most one encoding each), then two-qubit gates."""
+
+    singles: list[list[Gate]]
+    pairs: list[Gate]
+
+
+def compile_stages(gates: tuple[Gate, ...] | list[Gate], n_qubits: int) -> list[Stage]:
+    """The gate list cut into stages (module docstring)."""
+    stages = [Stage([[] for _ in range(n_qubits)], [])]
+    for gate in gates:
+        current = stages[-1]
+        if len(gate.wires) == 1:
+            k = gate.wires[0]
+            blocked = any(k in g.wires for g in current.pairs)
+            second_encoding = gate.feature is not None and any(g.feature is not None for g in current.singles[k])
+            if blocked or second_encoding:
+                current = Stage([[] for _ in range(n_qubits)], [])
+                stages.append(current)
+            current.singles[k].append(gate)
+        else:
+            current.pairs.append(gate)
+    return stages
+
+
+def signed_permutation(pairs: list[Gate], n_qubits: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """``(perm, sign)`` with ``out = sign * in[perm]`` for a sequence of two-qubit gates (each maps a basis state to a
+    signed basis state); ``None`` where the permutation or the sign is trivial."""
+    dim = 2**n_qubits
+    index = np.arange(dim)  # index[i]: where the amplitude now at position i came from
+    sign = np.ones(dim)
+    bit = lambda k: 1 << (n_qubits - 1 - k)  # noqa: E731  (qubit 0 is the most significant bit)
+    for gate in pairs:
+        a, b = gate.wires
+        positions = np.arange(dim)
+        if gate.name == "cz":
+            both = ((positions & bit(a)) > 0) & ((positions & bit(b)) > 0)
+            sign = np.where(both, -sign, sign)
+            continue
+        if gate.name == "cx":
+            source = np.where(positions & bit(a), positions ^ bit(b), positions)
+        elif gate.name == "swap":
+            differ = ((positions & bit(a)) > 0) != ((positions & bit(b)) > 0)
+            source = np.where(differ, positions ^ bit(a) ^ bit(b), positions)
+        else:
+            raise ValueError(f"Unknown two-qubit gate {gate.name!r}")
+        index, sign = index[source], sign[source]
+    perm = None if np.array_equal(index, np.arange(dim)) else index
+    return perm, (None if np.all(sign == 1.0) else sign)
+
+
+def qubit_groups(n_qubits: int, max_size: int = 4) -> list[int]:
+    """Sizes of the consecutive qubit groups whose single-qubit gates become one Kronecker factor: as equal as possible,
+    at most ``max_size`` qubits each (factors of at most 16 x 16)."""
+    count = max(1, math.ceil(n_qubits / max_size))
+    size, extra = divmod(n_qubits, count)
+    return [size + (1 if i < extra else 0) for i in range(count)]
+
+
+def apply_factors(psi: th.Tensor, factors: list[th.Tensor]) -> th.Tensor:
+    """``(F_0 (x) F_1 (x) ...) psi`` for states ``(N, D)`` and factors ``(N, d_j, d_j)`` (factor 0 on the most
+    significant qubits), one batched product per factor."""
+    n, dim = psi.shape
+    if len(factors) == 1:
+        return th.bmm(factors[0], psi.unsqueeze(-1)).squeeze(-1)
+    sizes = [f.shape[-1] for f in factors]
+    first, last = factors[0], factors[-1]
+    x = th.bmm(first, psi.view(n, sizes[0], dim // sizes[0]))  # the first group: from the left
+    for j in range(1, len(factors) - 1):
+        pre = math.prod(sizes[:j])
+        x = (factors[j].unsqueeze(1) @ x.reshape(n, pre, sizes[j], -1)).reshape(n, sizes[0], -1)
+    x = th.bmm(x.reshape(n, dim // sizes[-1], sizes[-1]), last.mT)  # the last group: from the right
+    return x.reshape(n, dim)
+
+
+def _kron(a: th.Tensor, b: th.Tensor) -> th.Tensor:
+    """Kronecker product of stacks of square matrices ``(..., p, p)`` and ``(..., q, q)``."""
+    p, q = a.shape[-1], b.shape[-1]
+    lead = a.shape[:-2]
+    return (a.reshape(*lead, p, 1, p, 1) * b.reshape(*lead, 1, q, 1, q)).reshape(*lead, p * q, p * q)
+
+
+class StageOp:
+    """One stage as an operator for the density-matrix kernel: ``rho -> U rho U^H`` with ``U`` the signed permutation
+    after the Kronecker factors.
+
+    :param factors: ``(B, d_j, d_j)`` Kronecker factors
+    :param perm: ``(D,)`` gather index or ``None``
+    :param sign: ``(D,)`` signs or ``None``
+    """
+
+    def __init__(self, factors: list[th.Tensor], perm: th.Tensor | None, sign: th.Tensor | None):
+        self.factors, self.perm, self.sign = factors, perm, sign
+
+    def on_density(self, rho: th.Tensor) -> th.Tensor:
+        batch, dim, _ = rho.shape
+        factors = [f.expand(batch, -1, -1) for f in self.factors]
+        out = apply_factors(rho.reshape(batch, dim * dim), factors + [f.conj() for f in factors]).view(batch, dim, dim)
+        if self.perm is not None:
+            out = out[:, self.perm][:, :, self.perm]
+        if self.sign is not None:
+            out = out * (self.sign[:, None] * self.sign[None, :])
+        return out
+
+
+class StatevectorPath:
+    """The statevector simulation path of a :class:`~sb3_bcqq.quantum.kernel.plan.KernelPlan` (see the module
+    docstring). No state of its own; constants follow the dtype and device of the call (float32 -> complex64).
+
+    :param plan: the compiled plan
+    """
+
+    name = "statevector"
+
+    def __init__(self, plan: KernelPlan):
+        self.plan = plan
+        self.circuit = circuit = plan.circuit
+        self.n_qubits, self.dim = plan.n_qubits, plan.dim
+        self.n_weights, self.n_features = circuit.n_weights, circuit.n_features
+        self.idle_weights = plan.idle_weights
+        self.groups = qubit_groups(self.n_qubits)
+        self._fits: dict = {}  # fitted weight maps, shared by the positions of one gate pattern
+        self._program = self._compile(compile_stages(circuit.gates, self.n_qubits))
+        self._segment_programs: list | None = None  # per plan segment, for the density-matrix kernel (made on demand)
+        self._runtimes: dict = {}
+
+    # ------------------------------------------------------------------ compilation (numpy, once)
+    @staticmethod
+    def _pattern_matrices(pattern: tuple, angles: np.ndarray) -> np.ndarray:
+        """``E0 = A C`` and ``E1 = A (-iP) C`` ``(2, 2, 2)`` of one (stage, qubit) pattern at the given rotation angles.
+        ``pattern = (after, before, axis)``: gate names (``"rx"`` ... for a trainable rotation, ``"h"`` ... fixed) of
+        the gates after and before the encoding, and the encoding's rotation name (or ``None``)."""
+        after, before, axis = pattern
+        angle = iter(angles)
+
+        def run(names: tuple) -> np.ndarray:
+            out = np.eye(2, dtype=complex)
+            for name in names:
+                if name in MINUS_I_PAULI:
+                    t = next(angle)
+                    out = (math.cos(t / 2) * np.eye(2) + math.sin(t / 2) * MINUS_I_PAULI[name]) @ out
+                else:
+                    out = FIXED_1Q[name] @ out
+            return out
+
+        c_part = run(before)
+        a_part = run(after)
+        e1 = a_part @ MINUS_I_PAULI[axis] @ c_part if axis is not None else np.zeros((2, 2))
+        return np.stack([a_part @ c_part, e1])
+
+    def _fit(self, pattern: tuple, n_rot: int) -> np.ndarray:
+        """The real map ``(2**m, 16)`` from the trigonometric features of a pattern's ``m`` rotation angles to its
+        ``E0, E1`` entries (interleaved re, im): a product of one ``cos`` or ``sin`` of every half angle is a sum of
+        ``cos`` of signed half-angle sums, so the entries are linear in the ``2**m`` features ``cos(t . a + offset)``
+        (``a`` the half-sum signs, ``offset`` 0 or ``-pi/2``). Fitted by least squares on random angles, residual
+        checked."""
+        if pattern in self._fits:
+            return self._fits[pattern]
+        signs, offsets = _feature_signs(n_rot)
+        samples = np.random.default_rng(0).uniform(-2 * math.pi, 2 * math.pi, (4 * len(offsets) + 8, n_rot))
+        feats = np.cos(samples @ signs + offsets) if n_rot else np.ones((len(samples), 1))
+        target = np.stack([self._pattern_matrices(pattern, t).reshape(-1) for t in samples])
+        target = np.stack([target.real, target.imag], axis=-1).reshape(len(samples), -1)
+        solved = np.linalg.lstsq(feats, target, rcond=None)[0]
+        if np.abs(feats @ solved - target).max() > 1e-10:
+            raise RuntimeError("The statevector path's weight map fit is not exact; please report this as a bug")
+        self._fits[pattern] = solved
+        return solved
+
+    def _compile(self, stages: list[Stage]) -> dict:  # noqa: C901  (one compilation pass, kept in one place)
+        """The numeric program of a list of stages: the maps from weights to every (stage, qubit) matrix pair
+        ``E0, E1``, from input angles to every (stage, group) factor's trigonometric features, and each stage's signed
+        permutation."""
+        n, s_count = self.n_qubits, len(stages)
+        positions: dict[tuple, list] = {}  # (pattern, n_rot) -> [(stage, qubit, weight indices)]
+        feature_index = np.zeros((s_count, n), dtype=np.int64)
+        has_feature = np.zeros((s_count, n), dtype=bool)
+        for s, stage in enumerate(stages):
+            for k, gates in enumerate(stage.singles):
+                split = next((i for i, g in enumerate(gates) if g.feature is not None), None)
+                after = gates if split is None else gates[split + 1 :]
+                before = () if split is None else gates[:split]
+                if split is not None:
+                    feature_index[s, k], has_feature[s, k] = gates[split].feature, True
+                axis = None if split is None else gates[split].name
+                rotations = [g.weight for g in (*before, *after) if g.weight is not None]
+                pattern = (tuple(g.name for g in after), tuple(g.name for g in before), axis)
+                positions.setdefault((pattern, len(rotations)), []).append((s, k, rotations))
+        classes = []
+        for (pattern, n_rot), members in positions.items():
+            fit = self._fit(pattern, n_rot)
+            signs, offsets = _feature_signs(n_rot)
+            n_feat = len(offsets) if n_rot else 1
+            # weights -> feature arguments of every member: (n_weights, members * n_feat)
+            feat_map = np.zeros((self.n_weights, len(members), n_feat))
+            for i, (_, _, rotations) in enumerate(members):
+                for j, w in enumerate(rotations):
+                    feat_map[w, i] += signs[j]
+            classes.append(
+                dict(
+                    where=np.array([s * n + k for s, k, _ in members]),
+                    n_feat=n_feat,
+                    n_rot=n_rot,
+                    feat_map=feat_map.reshape(self.n_weights, -1),
+                    feat_offset=np.tile(offsets if n_rot else np.zeros(1), len(members)),
+                    fit=fit,
+                )
+            )
+        order = np.concatenate([c["where"] for c in classes])
+        # the qubit groups, by size: a size class holds the groups of one size (at most two sizes)
+        starts = np.cumsum([0, *self.groups[:-1]])
+        sizes: dict[int, list[int]] = {}
+        for j, size in enumerate(self.groups):
+            sizes.setdefault(size, []).append(j)
+        size_classes = []
+        for size, members in sizes.items():
+            signs, offsets = _feature_signs(size)
+            n_feat = 2**size
+            # angles -> feature arguments of each (stage, group) of this size: (n_features, S * |J| * n_feat)
+            enc_map = np.zeros((self.n_features, s_count, len(members), n_feat))
+            for s in range(s_count):
+                for i, j in enumerate(members):
+                    for q in range(size):
+                        k = starts[j] + q
+                        if has_feature[s, k]:
+                            enc_map[feature_index[s, k], s, i] += signs[q]
+            size_classes.append(
+                dict(
+                    size=size,
+                    groups=members,
+                    qubits=np.array([starts[j] + q for j in members for q in range(size)]),
+                    enc_map=enc_map.reshape(self.n_features, -1),
+                    enc_offset=np.tile(offsets, s_count * len(members)),
+                    to_products=_monomial_map(size),  # (n_feat, 2**size): features -> products of cos / sin
+                )
+            )
+        perms, signs_ = zip(*[signed_permutation(stage.pairs, n) for stage in stages], strict=True)
+        return dict(
+            n_stages=s_count,
+            classes=classes,
+            inverse=np.argsort(order),  # from the classes' order back to (stage, qubit) order
+            single_class=len(classes) == 1 and np.array_equal(order, np.arange(s_count * n)),
+            size_classes=size_classes,
+            perms=list(perms),
+            signs=list(signs_),
+        )
+
+    def _runtime(self, program: dict, dtype: th.dtype, device: th.device) -> dict:
+        """The program's constants as tensors of ``dtype`` (and its complex counterpart) on ``device``, made once."""
+        key = (id(program), dtype, device)
+        rt = self._runtimes.get(key)
+        if rt is not None:
+            return rt
+        cdtype = th.complex128 if dtype == th.float64 else th.complex64
+
+        def real(a: np.ndarray) -> th.Tensor:
+            return th.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype, device=device).contiguous()
+
+        rt = dict(
+            cdtype=cdtype,
+            classes=[
+                dict(
+                    n_feat=c["n_feat"],
+                    n_rot=c["n_rot"],
+                    feat_map=real(c["feat_map"]),
+                    feat_offset=real(c["feat_offset"]),
+                    fit=real(c["fit"]),
+                )
+                for c in program["classes"]
+            ],
+            inverse=th.as_tensor(program["inverse"], device=device),
+            size_classes=[
+                dict(
+                    size=c["size"],
+                    groups=c["groups"],
+                    qubits=th.as_tensor(c["qubits"], device=device),
+                    enc_map=real(c["enc_map"]),
+                    enc_offset=real(c["enc_offset"]),
+                    to_products=real(c["to_products"]).to(cdtype),
+                )
+                for c in program["size_classes"]
+            ],
+            perms=[None if p is None else th.as_tensor(p, device=device) for p in program["perms"]],
+            signs=[None if s is None else real(s).to(cdtype) for s in program["signs"]],
+            signs_real=real(np.repeat(self.plan.observable_signs, 2, 0)),  # (2 D, n_obs): readout on the real view
+            signs_obs=real(self.plan.observable_signs),
+            active=(
+                th.as_tensor(np.isin(np.arange(self.n_weights), self.idle_weights, invert=True), device=device)
+                if self.idle_weights
+                else None
+            ),
+        )
+        self._runtimes[key] = rt
+        return rt
+
+    # ------------------------------------------------------------------ forward
+    def _weight_side(self, program: dict, rt: dict, weights: th.Tensor) -> list[th.Tensor]:
+        """The weight-only part of every factor, per group size class: ``(S |J|, 2**g, P d d)`` complex, the
+        Kronecker products ``T_t`` of the groups' ``E0, E1`` (choice ``t``) expressed in the input features' basis.
+        ``E0, E1`` of every (stage, qubit) come from one ``addmm`` + ``cos`` and a fitted map per gate pattern."""
+        p = weights.shape[0]
+        s_count, n = program["n_stages"], self.n_qubits
+        parts = []
+        for c in rt["classes"]:
+            if c["n_rot"]:
+                feats = th.cos(th.addmm(c["feat_offset"], weights, c["feat_map"]))
+                parts.append((feats.view(-1, c["n_feat"]) @ c["fit"]).view(p, -1, 16))
+            else:
+                parts.append(c["fit"].view(1, 1, 16).expand(p, len(c["feat_offset"]), 16))
+        side = parts[0] if len(parts) == 1 else th.cat(parts, dim=1)
+        if not program["single_class"]:
+            side = side.index_select(1, rt["inverse"])
+        e = th.view_as_complex(side.reshape(p, s_count, n, 2, 2, 2, 2))  # (P, S, n, choice, row, col)
+        tables = []
+        for c in rt["size_classes"]:
+            size, count = c["size"], len(c["groups"])
+            grouped = e.index_select(2, c["qubits"]).view(p, s_count, count, size, 2, 2, 2)
+            table = grouped[:, :, :, 0]
+            for q in range(1, size):  # Kronecker products, the choices multiplied out: (..., 2**q, 2**q, 2**q)
+                nxt = grouped[:, :, :, q]
+                t, d = table.shape[-3], table.shape[-1]
+                table = (
+                    table.reshape(p, s_count, count, t, 1, d, 1, d, 1) * nxt.reshape(p, s_count, count, 1, 2, 1, 2, 1, 2)
+                ).reshape(p, s_count, count, 2 * t, 2 * d, 2 * d)
+            dd = table.shape[-1] ** 2
+            table = c["to_products"] @ table.reshape(p, s_count * count, 2**size, dd)  # in the features' basis
+            tables.append(table.permute(1, 2, 0, 3).reshape(s_count * count, 2**size, p * dd))
+        return tables
+
+    def _factors(self, program: dict, rt: dict, angles: th.Tensor, tables: list[th.Tensor]) -> list[list[th.Tensor]]:
+        """The Kronecker factors ``(B P, d_j, d_j)`` (rows ordered input-major) per stage and group, from the weight
+        side's tables and the input angles: one ``addmm`` + ``cos`` and one batched product per group size."""
+        s_count, batch = program["n_stages"], angles.shape[0]
+        per_stage: list[list] = [[None] * len(self.groups) for _ in range(s_count)]
+        for c, table in zip(rt["size_classes"], tables, strict=True):
+            count, n_feat = len(c["groups"]), 2 ** c["size"]
+            feats = th.cos(th.addmm(c["enc_offset"], angles, c["enc_map"])).to(rt["cdtype"])
+            feats = feats.view(batch, s_count * count, n_feat).transpose(0, 1)
+            factors = th.bmm(feats, table)  # (S |J|, B, P d d)
+            d = 2 ** c["size"]
+            for i, f in enumerate(factors.unbind(0)):
+                per_stage[i // count][c["groups"][i % count]] = f.reshape(-1, d, d)
+        return per_stage
+
+    def _evolve(self, program: dict, rt: dict, per_stage: list[list[th.Tensor]]) -> th.Tensor:
+        """The final states ``(B P, D)`` (input-major rows) of the stages' factors, starting from ``|0...0>``."""
+        first = per_stage[0]
+        rows = first[0].shape[0]
+        psi = first[0][..., 0]
+        for f in first[1:]:  # the first stage on |0...0>: the outer product of the factors' first columns
+            psi = (psi.unsqueeze(-1) * f[..., 0].unsqueeze(-2)).reshape(rows, -1)
+        for s in range(program["n_stages"]):
+            if s > 0:
+                psi = apply_factors(psi, per_stage[s])
+            perm, sign = rt["perms"][s], rt["signs"][s]
+            if perm is not None:
+                psi = psi.index_select(-1, perm)
+            if sign is not None:
+                psi = psi * sign
+        return psi
+
+    def _sets(self, weights: th.Tensor, single_set: bool) -> tuple[th.Tensor, tuple]:
+        if single_set:
+            if weights.numel() != self.n_weights:
+                raise ValueError(f"Expected one parameter set of {self.n_weights} weights, got shape {tuple(weights.shape)}")
+            return weights.reshape(1, self.n_weights), ()
+        if weights.shape[-1] != self.n_weights:
+            raise ValueError(f"Expected weights of shape (..., {self.n_weights}), got {tuple(weights.shape)}")
+        return weights.reshape(-1, self.n_weights), tuple(weights.shape[:-1])
+
+    def _check_angles(self, angles: th.Tensor) -> None:
+        if angles.dim() != 2 or angles.shape[1] != self.n_features:
+            raise ValueError(f"Expected input angles of shape (batch, {self.n_features}), got {tuple(angles.shape)}")
+
+    def statevector(self, angles: th.Tensor, weights: th.Tensor, single_set: bool = False, prepared=None) -> th.Tensor:
+        """Final state ``(..., B, D)`` for input angles ``(B, n_features)`` and weights ``(..., n_weights)`` (with
+        ``single_set``: one set in any shape, the result ``(B, D)``); ``prepared``: :meth:`prepare` of the weights."""
+        self._check_angles(angles)
+        sets, lead = self._sets(weights, single_set)
+        rt = self._runtime(self._program, weights.dtype, weights.device)
+        if rt["active"] is not None and sets.requires_grad:
+            sets = th.where(rt["active"], sets, sets.detach())  # idle weights: an exact zero gradient
+        tables = prepared if prepared is not None else self._weight_side(self._program, rt, sets)
+        psi = self._evolve(self._program, rt, self._factors(self._program, rt, angles, tables))
+        batch, p = angles.shape[0], sets.shape[0]
+        if p > 1:
+            psi = psi.view(batch, p, self.dim).transpose(0, 1)
+        return psi.reshape(*lead, batch, self.dim)
+
+    def readout(self, psi: th.Tensor) -> th.Tensor:
+        """Expectation values ``(..., B, n_obs)`` of the observables in the states ``psi`` ``(..., B, D)``."""
+        rt = self._runtime(self._program, psi.real.dtype, psi.device)
+        return th.view_as_real(psi).flatten(-2).square() @ rt["signs_real"]
+
+    def expectations(self, angles: th.Tensor, weights: th.Tensor, single_set: bool = False) -> th.Tensor:
+        """Exact expectation values ``(..., B, n_obs)`` (``(B, n_obs)`` with ``single_set``), differentiable."""
+        return self.readout(self.statevector(angles, weights, single_set=single_set))
+
+    def prepare(self, weights: th.Tensor) -> th.Tensor:
+        """The weight side of a no-gradient evaluation (``E0, E1`` of every stage), to reuse while the weights stay."""
+        sets, _ = self._sets(weights, False)
+        with th.no_grad():
+            return self._weight_side(self._program, self._runtime(self._program, weights.dtype, weights.device), sets)
+
+    def probabilities(self, angles: th.Tensor, weights: th.Tensor, prepared=None) -> th.Tensor:
+        """Exact outcome probabilities ``(..., B, D)`` (no gradient)."""
+        with th.no_grad():
+            psi = self.statevector(angles, weights, prepared=prepared)
+            return th.view_as_real(psi).square().sum(-1)
+
+    def signs(self, like: th.Tensor) -> th.Tensor:
+        """``(D, n_obs)`` eigenvalues of the observables on the basis states."""
+        return self._runtime(self._program, like.real.dtype, like.device)["signs_obs"]
+
+    # ------------------------------------------------------------------ the public plan API (noise)
+    def initial_state(self, dtype: th.dtype, device: th.device) -> th.Tensor:
+        """``|0...0>`` ``(D,)``: this path works in the computational basis throughout."""
+        cdtype = th.complex128 if dtype in (th.float64, th.complex128) else th.complex64
+        state = th.zeros(self.dim, dtype=cdtype, device=device)
+        state[0] = 1.0
+        return state
+
+    def segment_operators(self, angles: th.Tensor, weights: th.Tensor) -> list[list[StageOp]]:
+        """Per segment of the plan, its stages as :class:`StageOp` operators (one parameter set ``(n_weights,)``)."""
+        if self._segment_programs is None:
+            self._segment_programs = [self._compile(compile_stages(seg.gates, self.n_qubits)) for seg in self.plan.segments]
+        self._check_angles(angles)
+        sets, _ = self._sets(weights, False)
+        out = []
+        for program in self._segment_programs:
+            rt = self._runtime(program, weights.dtype, weights.device)
+            per_stage = self._factors(program, rt, angles, self._weight_side(program, rt, sets))
+            out.append([StageOp(per_stage[s], rt["perms"][s], rt["signs"][s]) for s in range(program["n_stages"])])
+        return out
+
+
+def _monomial_map(size: int) -> np.ndarray:
+    """``(2**size, 2**size)``: the trigonometric features of ``size`` angles (:func:`_feature_signs`) -> the products
+    ``prod_k (cos or sin of t_k / 2)``, in the order of the Kronecker choices (choice bit 1 = ``sin``, qubit 0 most
+    significant); exact (fitted by least squares on random angles, residual checked). Used from the right:
+    ``products = features @ map``; as ``map^T`` it re-expresses tables indexed by choice in the features' basis."""
+    signs, offsets = _feature_signs(size)
+    samples = np.random.default_rng(1).uniform(-2 * math.pi, 2 * math.pi, (4 * 2**size + 8, size))
+    feats = np.cos(samples @ signs + offsets)
+    choice = (np.arange(2**size)[:, None] >> (size - 1 - np.arange(size))[None, :]) & 1  # (2**size, size)
+    trig = np.stack([np.cos(samples / 2), np.sin(samples / 2)], axis=-1)  # (N, size, 2)
+    products = np.prod(np.take_along_axis(trig[:, None, :, :], choice[None, :, :, None], axis=-1)[..., 0], axis=-1)
+    solved = np.linalg.lstsq(feats, products, rcond=None)[0]
+    if np.abs(feats @ solved - products).max() > 1e-10:
+        raise RuntimeError("The statevector path's input feature map fit is not exact; please report this as a bug")
+    return solved
+
+
+def _feature_signs(n_rot: int) -> tuple[np.ndarray, np.ndarray]:
+    """The signed half-sums ``(n_rot, 2**n_rot)`` and offsets of the trigonometric features of ``n_rot`` angles:
+    ``cos(t . a_j)`` and ``cos(t . a_j - pi/2) = sin(t . a_j)`` for every sign pattern ``a_j`` with ``+1/2`` first."""
+    if n_rot == 0:
+        return np.zeros((0, 1)), np.zeros(1)
+    patterns = np.array([(1.0, *s) for s in itertools.product((1.0, -1.0), repeat=n_rot - 1)]).T  # (n_rot, 2**(m-1))
+    half = 0.5 * patterns
+    signs = np.concatenate([half, half], axis=1)
+    offsets = np.concatenate([np.zeros(half.shape[1]), np.full(half.shape[1], -math.pi / 2)])
+    return signs, offsets

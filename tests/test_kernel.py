@@ -1,0 +1,267 @@
+"""The simulator's two paths against the independent dense reference, and the paper circuit's values kept exactly."""
+
+import numpy as np
+import pytest
+import reference as ref
+import torch as th
+
+from sb3_bcqq.quantum import VQC, CircuitKernel, build_circuit
+from sb3_bcqq.quantum.circuit import Circuit, Gate
+from sb3_bcqq.quantum.kernel import FUSED_MAX_QUBITS, choose_path
+
+PATHS = ["fused", "statevector"]
+
+
+def _check_against_reference(circuit, path, seed=0, batch=4, sets=None, tol=1e-6):
+    """Values and gradients (weights and input angles) against the dense reference; ``sets=P`` evaluates ``P``
+    parameter sets in one kernel call (weights ``(P, n_weights)``)."""
+    kernel = CircuitKernel(circuit, path)
+    assert kernel.path_name == path
+    rng = np.random.default_rng(seed)
+    w = rng.uniform(0, 2 * np.pi, (sets or 1, circuit.n_weights))
+    a = rng.normal(size=(batch, circuit.n_features)) * 2
+    wt, at = th.tensor(w if sets else w[0], requires_grad=True), th.tensor(a, requires_grad=True)
+    out = kernel.expectations(at, wt)
+    expected = np.stack([ref.batch_expectations(circuit, wp, a) for wp in w])
+    np.testing.assert_allclose(out.detach().numpy(), expected if sets else expected[0], atol=tol)
+    upstream = rng.normal(size=expected.shape)
+    (out * th.tensor(upstream if sets else upstream[0])).sum().backward()
+    jac = [[ref.jacobians(circuit, wp, a[b]) for b in range(batch)] for wp in w]
+    grad_w = np.stack([sum(upstream[p, b] @ jac[p][b][0] for b in range(batch)) for p in range(len(w))])
+    grad_a = sum(np.stack([upstream[p, b] @ jac[p][b][1] for b in range(batch)]) for p in range(len(w)))
+    np.testing.assert_allclose(wt.grad.numpy(), grad_w if sets else grad_w[0], atol=tol)
+    np.testing.assert_allclose(at.grad.numpy(), grad_a, atol=tol)
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("encoding", ["cyclic", "standard", "none"])
+@pytest.mark.parametrize("size", [(4, 5, 2), (3, 2, 3), (2, 3, 1), (6, 2, 3), (1, 2, 1)])
+def test_values_and_gradients_match_the_dense_reference(path, encoding, size):
+    n, layers, outputs = size
+    _check_against_reference(build_circuit(n, layers, outputs, encoding), path)
+    _check_against_reference(build_circuit(n, layers, outputs, encoding), path, seed=2, sets=3)
+    if n > 2:
+        _check_against_reference(build_circuit(n, layers, outputs, encoding, entanglement="ring"), path, seed=1)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("n", list(range(1, 13)))
+def test_both_paths_match_the_reference_from_1_to_12_qubits(n):
+    """Every size the statevector path serves, and the fused one up to where its dense unitaries stay small; two
+    parameter sets in one call; more inputs than qubits from 5 qubits on (the cyclic rule spreads them)."""
+    inputs = n + 3 if n >= 5 else n
+    circuit = build_circuit(n, 2 if n > 8 else 3, min(n, 3), "cyclic", "ring" if n > 2 else "chain", n_inputs=inputs)
+    for path in PATHS if n <= 8 else ["statevector"]:
+        _check_against_reference(circuit, path, seed=n, batch=2, sets=2)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_general_gate_lists_match_the_reference(path):
+    # uneven per-qubit sequences, several fixed gates, encodings not on every qubit, a shared weight
+    gates = (
+        Gate("h", (1,)),
+        Gate("rx", (0,), feature=1),
+        Gate("rx", (2,), feature=0),
+        Gate("ry", (0,), weight=0),
+        Gate("rz", (0,), weight=1),
+        Gate("rx", (0,), weight=2),
+        Gate("ry", (2,), weight=3),
+        Gate("cx", (0, 2)),
+        Gate("swap", (1, 2)),
+        Gate("rz", (1,), weight=3),
+        Gate("cz", (2, 0)),
+        Gate("rx", (1,), feature=2),
+        Gate("ry", (1,), weight=4),
+        Gate("x", (0,)),
+        Gate("z", (2,)),
+    )
+    circuit = Circuit(n_qubits=3, gates=gates, observables=((0,), (1, 2), (0, 1, 2)), n_weights=5, n_features=3)
+    _check_against_reference(circuit, path)
+    _check_against_reference(circuit, path, seed=1, sets=2)
+
+
+def test_gate_lists_only_the_statevector_path_takes():
+    """Encodings by Ry and Rz, two on one qubit in a row, an encoding after a fixed gate, a circuit that ends with an
+    encoding: the fused path cannot compile them, so the choice goes to the statevector path."""
+    gates = (
+        Gate("rx", (0,), feature=0),
+        Gate("h", (1,)),
+        Gate("ry", (1,), feature=1),
+        Gate("rz", (1,), feature=0),
+        Gate("ry", (0,), weight=0),
+        Gate("cx", (0, 1)),
+        Gate("rz", (0,), weight=1),
+        Gate("swap", (0, 1)),
+        Gate("ry", (1,), feature=1),
+    )
+    circuit = Circuit(n_qubits=2, gates=gates, observables=((0,), (0, 1)), n_weights=2, n_features=2)
+    assert choose_path(circuit) == "statevector"
+    _check_against_reference(circuit, "statevector")
+    _check_against_reference(circuit, "statevector", seed=3, sets=2)
+    with pytest.raises(ValueError, match="fused path cannot compile this circuit"):
+        CircuitKernel(circuit, "fused")
+
+
+def _beyond_paper_circuit(n: int) -> Circuit:
+    """Two layered blocks unlike the paper's: three rotations per qubit, different rotations on different qubits,
+    weights out of order, one used twice and one unused, a variational block before the first encoding."""
+    gates = []
+    order = list(np.random.default_rng(n).permutation(3 * n))
+    order[order.index(3 * n - 1)] = order[0]  # the last weight unused, the first used twice
+    names = [("rx", "ry", "rz"), ("ry", "rz", "ry"), ("rz", "rx", "rz"), ("ry", "ry", "rx")]
+    for block in range(2):
+        if block:
+            gates += [Gate("rx", (k,), feature=(k + block) % n) for k in range(n)]
+        slot = iter(order)
+        for k in range(n):
+            for name in names[k % len(names)]:
+                gates.append(Gate(name, (k,), weight=3 * n * block + int(next(slot))))
+        gates += [Gate("cz", (k, k + 1)) for k in range(n - 1)]
+    return Circuit(n_qubits=n, gates=tuple(gates), observables=((0,), (1, 2)), n_weights=6 * n, n_features=n)
+
+
+
+@pytest.mark.parametrize("path", PATHS)
+@pytest.mark.parametrize("n", [3, 4])
+def test_circuits_beyond_the_papers_match_the_reference(path, n):
+    """Three rotations per qubit, different rotations on different qubits, permuted, shared and unused weights, a
+    variational block before the first encoding (the fused path's layered form, odd and even qubit counts)."""
+    circuit = _beyond_paper_circuit(n)
+    if path == "fused":
+        assert CircuitKernel(circuit, "fused").path._layered
+    _check_against_reference(circuit, path)
+    _check_against_reference(circuit, path, seed=1, sets=2)
+
+
+# the paper circuit (4 qubits, 5 layers, cyclic) at fixed weights and inputs, as computed by the fused path: values
+# and gradients in float64, and their float32 bits
+VAL64 = [[0.05460361289889098, 0.35430359868063577], [0.12811587044917597, 0.13157216052522053], [0.2536573493911443, 0.23326502296633894], [0.32758647634575555, 0.3897532618327271], [0.39637425159665973, 0.08627420246744594], [-0.021463645192960658, 0.034816241115360164]]
+GW64 = [-0.33469815420444415, -0.0805055371391915, -0.010586243332963263, 0.3681915629215526, -0.14476166711553873, -0.7044001062501923, 0.4595394129483377, 0.10830793253931958, -0.22064259157343485, 1.1472880393330642, -0.40450290107885345, 0.5934048350842409, -0.48899338105183165, -1.0395096802373884, 0.9584247699066257, -0.27984630486542894, -1.0231723519222675, 0.5944748848771853, 0.47362102685273666, 0.36007501910229706, 0.0453214399556382, -1.0307022057693604, -0.4948286613140089, -0.11180968821507417, -0.1461056081545743, 0.6023407237420152, 0.11884821220880117, 0.8183829322376819, -0.173669933759937, -0.01607047802135475, 0.17263260040026132, -0.13127752322848274, -0.5027459635439939, 0.0, -0.2803488038931315, -0.0, 0.2721644486929307, 0.0, 0.6719354132551404, 0.0]
+GX64 = [[0.2203669621880732, -0.4061407175881041, -0.10552932684739086, 0.08726461224131754], [0.2041604376924113, -0.03769053165180859, 0.11485110973965448, -0.08625620232609008], [-0.5632624658946395, -0.2821122026249115, -0.12460720820115777, 0.405224864721798], [0.23077207525473833, 0.347068030852163, -0.10465537035832947, 0.20950747821901508], [0.16209810367724303, -0.20215845068699864, 0.09183952671422577, -0.19637023742168713], [-0.6071647144379914, -0.7870708687830629, -0.38763504313434083, 0.30967613531810945]]
+VAL32 = [[1029679085, 1052075847], [1040396486, 1040628427], [1048698722, 1047452947], [1051179383, 1053265355], [1053487499, 1034989679], [3165639852, 1024367467]]
+GW32 = [3198901644, 3181699050, 3157095040, 1052541836, 3188997220, 3207877521, 1055606973, 1037946948, 3194089477, 1066588752, 3201243894, 1058531672, 3204078908, 3213168299, 1064655698, 3197061118, 3213031244, 1058549629, 1056079478, 1052269498, 1027187320, 3213094418, 3204274730, 3185900622, 3189087414, 1058681595, 1039361654, 1062306180, 3190937175, 3162744512, 1043383948, 3188092327, 3204494307, 0, 3197077986, 0, 1049319709, 2147483648, 1059849203, 2147483648]
+GX32 = [[1046587390, 3201298854, 3185057759, 1035122621], [1045499770, 3172622714, 1038825240, 3182470964], [3205509616, 3197137146, 3187618242, 1053784474], [1047285663, 1051833054, 3184940412, 1045858585], [1042677016, 3192849106, 1035736662, 3192460613], [3206246187, 3209264511, 3200677915, 1050578401]]
+
+
+def _golden_inputs(dtype):
+    w = th.linspace(-3.0, 3.0, 40, dtype=th.float64)
+    x = th.stack([th.linspace(-2.0, 2.0, 6, dtype=th.float64) * (j + 1) / 4 for j in range(4)], dim=1)
+    return w.to(dtype).requires_grad_(), x.to(dtype).requires_grad_()
+
+
+def test_the_paper_circuit_is_computed_exactly_as_it_was():
+    kernel = CircuitKernel(build_circuit(4, 5, 2, "cyclic"))
+    assert kernel.path_name == "fused"
+    w, x = _golden_inputs(th.float64)
+    out = kernel.expectations(x, w)
+    (out * th.tensor([[1.0, -0.5]], dtype=th.float64)).sum().backward()
+    np.testing.assert_allclose(out.detach().numpy(), VAL64, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(w.grad.numpy(), GW64, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(x.grad.numpy(), GX64, rtol=0, atol=1e-15)
+    w, x = _golden_inputs(th.float32)
+    out = kernel.expectations(x, w)
+    (out * th.tensor([[1.0, -0.5]])).sum().backward()
+    assert out.detach().numpy().view(np.uint32).tolist() == VAL32  # bit for bit
+    assert w.grad.numpy().view(np.uint32).tolist() == GW32
+    assert x.grad.numpy().view(np.uint32).tolist() == GX32
+    statevector = CircuitKernel(build_circuit(4, 5, 2, "cyclic"), "statevector")
+    w, x = _golden_inputs(th.float64)
+    np.testing.assert_allclose(statevector.expectations(x, w).detach().numpy(), VAL64, rtol=0, atol=1e-13)
+
+
+def test_the_path_is_chosen_by_the_number_of_qubits():
+    for n in (1, 4, FUSED_MAX_QUBITS, FUSED_MAX_QUBITS + 1, 12):
+        expected = "fused" if n <= FUSED_MAX_QUBITS else "statevector"
+        circuit = build_circuit(n, 2, 1)
+        assert choose_path(circuit) == expected == CircuitKernel(circuit).path_name
+        assert VQC(n_qubits=n, n_layers=2, n_outputs=1).kernel.path_name == expected
+    assert VQC(n_qubits=8, n_layers=2, path="fused").kernel.path_name == "fused"
+    with pytest.raises(ValueError, match="path must be one of"):
+        CircuitKernel(build_circuit(2, 1, 1), "dense")
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_several_parameter_sets_equal_single_sets(path):
+    for circuit in (_beyond_paper_circuit(3), _beyond_paper_circuit(4), build_circuit(4, 5, 2), build_circuit(7, 2, 2)):
+        kernel = CircuitKernel(circuit, path)
+        sets = th.rand(5, circuit.n_weights, dtype=th.float64) * 6
+        x = th.rand(4, circuit.n_features, dtype=th.float64)
+        batched = kernel.expectations(x, sets)
+        for p in range(5):
+            th.testing.assert_close(batched[p], kernel.expectations(x, sets[p]), rtol=0, atol=1e-12)
+        many = th.rand(2, 3, circuit.n_weights, dtype=th.float64)  # two leading dimensions
+        assert kernel.expectations(x, many).shape == (2, 3, 4, len(circuit.observables))
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_single_set_weights_keep_their_shape(path):
+    """One parameter set in any shape (a VQC's ``(L, n, 2)``): the same values and gradient as the flat weights, the
+    gradient in the given shape; a wrong size is refused."""
+    kernel = CircuitKernel(build_circuit(4, 3, 2, "cyclic"), path)
+    w = th.rand(3, 4, 2, dtype=th.float64, requires_grad=True)
+    flat = w.detach().reshape(-1).clone().requires_grad_()
+    x = th.rand(6, 4, dtype=th.float64)
+    upstream = th.rand(6, 2, dtype=th.float64)
+    out = kernel.expectations(x, w, single_set=True)
+    (out * upstream).sum().backward()
+    (kernel.expectations(x, flat) * upstream).sum().backward()
+    assert out.shape == (6, 2) and w.grad.shape == (3, 4, 2)
+    th.testing.assert_close(w.grad.reshape(-1), flat.grad, rtol=0, atol=1e-13)
+    with pytest.raises(ValueError, match="one parameter set of 24 weights"):
+        kernel.expectations(x, th.rand(2, 24, dtype=th.float64), single_set=True)
+    with pytest.raises(ValueError, match="input angles of shape"):
+        kernel.expectations(th.rand(2, 3), th.rand(24))
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_idle_weights_get_exactly_zero_gradient(path):
+    circuit = build_circuit(4, 5, 2, "cyclic")
+    idle = circuit.idle_weights()
+    assert idle == (33, 35, 37, 39)  # the last layer's Rz angles: weights[4, k, 1]
+    rng = np.random.default_rng(3)
+    w, a = rng.uniform(0, 2 * np.pi, 40), rng.normal(size=(5, 4))
+    jac = np.stack([ref.jacobians(circuit, w, a[b])[0] for b in range(5)])  # (B, n_obs, n_weights), dense reference
+    assert np.abs(jac[..., list(idle)]).max() < 1e-12 and np.abs(np.delete(jac, idle, axis=-1)).max(axis=(0, 1)).min() > 0
+    wt = th.tensor(w, dtype=th.float32, requires_grad=True)
+    CircuitKernel(circuit, path).expectations(th.tensor(a, dtype=th.float32), wt).sum().backward()
+    assert (wt.grad[list(idle)] == 0).all() and (np.delete(wt.grad.numpy(), idle) != 0).all()
+    gates = (
+        Gate("rz", (0,), weight=0),
+        Gate("h", (0,)),
+        Gate("rz", (1,), weight=1),
+        Gate("rx", (1,), weight=1),
+        Gate("rz", (0,), weight=2),
+        Gate("cz", (0, 1)),
+    )  # not idle: an rz followed on its qubit by a non-diagonal gate, or a weight a live gate reads as well
+    assert Circuit(n_qubits=2, gates=gates, observables=((0, 1),), n_weights=3, n_features=0).idle_weights() == (2,)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_dtypes_follow_the_inputs(path):
+    vqc = VQC(path=path)
+    x = th.randn(6, 4)
+    assert vqc(x).dtype == th.float32
+    assert vqc.kernel.statevector(x, vqc.weights.reshape(-1).detach()).dtype == th.complex64
+    double = VQC(path=path).double()
+    assert double(x.double()).dtype == th.float64
+
+
+@pytest.mark.parametrize("n_qubits", [4, 8])
+def test_cached_weight_preparation_follows_every_weight_change(n_qubits):
+    th.manual_seed(0)
+    vqc = VQC(n_qubits=n_qubits, n_layers=3).double()
+    x = th.rand(6, n_qubits, dtype=th.float64)
+
+    def uncached():
+        return vqc.kernel.expectations(x, vqc.weights.detach().reshape(-1)) * vqc.output_weights.detach()
+
+    with th.no_grad():
+        first = vqc(x)
+        th.testing.assert_close(first, uncached())
+        vqc.weights.data.add_(0.3)  # through .data: no version bump, still seen
+        th.testing.assert_close(vqc(x), uncached())
+        assert not th.allclose(vqc(x), first)
+    other = VQC(n_qubits=n_qubits, n_layers=3).double()
+    vqc.load_state_dict(other.state_dict())
+    with th.no_grad():
+        th.testing.assert_close(vqc(x), other(x))

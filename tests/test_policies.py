@@ -1,0 +1,80 @@
+"""The policies: acting, the VQC's angles, parameter counts, how evaluation runs its networks."""
+
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_bcqq import BCQQ, collect_transitions
+from sb3_bcqq.bcqq.losses import allowed_actions
+
+
+def test_parameter_counts_of_the_paper():
+    buffer = collect_transitions("CartPole-v1", 10, seed=0)
+
+    def count(module):
+        return sum(p.numel() for p in module.parameters())
+
+    big = BCQQ("MlpPolicy", None, replay_buffer=buffer)
+    small = BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=[5, 5]))
+    quantum = BCQQ("VQCPolicy", None, replay_buffer=buffer)
+    assert (count(big.q_net), count(big.generator)) == (67586, 67586)
+    assert (count(small.q_net), count(small.generator)) == (67, 67)
+    assert (count(quantum.q_net), count(quantum.generator)) == (42, 42)
+
+
+def test_stochastic_predict_explores_among_the_allowed_actions():
+    rng = np.random.default_rng(0)
+    data = collect_transitions("Acrobot-v1", 200, seed=0)
+    model = BCQQ("MlpPolicy", None, replay_buffer=data, seed=0, threshold=0.3, policy_kwargs=dict(net_arch=[16]))
+    model.learn(50)
+    obs = rng.normal(size=(400, 6)).astype(np.float32)
+    with th.no_grad():
+        allowed = allowed_actions(model.policy.generator(th.as_tensor(obs)), model.threshold).numpy()
+    greedy, _ = model.predict(obs, deterministic=True)
+    assert np.array_equal(model.predict(obs)[0], greedy)  # SB3's default deterministic=False: exploration rate 0
+    model.policy.exploration_rate = 1.0
+    th.manual_seed(0)
+    sampled, _ = model.predict(obs, deterministic=False)
+    assert allowed[np.arange(400), sampled].all() and allowed[np.arange(400), greedy].all()
+    several = allowed.sum(1) > 1
+    assert several.any() and (sampled[several] != greedy[several]).any()  # not the greedy action every time
+    only = ~several
+    assert np.array_equal(sampled[only], greedy[only])  # one allowed action: no choice
+    with pytest.raises(ValueError, match="exploration_rate"):
+        BCQQ("MlpPolicy", None, replay_buffer=data, policy_kwargs=dict(exploration_rate=2.0))
+
+
+def test_angles_are_what_the_circuit_uploads(cartpole_buffer):
+    model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0)
+    model.learn(1)
+    obs = np.random.default_rng(0).normal(size=(7, 4)).astype(np.float32)
+    angles = model.policy.angles(obs)
+    assert angles.shape == (7, 4) and np.all(np.abs(angles) < np.pi)
+    net = model.policy.q_net
+    expected = net.vqc(th.as_tensor(angles))
+    th.testing.assert_close(net(th.as_tensor(obs)), expected)
+    assert model.policy.angles(obs[0]).shape == (1, 4)
+    with pytest.raises(ValueError, match="VQC network"):
+        BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer).policy.angles(obs)
+
+
+def test_joint_evaluation_runs_where_it_applies(cartpole_buffer):
+    model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=dict(angle_scaling="minmax"))
+    model.policy.prepare(cartpole_buffer.observations[:, 0])
+    assert model.policy.joint_evaluation
+    model.policy.q_net_target.vqc.set_estimator(shots=100)  # what a callback calling set_estimates does
+    assert not model.policy.joint_evaluation
+    model.policy.q_net_target.vqc.set_estimator()
+    assert model.policy.joint_evaluation
+    model.policy.generator.scaling.data_max += 1.0  # other angles: one call per network, from the next prepare on
+    model.policy.prepare(cartpole_buffer.observations[:, 0])
+    assert not model.policy.joint_evaluation
+    for kwargs in (
+        dict(generator_network="mlp"),
+        dict(vqc_kwargs=dict(gradient_method="parameter-shift")),
+        dict(vqc_kwargs=dict(gradient_method="spsa")),
+        dict(input_map="linear"),
+    ):
+        other = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=kwargs)
+        other.policy.prepare(cartpole_buffer.observations[:, 0])
+        assert not other.policy.joint_evaluation, kwargs

@@ -1,0 +1,91 @@
+"""Observation -> angle scalings: the fitted default never wraps, the paper's and the authors' options."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+
+from sb3_bcqq import BCQQ, collect_transitions
+from sb3_bcqq.quantum import make_scaling
+from sb3_bcqq.quantum.scaling import FittedScaling
+
+
+def test_the_fitted_scaling_never_maps_two_values_of_the_range_to_one_rotation():
+    env = gym.make("MountainCar-v0")
+    data = collect_transitions(env, 300, seed=0)
+    obs = data.observations[:300, 0]
+    scaling = make_scaling("fitted", 2, env.observation_space)
+    scaling.fit(obs)
+    low, high = scaling.range_low.numpy(), scaling.range_high.numpy()
+    # the range: the data's, widened by half its span, within MountainCar's finite bounds
+    assert np.all(low >= env.observation_space.low - 1e-6) and np.all(high <= env.observation_space.high + 1e-6)
+    assert np.all(low <= obs.min(0)) and np.all(high >= obs.max(0))
+    grid = th.as_tensor(np.linspace(low, high, 10_001), dtype=th.float32)
+    angles = scaling(grid).double()
+    assert th.all(angles.diff(dim=0) > 0)  # strictly increasing in each feature: distinct values, distinct angles
+    span = angles.max(0).values - angles.min(0).values
+    assert th.all(span < 2 * math.pi - 0.1) and th.all(span > math.pi)  # a wide interval that cannot wrap
+    assert th.all(angles.abs() < math.pi)
+    # outside the range: clipped, never wrapped
+    th.testing.assert_close(scaling(th.as_tensor(np.array([high + 10 * (high - low)]), dtype=th.float32))[0].double(), angles[-1])
+
+
+def test_the_fitted_scaling_uses_the_data_where_the_bounds_are_infinite():
+    data = collect_transitions("CartPole-v1", 200, seed=0)
+    obs = data.observations[:200, 0]
+    scaling = FittedScaling(4, gym.make("CartPole-v1").observation_space)
+    scaling.fit(obs)
+    span = obs.max(0) - obs.min(0)
+    np.testing.assert_allclose(scaling.range_low.numpy(), obs.min(0) - 0.5 * span, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(scaling.range_high.numpy(), obs.max(0) + 0.5 * span, rtol=1e-5, atol=1e-6)
+    constant = FittedScaling(1)
+    constant.fit(np.full((5, 1), 3.0))
+    assert constant.range_high.item() - constant.range_low.item() == pytest.approx(1.0)  # span 1, widened
+    with pytest.raises(RuntimeError, match="never fitted"):
+        FittedScaling(2)(th.zeros(1, 2))
+    with pytest.raises(ValueError, match="shorter|lie in"):
+        FittedScaling(2, angle=math.pi)
+
+
+def test_the_four_minmax_corners_of_mountaincar_give_four_q_value_pairs():
+    data = collect_transitions("MountainCar-v0", 300, seed=0)
+    model = BCQQ("VQCPolicy", None, replay_buffer=data, seed=0)  # the default scaling
+    model.learn(1)
+    obs = data.observations[:300, 0]
+    corners = np.array([[x, v] for x in (obs[:, 0].min(), obs[:, 0].max()) for v in (obs[:, 1].min(), obs[:, 1].max())])
+    with th.no_grad():
+        q = model.policy.q_net(th.as_tensor(corners, dtype=th.float32)).numpy()
+    gaps = [np.abs(q[i] - q[j]).max() for i in range(4) for j in range(i + 1, 4)]
+    assert min(gaps) > 1e-3  # the paper's [-pi, pi] min-max scaling makes these corners one circuit
+
+
+def test_the_paper_and_authors_scalings_are_kept():
+    cart = make_scaling("cartpole", 4)
+    obs = th.tensor([[0.0, 0.0, 0.0, 0.0], [4.8, 1.0, 0.4189, -1.0], [100.0, 0.0, -5.0, 0.0]])
+    angles = cart(obs)
+    th.testing.assert_close(angles[0], th.tensor([math.pi, 0.0, math.pi, 0.0]))
+    th.testing.assert_close(angles[1], th.tensor([2 * math.pi, math.atan(1.0), 2 * math.pi, -math.atan(1.0)]))
+    th.testing.assert_close(angles[2, [0, 2]], th.tensor([2 * math.pi, 0.0]))
+    with pytest.raises(ValueError, match="CartPole's 4 observation features"):
+        make_scaling("cartpole", 6)
+    minmax = make_scaling("minmax", 2)
+    with pytest.raises(RuntimeError, match="fitted"):
+        minmax(th.zeros(1, 2))
+    minmax.fit(np.array([[0.0, -1.0], [2.0, 1.0]]))
+    th.testing.assert_close(minmax(th.tensor([[1.0, 0.0], [5.0, -9.0]])), th.tensor([[0.0, 0.0], [math.pi, -math.pi]]))
+    with pytest.raises(ValueError, match="Unknown angle scaling"):
+        make_scaling("tanh", 4)
+
+
+def test_the_fitted_scaling_is_saved_with_the_model(tmp_path):
+    data = collect_transitions("Acrobot-v1", 100, seed=0)
+    model = BCQQ("VQCPolicy", None, replay_buffer=data, seed=0)
+    model.learn(2)
+    model.save(tmp_path / "m.zip")
+    loaded = BCQQ.load(tmp_path / "m.zip")
+    for name in ("range_low", "range_high", "scale", "offset"):
+        assert th.equal(getattr(loaded.policy.q_net.scaling, name), getattr(model.policy.q_net.scaling, name))
+    obs = data.observations[:10, 0]
+    np.testing.assert_array_equal(loaded.policy.angles(obs), model.policy.angles(obs))

@@ -1,0 +1,139 @@
+"""The VQC module and its estimators: parameter counts, parameter-shift and SPSA against their definitions, shots."""
+
+import math
+
+import pytest
+import torch as th
+
+from sb3_bcqq.quantum import VQC, CircuitKernel, build_circuit, parameter_shift_jacobian, spsa_gradient
+from sb3_bcqq.quantum.circuit import Circuit, Gate
+from sb3_bcqq.quantum.estimators import SPSAPerturbation, sample_expectations
+
+
+def test_the_paper_configuration_has_42_parameters_and_the_paper_readout():
+    vqc = VQC()
+    assert sum(p.numel() for p in vqc.parameters()) == 42
+    assert vqc.weights.shape == (5, 4, 2) and vqc.output_weights.shape == (2,)
+    assert sum(p.numel() for p in VQC(output_scaling="shared").parameters()) == 41
+    assert vqc.circuit.observables == ((0, 1), (2, 3))
+    th.manual_seed(0)
+    fresh = VQC()
+    assert (fresh.weights >= 0).all() and (fresh.weights < math.pi).all() and th.equal(fresh.output_weights, th.ones(2))
+    with pytest.raises(ValueError, match="encoding"):
+        VQC(encoding="diagonal")
+    with pytest.raises(ValueError, match="gradient_method"):
+        VQC(gradient_method="adjoint")
+
+
+@pytest.mark.parametrize("n_qubits", [3, 7])
+def test_backprop_equals_parameter_shift_equals_finite_differences(n_qubits):
+    th.manual_seed(0)
+    vqc = VQC(n_qubits=n_qubits, n_layers=3, n_outputs=2).double()
+    x = th.randn(5, n_qubits, dtype=th.float64)
+    grads = {}
+    for method in ("backprop", "parameter-shift"):
+        vqc.gradient_method = method
+        vqc.zero_grad()
+        vqc(x).square().sum().backward()
+        grads[method] = vqc.weights.grad.clone()
+    w0 = vqc.weights.detach().reshape(-1).clone()
+    fd = th.zeros_like(w0)
+    h = 1e-5
+    for i in range(w0.numel()):
+        wp, wm = w0.clone(), w0.clone()
+        wp[i] += h
+        wm[i] -= h
+        f = lambda w: ((vqc.kernel.expectations(x, w) * vqc.output_weights.detach()) ** 2).sum()  # noqa: E731
+        fd[i] = (f(wp) - f(wm)) / (2 * h)
+    th.testing.assert_close(grads["backprop"].reshape(-1), grads["parameter-shift"].reshape(-1), atol=1e-10, rtol=0)
+    th.testing.assert_close(grads["backprop"].reshape(-1), fd, atol=1e-6, rtol=0)
+
+
+def test_parameter_shift_jacobian_definition_on_one_qubit():
+    # <Z> after Ry(t)|0> = cos t, derivative -sin t
+    circuit = Circuit(n_qubits=1, gates=(Gate("ry", (0,), weight=0),), observables=((0,),), n_weights=1, n_features=1)
+    kernel = CircuitKernel(circuit)
+    x = th.zeros(1, 1, dtype=th.float64)
+    w = th.tensor([0.7], dtype=th.float64)
+    jac = parameter_shift_jacobian(lambda ws: kernel.expectations(x, ws), w)
+    assert jac.shape == (1, 1, 1)
+    assert jac.item() == pytest.approx(-math.sin(0.7), abs=1e-12)
+
+
+def test_spsa_mean_points_along_true_gradient():
+    th.manual_seed(0)
+    kernel = CircuitKernel(build_circuit())
+    x = th.randn(8, 4, dtype=th.float64)
+    w = (th.rand(40, dtype=th.float64) * math.pi).requires_grad_()
+    loss = lambda ws: kernel.expectations(x, ws).square().sum(dim=(-1, -2))  # noqa: E731
+    true = th.autograd.grad(loss(w), w)[0]
+    gen = th.Generator().manual_seed(1)
+    estimate = spsa_gradient(loss, w.detach(), epsilon=0.01, n_directions=2000, generator=gen)
+    cosine = th.nn.functional.cosine_similarity(estimate, true, dim=0)
+    assert cosine > 0.9
+    few = spsa_gradient(loss, w.detach(), epsilon=0.01, n_directions=4, generator=gen)
+    assert th.nn.functional.cosine_similarity(few, true, dim=0) < cosine
+    # explicit directions: the definition
+    d = th.ones(1, 40, dtype=th.float64)
+    manual = (loss((w + 0.1 * d).detach()) - loss((w - 0.1 * d).detach())) / 0.2 * d[0]
+    th.testing.assert_close(spsa_gradient(loss, w.detach(), epsilon=0.1, directions=d), manual)
+
+
+def test_spsa_backward_uses_fresh_directions_and_is_seeded():
+    x = th.randn(4, 4)
+    grads = []
+    for seed in (0, 0):
+        th.manual_seed(3)
+        vqc = VQC(gradient_method="spsa", spsa_directions=2, generator=th.Generator().manual_seed(seed))
+        run = []
+        for _ in range(2):
+            vqc.zero_grad()
+            vqc(x).sum().backward()
+            run.append(vqc.weights.grad.clone())
+        grads.append(run)
+    assert not th.equal(grads[0][0], grads[0][1])  # fresh directions at every step
+    assert th.equal(grads[0][0], grads[1][0]) and th.equal(grads[0][1], grads[1][1])  # one seed repeats them
+
+
+def test_shot_estimates_are_unbiased_with_variance_one_over_n():
+    th.manual_seed(0)
+    kernel = CircuitKernel(build_circuit())
+    x = th.randn(3, 4, dtype=th.float64)
+    w = th.rand(40, dtype=th.float64) * math.pi
+    exact = kernel.expectations(x, w)
+    probs = kernel.probabilities(x, w)
+    gen = th.Generator().manual_seed(0)
+    variances = {}
+    for shots in (64, 1024):
+        draws = th.stack([sample_expectations(probs, kernel.signs(w), shots, gen) for _ in range(400)])
+        sigma = th.sqrt((1 - exact**2) / shots)
+        assert ((draws.mean(0) - exact).abs() <= 4 * sigma / math.sqrt(400) + 1e-12).all()
+        assert ((draws - exact).abs() <= 4 * sigma + 1e-12).float().mean() > 0.99
+        variances[shots] = draws.var(0)
+        th.testing.assert_close(variances[shots], (1 - exact**2) / shots, rtol=0.3, atol=1e-4)
+    ratio = (variances[64] / variances[1024]).mean()
+    assert 12 < ratio < 20  # 1024 / 64 = 16
+
+
+def test_shots_with_backprop_raises_and_parameter_shift_trains():
+    vqc = VQC(shots=100)
+    with pytest.raises(ValueError, match="parameter-shift"):
+        vqc(th.randn(2, 4)).sum().backward()
+    vqc.gradient_method = "parameter-shift"
+    vqc(th.randn(2, 4)).sum().backward()
+    assert vqc.weights.grad.abs().sum() > 0
+
+
+def test_the_spsa_perturbation_is_the_one_formula():
+    w = th.tensor([0.3, -1.2, 2.0], dtype=th.float64)
+    d = th.tensor([[1.0, -1.0, 1.0], [-1.0, -1.0, 1.0]], dtype=th.float64)
+    perturbation = SPSAPerturbation(d, 0.1)
+    points = perturbation.points(w)
+    th.testing.assert_close(points, th.stack([w + 0.1 * d[0], w + 0.1 * d[1], w - 0.1 * d[0], w - 0.1 * d[1]]))
+    values = th.tensor([1.0, 2.0, 0.5, 3.0], dtype=th.float64)
+    expected = ((1.0 - 0.5) / 0.2 * d[0] + (2.0 - 3.0) / 0.2 * d[1]) / 2
+    th.testing.assert_close(perturbation.gradient(values), expected)
+    with pytest.raises(ValueError, match="epsilon must be > 0"):
+        SPSAPerturbation(d, 0.0)
+    with pytest.raises(ValueError, match="at least one direction"):
+        SPSAPerturbation.draw(w, 0.1, 0)
