@@ -1,181 +1,429 @@
-"""Command line: ``python -m sb3_bcqq {collect,train,evaluate,demo}`` (also ``sb3-bcqq``)."""
+"""Command line, after rl-baselines3-zoo's conventions: ``sb3-bcqq {collect,train,evaluate,demo,experiment}`` (also
+``python -m sb3_bcqq``). ``--help`` on each command lists its options. A bad value ends in one line on stderr and
+exit status 2, never a traceback."""
 
 from __future__ import annotations
 
 import argparse
+import ast
 import pathlib
 import sys
 import time
+from typing import Any, NoReturn
 
 import numpy as np
 import torch as th
 
-from sb3_bcqq.bcqq import BCQQ
-from sb3_bcqq.data import CartPoleExpert, collect_transitions, load_npz, save_npz
-from sb3_bcqq.evaluation import evaluate_seeded
+PROG = "sb3-bcqq"
+ACTIVATIONS = {"ReLU": th.nn.ReLU, "Tanh": th.nn.Tanh, "ELU": th.nn.ELU, "LeakyReLU": th.nn.LeakyReLU, "GELU": th.nn.GELU}
+OPTIMIZERS = {"Adam": th.optim.Adam, "AdamW": th.optim.AdamW, "SGD": th.optim.SGD, "RMSprop": th.optim.RMSprop}
 
 
-def _load_data(path: str):
+class CliError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors (no usage block): ``sb3-bcqq train: error: ...``."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+# ------------------------------------------------------------------------------------------------ values
+def parse_value(text: str) -> Any:
+    """A hyperparameter value: a Python literal (``0.95``, ``[64, 64]``, ``{'net_arch': [8]}``, ``True``), the name of
+    an activation (``Tanh``) or optimizer (``SGD``) class, or else the text itself (``huber``)."""
+    name = text.split(".")[-1]
+    if name in ACTIVATIONS:
+        return ACTIVATIONS[name]
+    if name in OPTIMIZERS:
+        return OPTIMIZERS[name]
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        return text
+
+
+def _named_classes(value: Any) -> Any:
+    """Activation and optimizer names (from YAML) as classes, inside nested settings."""
+    if isinstance(value, dict):
+        return {k: (parse_value(v) if k in ("activation_fn", "optimizer_class") and isinstance(v, str) else _named_classes(v))
+                for k, v in value.items()}
+    return value
+
+
+def merge_setting(settings: dict, key: str, value: Any) -> None:
+    """Set ``key`` in ``settings``; a dotted key (``policy_kwargs.net_arch``) sets a nested entry."""
+    parts = key.split(".")
+    target = settings
+    for part in parts[:-1]:
+        child = target.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise CliError(f"{key}: {part} is {child!r}, not a mapping")
+        target = child
+    if isinstance(value, dict) and isinstance(target.get(parts[-1]), dict):
+        target[parts[-1]] = {**target[parts[-1]], **value}
+    else:
+        target[parts[-1]] = value
+
+
+def parse_hyperparams(items: list[str]) -> dict:
+    """``KEY:VALUE`` pairs (rl-zoo's ``--hyperparams``) -> settings."""
+    settings: dict = {}
+    for item in items:
+        key, sep, value = item.partition(":")
+        if not sep or not key:
+            raise CliError(f"--hyperparams takes KEY:VALUE pairs such as batch_size:64, got {item!r}")
+        merge_setting(settings, key.strip(), parse_value(value.strip()))
+    return _named_classes(settings)
+
+
+def load_conf_file(path: str, env_id: str | None) -> dict:
+    """A YAML file of settings: a mapping of BCQQ arguments, or rl-zoo's layout (env id -> settings)."""
+    from sb3_bcqq.common.imports import require
+
+    yaml = require("yaml", "pip install pyyaml (or: pip install 'sb3-bcqq[experiments]')")
     p = pathlib.Path(path)
     if not p.exists():
-        raise SystemExit(f"error: no dataset at {p}; make one with `python -m sb3_bcqq collect --out {p}`")
+        raise CliError(f"--conf-file {path}: no such file")
+    try:
+        data = yaml.safe_load(p.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise CliError(f"--conf-file {path}: not valid YAML ({str(err).splitlines()[0]})") from err
+    if not isinstance(data, dict):
+        raise CliError(f"--conf-file {path}: expected a mapping of settings")
+    if env_id is not None and isinstance(data.get(env_id), dict):
+        data = data[env_id]
+    return _named_classes(data)
+
+
+# ------------------------------------------------------------------------------------------------ data
+def load_data(source: str, n_actions: int | None = None):
+    """A dataset: ``.npz`` (our format), ``.pkl`` (an SB3 ``ReplayBuffer``), ``.h5`` (a d3rlpy dump), ``minari:ID`` or
+    a Minari dataset folder."""
+    from sb3_bcqq.data import from_d3rlpy, from_minari, load_npz
+
+    if source.startswith("minari:"):
+        return from_minari(source.removeprefix("minari:"))
+    p = pathlib.Path(source)
+    if not p.exists():
+        raise CliError(f"no dataset at {p}; make one with `{PROG} collect --out {p}`")
+    if p.is_dir():
+        return from_minari(p)
     if p.suffix == ".npz":
-        return load_npz(p)
-    from stable_baselines3.common.save_util import load_from_pkl
+        return load_npz(p, n_actions=n_actions)
+    if p.suffix in (".h5", ".hdf5"):
+        return from_d3rlpy(p, n_actions=n_actions)
+    if p.suffix == ".pkl":
+        from stable_baselines3.common.buffers import ReplayBuffer
+        from stable_baselines3.common.save_util import load_from_pkl
 
-    return load_from_pkl(p)
+        buffer = load_from_pkl(p)
+        if not isinstance(buffer, ReplayBuffer):
+            raise CliError(f"{p} holds a {type(buffer).__name__}, not an SB3 ReplayBuffer")
+        return buffer
+    raise CliError(f"{p}: unknown dataset format {p.suffix!r}; use .npz, .pkl, .h5 (d3rlpy) or minari:ID")
 
 
-def _behaviour(name: str, env_id: str):
+def _behaviour(name: str, algo: str | None, env_id: str):
     if name == "random":
         return "random"
     if name == "expert":
         if env_id != "CartPole-v1":
-            raise SystemExit("error: the built-in expert is for CartPole-v1; use --policy random or a saved SB3 model")
-        return CartPoleExpert()
-    from stable_baselines3.common.base_class import BaseAlgorithm  # an SB3 model .zip
+            raise CliError("the built-in expert is for CartPole-v1; use --policy random or a saved SB3 model .zip")
+        from sb3_bcqq.data import CartPoleExpert
 
-    for cls in BaseAlgorithm.__subclasses__():
-        try:
-            return cls.load(name)
-        except Exception:
-            continue
-    raise SystemExit(f"error: --policy must be 'random', 'expert' or a loadable SB3 model .zip, got {name!r}")
+        return CartPoleExpert()
+    if not pathlib.Path(name).exists() and not pathlib.Path(name + ".zip").exists():
+        raise CliError(f"--policy must be 'random', 'expert' or a saved SB3 model .zip; no file {name!r}")
+    from sb3_bcqq.common.models import load_model
+
+    return load_model(name, algo=algo, device="cpu")
 
 
 def cmd_collect(args: argparse.Namespace) -> None:
-    buffer = collect_transitions(args.env, args.n, _behaviour(args.policy, args.env), args.epsilon, args.seed)
-    out = pathlib.Path(args.out)
-    if out.suffix == ".npz":
-        save_npz(buffer, out)
-    else:
+    import gymnasium as gym
+
+    from sb3_bcqq.data import collect_transitions, save_npz, to_minari
+
+    if args.n < 1:
+        raise CliError(f"--n must be >= 1 transitions, got {args.n}")
+    env = gym.make(args.env)
+    policy = _behaviour(args.policy, args.algo, args.env)
+    if hasattr(policy, "observation_space") and policy.observation_space.shape != env.observation_space.shape:
+        raise CliError(f"the model acts on observations of shape {policy.observation_space.shape}, {args.env} has "
+                       f"{env.observation_space.shape}: collect in the env it was trained on")
+    buffer = collect_transitions(env, args.n, policy, args.epsilon, args.seed)
+    out = args.out
+    if out.startswith("minari:"):
+        dataset = to_minari(buffer, out.removeprefix("minari:"), env=args.env, algorithm_name=args.policy)
+        written = f"the local Minari dataset {dataset.spec.dataset_id!r}"
+    elif out.endswith(".pkl"):
         from stable_baselines3.common.save_util import save_to_pkl
 
         save_to_pkl(out, buffer)
-    print(f"saved {args.n} transitions of {args.env} ({args.policy}, epsilon={args.epsilon}, seed={args.seed}) to {out}")
+        written = out
+    else:
+        written = str(save_npz(buffer, out, env_id=args.env))
+    print(f"saved {args.n} transitions of {args.env} ({args.policy}, epsilon={args.epsilon}, seed={args.seed}) to {written}")
 
 
-def _train(buffer, args: argparse.Namespace) -> BCQQ:
-    policy_kwargs: dict = {}
-    if args.policy == "VQCPolicy":
-        policy_kwargs = dict(vqc_kwargs=dict(gradient_method=args.gradient_method))
-    if args.amsgrad:
-        policy_kwargs["optimizer_kwargs"] = dict(amsgrad=True)
-    model = BCQQ(
-        args.policy,
-        None,
-        replay_buffer=buffer,
-        learning_rate=args.lr,
-        threshold=args.threshold,
-        seed=args.seed,
-        device="cpu",
-        policy_kwargs=policy_kwargs,
-        verbose=0,
-    )
-    model.learn(args.steps, progress_bar=args.progress, log_interval=0)
-    return model
+def training_settings(args: argparse.Namespace, env_id: str | None) -> tuple[str, dict]:
+    """The policy and the BCQQ keyword arguments: the conf file, then --hyperparams (later wins)."""
+    settings: dict = {}
+    if args.conf_file:
+        settings.update(load_conf_file(args.conf_file, env_id))
+    for key, value in parse_hyperparams(args.hyperparams or []).items():
+        merge_setting(settings, key, value)
+    policy = settings.pop("policy", args.policy)
+    steps = settings.pop("n_timesteps", None)
+    if steps is not None and args.steps is None:
+        args.steps = int(steps)
+    for key in ("env", "replay_buffer", "seed", "device", "tensorboard_log", "verbose"):
+        if key in settings:
+            raise CliError(f"{key} is a command-line option of train (--{key.replace('_', '-')}), not a hyperparameter")
+    return policy, settings
 
 
 def cmd_train(args: argparse.Namespace) -> None:
-    model = _train(_load_data(args.data), args)
+    from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback, StopTrainingOnRewardThreshold
+
+    from sb3_bcqq.bcqq.bcqq import BCQQ
+    from sb3_bcqq.data import check_matching_spaces, npz_env_id
+
+    buffer = load_data(args.data, args.n_actions)
+    env_id = args.env or getattr(buffer, "env_id", None)
+    if env_id is None and str(args.data).endswith(".npz"):
+        env_id = npz_env_id(args.data)
+    policy, settings = training_settings(args, env_id)
+    steps = args.steps if args.steps is not None else 10_000
+    if steps < 1:
+        raise CliError(f"--steps must be >= 1, got {steps}")
+    model = BCQQ(
+        policy,
+        None,
+        replay_buffer=buffer,
+        env_id=env_id,
+        tensorboard_log=args.tensorboard_log,
+        verbose=args.verbose,
+        seed=args.seed,
+        device=args.device,
+        **settings,
+    )
+    callbacks = []
+    if args.eval_freq or args.stop_at is not None or args.eval_env:
+        import gymnasium as gym
+        from stable_baselines3.common.monitor import Monitor
+
+        eval_id = args.eval_env or env_id
+        if eval_id is None:
+            raise CliError("evaluation needs an env: pass --eval-env ID (the data records none)")
+        eval_env = Monitor(gym.make(eval_id))
+        check_matching_spaces(buffer, eval_env.observation_space, eval_env.action_space, owner=f"eval env {eval_id}")
+        stop = None if args.stop_at is None else StopTrainingOnRewardThreshold(args.stop_at, verbose=args.verbose)
+        out_dir = pathlib.Path(args.out).with_suffix("").parent
+        callbacks.append(
+            EvalCallback(
+                eval_env,
+                callback_on_new_best=stop,
+                n_eval_episodes=args.eval_episodes,
+                eval_freq=args.eval_freq or 1000,
+                log_path=str(out_dir / "eval"),
+                best_model_save_path=str(out_dir / "best"),
+                deterministic=True,
+                verbose=args.verbose,
+            )
+        )
+    if args.save_freq:
+        path = pathlib.Path(args.out).with_suffix("")
+        callbacks.append(CheckpointCallback(args.save_freq, str(path.parent / f"{path.name}_checkpoints"), name_prefix="bcqq"))
+    start = time.perf_counter()
+    model.learn(steps, callback=callbacks or None, progress_bar=args.progress, log_interval=args.log_interval)
     model.save(args.out)
-    print(f"saved the model to {args.out}")
+    written = args.out if str(args.out).endswith(".zip") else f"{args.out}.zip"
+    print(f"trained {model.num_timesteps} gradient steps in {time.perf_counter() - start:.0f} s; saved the model to {written}")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
-    model = BCQQ.load(args.model, device="cpu")
-    returns = evaluate_seeded(model, args.env, args.episodes, args.seed)
+    from sb3_bcqq.bcqq.bcqq import BCQQ
+    from sb3_bcqq.evaluation import evaluate_seeded
+
+    path = pathlib.Path(args.model)
+    if not path.exists() and not path.with_suffix(".zip").exists():
+        raise CliError(f"no model at {path}")
+    model = BCQQ.load(path, device="cpu")
+    recorded = getattr(model, "env_id", None)
+    env_id = args.env or recorded
+    if env_id is None:
+        raise CliError(f"{path} records no environment (it was trained without one): pass --env ID")
+    if args.env and recorded and args.env != recorded:
+        raise CliError(f"{path} was trained on data of {recorded}, not {args.env}; evaluate it on {recorded} (leave out --env)")
+    if args.episodes < 1:
+        raise CliError(f"--episodes must be >= 1, got {args.episodes}")
+    returns = evaluate_seeded(model, env_id, args.episodes, args.seed)
     print(
-        f"{args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1}): mean {returns.mean():.1f} "
-        f"+- {returns.std():.1f}, min {returns.min():.0f}, max {returns.max():.0f}"
+        f"{env_id}, {args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1}): mean "
+        f"{returns.mean():.1f} +- {returns.std():.1f}, min {returns.min():.0f}, max {returns.max():.0f}"
     )
+
+
+# ------------------------------------------------------------------------------------------------ demo
+DEMO = dict(env="CartPole-v1", n=50, epsilon=0.1, data_seed=0, seed=0, eval_seed=10_000, episodes=10)
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
-    th.set_num_threads(max(1, min(2, th.get_num_threads())))
-    env_id = "CartPole-v1"
-    print(f"1/3 collecting {args.n} random-policy transitions of {env_id} (seed {args.seed})")
-    buffer = collect_transitions(env_id, args.n, "random", seed=args.seed)
-    print(
-        f"2/3 training BCQQ {args.policy} for {args.steps} gradient steps (lr {args.lr}, batch 32, threshold {args.threshold})"
-    )
-    start = time.perf_counter()
-    model = _train(buffer, args)
-    seconds = time.perf_counter() - start
-    print("3/3 evaluating on 10 seeded episodes (seeds 1000..1009)")
-    trained = evaluate_seeded(model, env_id, 10, seed=1000)
+    """50 noisy-expert CartPole transitions -> the 42x2-parameter VQC and a 4x4 MLP (50x2 parameters), each trained by
+    BCQQ with the settings of the noisy-expert experiment -> 10 episodes from reset seeds no run has used."""
+    from sb3_bcqq.bcqq.bcqq import BCQQ
+    from sb3_bcqq.data import noisy_expert_transitions
+    from sb3_bcqq.evaluation import evaluate_seeded
+
+    d = DEMO
+    print(f"1/3 collecting {d['n']} transitions of the CartPole expert with epsilon {d['epsilon']} (dataset seed {d['data_seed']})")
+    buffer = noisy_expert_transitions(d["n"], epsilon=d["epsilon"], seed=d["data_seed"])
+    agents = {
+        "BCQQ VQCPolicy (cyclic DRU)": dict(
+            policy="VQCPolicy", learning_rate=1e-3, policy_kwargs=dict(angle_scaling="cartpole", optimizer_kwargs=dict(amsgrad=True))
+        ),
+        "BCQQ MlpPolicy 4x4": dict(
+            policy="MlpPolicy", learning_rate=3e-4, policy_kwargs=dict(net_arch=[4, 4], optimizer_kwargs=dict(amsgrad=True))
+        ),
+    }
+    rows = []
+    for i, (label, settings) in enumerate(agents.items(), start=2):
+        settings = dict(settings)
+        print(f"{i}/3 training {label} for {args.steps} gradient steps", flush=True)
+        start = time.perf_counter()
+        model = BCQQ(settings.pop("policy"), None, replay_buffer=buffer, seed=d["seed"], device="cpu", **settings)
+        model.learn(args.steps, progress_bar=args.progress)
+        seconds = time.perf_counter() - start
+        returns = evaluate_seeded(model, d["env"], d["episodes"], seed=d["eval_seed"])
+        params = sum(p.numel() for p in model.q_net.parameters()), sum(p.numel() for p in model.generator.parameters())
+        rows.append((label, f"{params[0]}+{params[1]}", returns, seconds))
+        if i == 2:
+            model.save(args.out)
     rng = np.random.default_rng(0)
-    random_returns = evaluate_seeded(lambda o: int(rng.integers(2)), env_id, 10, seed=1000)
-    model.save(args.out)
-    params = sum(p.numel() for p in model.q_net.parameters()), sum(p.numel() for p in model.generator.parameters())
-    print()
-    print("| agent | parameters | mean return (10 episodes) | min | max |")
-    print("|---|---|---|---|---|")
-    print(f"| random policy | - | {random_returns.mean():.1f} | {random_returns.min():.0f} | {random_returns.max():.0f} |")
+    random_returns = evaluate_seeded(lambda o: int(rng.integers(2)), d["env"], d["episodes"], seed=d["eval_seed"])
+    print(f"\nevaluation: {d['episodes']} episodes, reset seeds {d['eval_seed']}..{d['eval_seed'] + d['episodes'] - 1}\n")
+    print("| agent | parameters | mean return | min | max | training time |")
+    print("|---|---|---|---|---|---|")
+    print(f"| random policy | - | {random_returns.mean():.1f} | {random_returns.min():.0f} | {random_returns.max():.0f} | - |")
+    for label, params, returns, seconds in rows:
+        print(f"| {label} | {params} | {returns.mean():.1f} | {returns.min():.0f} | {returns.max():.0f} | {seconds:.0f} s |")
+    written = args.out if str(args.out).endswith(".zip") else f"{args.out}.zip"
+    print(f"\nthe quantum agent is saved to {written} (BCQQ.load('{written}'))")
+
+
+# ------------------------------------------------------------------------------------------------ experiments
+def cmd_experiment(args: argparse.Namespace) -> None:
+    from sb3_bcqq.experiments.spec import shipped_specs
+
+    if args.action == "list":
+        for name in shipped_specs():
+            print(name)
+        return
+    if args.action == "report":
+        from sb3_bcqq.experiments.results import write_report
+
+        print(write_report(args.target))
+        return
+    from sb3_bcqq.experiments.runner import run_experiment
+
+    if args.out is None:
+        raise CliError("experiment run needs --out DIR (the folder of the run's checkpoints and results)")
+    if args.workers is not None and args.workers < 1:
+        raise CliError(f"--workers must be >= 1, got {args.workers}")
+    summary = run_experiment(args.target, args.out, workers=args.workers, address=args.address, resume=args.resume, verbose=args.verbose)
     print(
-        f"| BCQQ {args.policy} | {params[0]}+{params[1]} | {trained.mean():.1f} | {trained.min():.0f} | {trained.max():.0f} |"
+        f"{len(summary.completed)} trials run, {summary.already_done} were done, {len(summary.failed)} failed "
+        f"({summary.wall_s:.0f} s); results in {summary.out}"
     )
-    print()
-    print(f"trained in {seconds:.0f} s; model saved to {args.out} (reload with BCQQ.load('{args.out}'))")
+    for key, error in summary.failed.items():
+        print(f"failed: {key}: {error}", file=sys.stderr)
+    if summary.failed:
+        raise SystemExit(1)
 
 
+# ------------------------------------------------------------------------------------------------ parser
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sb3-bcqq", description="Offline discrete BCQ with VQCs (BCQQ)")
-    parser.add_argument(
-        "--threads",
-        type=int,
-        default=1,
-        help="torch intra-op threads (default 1: these networks are too small to gain from more, and extra threads "
-        "spin badly on a busy machine)",
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = _Parser(prog=PROG, description="Offline discrete BCQ with variational quantum circuits (BCQQ)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1: these networks are small)")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
-    def training_args(p: argparse.ArgumentParser, steps: int, policy: str) -> None:
-        p.add_argument("--policy", default=policy, choices=["MlpPolicy", "VQCPolicy"])
-        p.add_argument("--steps", type=int, default=steps, help="gradient steps")
-        p.add_argument("--lr", type=float, default=0.01)
-        p.add_argument("--threshold", type=float, default=0.3)
-        p.add_argument("--gradient-method", default="backprop", choices=["backprop", "parameter-shift", "spsa"])
-        p.add_argument("--amsgrad", action="store_true")
-        p.add_argument("--seed", type=int, default=0)
-        p.add_argument("--progress", action="store_true", help="show a progress bar")
-
-    p = sub.add_parser("collect", help="collect a dataset")
-    p.add_argument("--env", default="CartPole-v1")
-    p.add_argument("--n", type=int, default=100, help="number of transitions")
-    p.add_argument("--policy", default="random", help="'random', 'expert' (CartPole-v1) or an SB3 model .zip")
-    p.add_argument("--epsilon", type=float, default=0.0)
+    p = sub.add_parser("collect", help="collect a dataset with a behaviour policy")
+    p.add_argument("--env", default="CartPole-v1", help="gymnasium id")
+    p.add_argument("--n", type=int, default=1000, help="number of transitions")
+    p.add_argument("--policy", default="random", help="'random', 'expert' (CartPole-v1) or a saved SB3 / sb3-contrib model .zip")
+    p.add_argument("--algo", default=None, help="the algorithm of --policy (default: read from the zip), e.g. dqn, ppo, qrdqn")
+    p.add_argument("--epsilon", type=float, default=0.0, help="probability of a uniformly random action")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="data.npz", help=".npz (documented format) or .pkl (SB3 ReplayBuffer)")
+    p.add_argument("--out", default="data.npz", help="FILE.npz, FILE.pkl (an SB3 ReplayBuffer) or minari:NAMESPACE/NAME-vN")
     p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("train", help="train BCQQ on a dataset")
-    p.add_argument("--data", required=True)
+    p.add_argument("--data", required=True, help="FILE.npz, FILE.pkl, FILE.h5 (d3rlpy), minari:ID or a Minari dataset folder")
+    p.add_argument("--policy", default="VQCPolicy", choices=["MlpPolicy", "VQCPolicy"])
+    p.add_argument("--steps", type=int, default=None, help="gradient steps (default 10,000)")
+    p.add_argument("--hyperparams", nargs="+", default=[], metavar="KEY:VALUE",
+                   help="BCQQ and policy options, e.g. batch_size:64 gamma:0.95 policy_kwargs.net_arch:[64,64]")
+    p.add_argument("--conf-file", default=None, help="a YAML file of the same options (rl-zoo's layout works too)")
+    p.add_argument("--env", default=None, help="the env id to record with the model (default: the data's)")
+    p.add_argument("--n-actions", type=int, default=None, help="number of actions, for data that does not record it")
+    p.add_argument("--eval-env", default=None, help="evaluate during training in this env (default: the data's env)")
+    p.add_argument("--eval-freq", type=int, default=0, help="evaluate every this many steps (EvalCallback)")
+    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--stop-at", type=float, default=None, help="stop when an evaluation's mean return reaches this")
+    p.add_argument("--tensorboard-log", default=None)
+    p.add_argument("--log-interval", type=int, default=1000, help="dump the logs every this many steps")
+    p.add_argument("--save-freq", type=int, default=0, help="save a checkpoint every this many steps")
+    p.add_argument("--device", default="auto")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("-v", "--verbose", type=int, default=0, nargs="?", const=1)
+    p.add_argument("--progress", action="store_true", help="show a progress bar")
     p.add_argument("--out", default="bcqq_model.zip")
-    training_args(p, 5000, "VQCPolicy")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="evaluate a saved model on seeded episodes")
     p.add_argument("--model", required=True)
-    p.add_argument("--env", default="CartPole-v1")
+    p.add_argument("--env", default=None, help="default: the env the model's data came from")
     p.add_argument("--episodes", type=int, default=10)
-    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i")
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("demo", help="end-to-end demo: 100 random CartPole transitions -> BCQQ -> evaluation")
-    p.add_argument("--n", type=int, default=100)
+    p = sub.add_parser("demo", help="the main job in about 3 minutes: the VQC against a 4x4 MLP on 50 noisy-expert transitions")
+    p.add_argument("--steps", type=int, default=20_000, help="gradient steps per agent")
     p.add_argument("--out", default="bcqq_demo.zip")
-    training_args(p, 5000, "VQCPolicy")
+    p.add_argument("--progress", action="store_true")
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("experiment", help="run an experiment spec on Ray Tune, or rebuild its report")
+    p.add_argument("action", choices=["run", "report", "list"])
+    p.add_argument("target", nargs="?", default=None, help="run: a spec file or a shipped spec's name; report: the run's folder")
+    p.add_argument("--out", default=None, help="the run's folder")
+    p.add_argument("--workers", type=int, default=None, help="trials at a time on a local Ray (default: the CPU count)")
+    p.add_argument("--address", default=None, help="join a Ray cluster (auto, HOST:PORT) instead of a local Ray")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("-v", "--verbose", type=int, default=1)
+    p.set_defaults(func=cmd_experiment)
     return parser
 
 
 def main(argv: list[str] | None = None) -> None:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    command = f"{PROG} {args.command}"
     if args.threads < 1:
-        raise SystemExit(f"--threads must be >= 1, got {args.threads}")
+        parser.error(f"--threads must be >= 1, got {args.threads}")
+    if args.command == "experiment" and args.action in ("run", "report") and args.target is None:
+        parser.error(f"experiment {args.action} needs a {'spec' if args.action == 'run' else 'folder'}")
     th.set_num_threads(args.threads)
-    args.func(args)
+    try:
+        args.func(args)
+    except (CliError, ValueError, TypeError, FileNotFoundError, ImportError, KeyError) as err:
+        message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        print(f"{command}: error: {message}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.common.spaces import check_spaces
-from sb3_bcqq.data.buffers import arrays_to_buffer, buffer_arrays
+from sb3_bcqq.data.buffers import arrays_to_buffer, buffer_arrays, n_transitions
 
 _MINARI_EXTRA = "pip install 'sb3-bcqq[data]' (or: pip install 'minari[hdf5,create]')"
 _H5_EXTRA = "pip install 'sb3-bcqq[data]' (or: pip install h5py)"
@@ -140,13 +140,15 @@ def from_arrays(
 
 def save_npz(buffer: ReplayBuffer, path: str | pathlib.Path, env_id: str | None = None) -> pathlib.Path:
     """Write the buffer's transitions to a ``.npz`` file (format in the module docstring); returns the path written
-    (``.npz`` is appended when missing)."""
+    (``.npz`` is appended when missing). ``env_id`` (default: the buffer's ``env_id``, which the collectors and
+    adapters set) is recorded."""
     path = pathlib.Path(path)
     if path.suffix != ".npz":
         path = path.with_suffix(path.suffix + ".npz")
     path.parent.mkdir(parents=True, exist_ok=True)
     data = buffer_arrays(buffer)
     obs_space = buffer.observation_space
+    env_id = env_id if env_id is not None else getattr(buffer, "env_id", None)
     extra = {} if env_id is None else dict(env_id=np.array(env_id))
     np.savez(
         path,
@@ -176,6 +178,7 @@ def load_npz(
         if missing:
             raise ValueError(f"{path} is not a BCQQ dataset: missing arrays {sorted(missing)}")
         data = {k: f[k] for k in f.files}
+    env_id = str(data["env_id"]) if "env_id" in data else None
     if "n_actions" in data:
         stored = int(data["n_actions"])
         if n_actions is not None and int(n_actions) != stored:
@@ -190,7 +193,7 @@ def load_npz(
     shape = data["obs"].shape[1:]
     low = data.get("obs_low", np.full(shape, -np.inf, dtype=np.float32))
     high = data.get("obs_high", np.full(shape, np.inf, dtype=np.float32))
-    return from_arrays(
+    buffer = from_arrays(
         data["obs"],
         data["action"],
         data["reward"],
@@ -202,6 +205,8 @@ def load_npz(
         observation_space=spaces.Box(low=low, high=high, shape=shape, dtype=np.float32),
         device=device,
     )
+    buffer.env_id = env_id
+    return buffer
 
 
 # ---------------------------------------------------------------------------------------------------------- Minari
@@ -244,7 +249,7 @@ def from_minari(dataset: Any, device: str = "cpu", download: bool = False) -> Re
     if not parts:
         raise ValueError(f"The Minari dataset {dataset.spec.dataset_id!r} has no episodes")
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    return from_arrays(
+    buffer = from_arrays(
         data["obs"],
         data["action"],
         data["reward"],
@@ -255,6 +260,9 @@ def from_minari(dataset: Any, device: str = "cpu", download: bool = False) -> Re
         observation_space=dataset.observation_space,
         device=device,
     )
+    env_spec = getattr(dataset.spec, "env_spec", None)
+    buffer.env_id = getattr(env_spec, "id", None)
+    return buffer
 
 
 def buffer_episodes(buffer: ReplayBuffer) -> list[dict[str, np.ndarray]]:
@@ -309,14 +317,26 @@ def to_minari(
         action_space=buffer.action_space,
         algorithm_name=algorithm_name,
         author=author,
-        description=description,
+        description=description or f"{n_transitions(buffer)} transitions written by sb3-bcqq",
     )
     if env is not None:
         kwargs["env"] = env
-    episodes = buffer_episodes(buffer)
-    for ep in episodes:
-        ep["observations"] = ep["observations"].astype(buffer.observation_space.dtype)
-    return minari.create_dataset_from_buffers(dataset_id, episodes, **{k: v for k, v in kwargs.items() if v is not None})
+    from minari.data_collector import EpisodeBuffer
+
+    episodes = [
+        EpisodeBuffer(
+            id=i,
+            observations=ep["observations"].astype(buffer.observation_space.dtype),
+            actions=ep["actions"],
+            rewards=ep["rewards"],
+            terminations=ep["terminations"],
+            truncations=ep["truncations"],
+        )
+        for i, ep in enumerate(buffer_episodes(buffer))
+    ]
+    with warnings.catch_warnings():  # Minari's reminders of optional metadata (author, e-mail, code link)
+        warnings.filterwarnings("ignore", category=UserWarning, module="minari")
+        return minari.create_dataset_from_buffers(dataset_id, episodes, **{k: v for k, v in kwargs.items() if v is not None})
 
 
 # ---------------------------------------------------------------------------------------------------------- d3rlpy
@@ -372,6 +392,7 @@ def from_d3rlpy(
         raise TypeError(f"Expected a d3rlpy dataset (with .episodes) or the path of its dump file, got {type(dataset)}")
     if not episodes:
         raise ValueError("The d3rlpy dataset has no episodes")
+    _action_space(n_actions, None)  # the action count is known before any work
     parts = []
     for ep in episodes:
         obs = np.asarray(ep["observations"])

@@ -70,7 +70,9 @@ def collect_transitions(
             obs = next_obs
             if terminated or truncated:
                 obs, _ = env.reset()
-        return arrays_to_buffer(data, env.observation_space, env.action_space, device=device)
+        buffer = arrays_to_buffer(data, env.observation_space, env.action_space, device=device)
+        buffer.env_id = getattr(env.spec, "id", None)  # recorded by BCQQ (and by save_npz through env_id=)
+        return buffer
     finally:
         if own_env:
             env.close()

@@ -1,0 +1,75 @@
+"""The dataset of a trial, made from its spec entry (and cached: every trial on the same data reads one file)."""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import pathlib
+
+import numpy as np
+from stable_baselines3.common.buffers import ReplayBuffer
+
+from sb3_bcqq.data.adapters import from_arrays, from_minari, load_npz, save_npz
+from sb3_bcqq.data.buffers import buffer_arrays
+from sb3_bcqq.data.collect import collect_transitions
+from sb3_bcqq.data.experts import CartPoleExpert
+
+
+def dataset_name(dataset: dict) -> str:
+    """A file-name-safe name of a dataset entry (kind, size, seed and settings)."""
+    size = "all" if dataset.get("size") is None else dataset["size"]
+    extra = ""
+    if dataset["kind"] == "noisy_expert":
+        extra = f"_eps{dataset.get('epsilon', 0.1):g}"
+    elif dataset["kind"] in ("minari", "file"):
+        source = str(dataset.get("id") or dataset.get("path"))
+        extra = "_" + "".join(c if c.isalnum() else "-" for c in pathlib.Path(source).name)
+    return f"{dataset['kind']}{extra}_n{size}_d{dataset['seed']}"
+
+
+def _first(buffer: ReplayBuffer, size: int | None) -> ReplayBuffer:
+    if size is None:
+        return buffer
+    data = buffer_arrays(buffer)
+    if size > len(data["action"]):
+        raise ValueError(f"The dataset has {len(data['action'])} transitions, fewer than the size {size} asked for")
+    return from_arrays(
+        **{k: v[:size] for k, v in data.items()}, action_space=buffer.action_space, observation_space=buffer.observation_space
+    )
+
+
+def build_dataset(dataset: dict, env_id: str) -> ReplayBuffer:
+    """The transitions of a dataset entry: ``random`` and ``noisy_expert`` are collected in ``env_id`` with the
+    dataset seed (the first ``size`` transitions of the behaviour policy: partial episodes as they come), ``minari``
+    and ``file`` read (their first ``size`` transitions)."""
+    kind, size, seed = dataset["kind"], dataset.get("size"), int(dataset["seed"])
+    if kind == "random":
+        return collect_transitions(env_id, int(size), policy="random", seed=seed)
+    if kind == "noisy_expert":
+        return collect_transitions(env_id, int(size), policy=CartPoleExpert(), epsilon=float(dataset["epsilon"]), seed=seed)
+    if kind == "minari":
+        return _first(from_minari(dataset["id"]), size)
+    if kind == "file":
+        return _first(load_npz(dataset["path"]), size)
+    raise ValueError(f"Unknown dataset kind {kind!r}")
+
+
+def load_dataset(dataset: dict, env_id: str, cache: pathlib.Path) -> ReplayBuffer:
+    """The dataset from ``cache`` (a ``.npz`` per dataset entry), made once under a file lock when it is missing
+    (trials that run in parallel on one machine share it)."""
+    cache.mkdir(parents=True, exist_ok=True)
+    path = cache / f"{dataset_name(dataset)}.npz"
+    with open(cache / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not path.exists():
+            buffer = build_dataset(dataset, env_id)
+            tmp = save_npz(buffer, path.with_suffix(".tmp.npz"), env_id=env_id)
+            tmp.replace(path)
+            (cache / f"{path.stem}.json").write_text(json.dumps(dataset, sort_keys=True) + "\n")
+    buffer = load_npz(path)
+    buffer.env_id = env_id
+    return buffer
+
+
+def dataset_transitions(buffer: ReplayBuffer) -> int:
+    return int(np.asarray(buffer_arrays(buffer)["action"]).size)

@@ -1,0 +1,237 @@
+"""An experiment's results: every evaluation row in one CSV, rliable summaries (IQM and mean with stratified-bootstrap
+confidence intervals, Agarwal et al. 2021), learning curves with CI bands and performance profiles.
+
+A *run* is one (dataset, training seed) pair of an agent configuration: its score is the mean return of its last
+evaluation (``final``) or the mean of its evaluations in the last quarter of the step budget (``last quarter``).
+The confidence intervals resample the runs (datasets x seeds) with a fixed random state, so a report is the same
+every time it is made from the same rows.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import pathlib
+import warnings
+from collections import defaultdict
+
+import numpy as np
+
+from sb3_bcqq.common.imports import require
+from sb3_bcqq.experiments.spec import Trial
+from sb3_bcqq.experiments.trial import COLUMNS, is_complete, trial_dir
+
+EXTRA = "pip install 'sb3-bcqq[experiments]'"
+
+
+def collect_rows(out: pathlib.Path) -> list[dict]:
+    """The evaluation rows of every complete trial, in the spec's trial order."""
+    trials = [Trial.from_dict(d) for d in json.loads((out / "trials.json").read_text())]
+    rows = []
+    for t in trials:
+        if not is_complete(out, t):
+            continue
+        with open(trial_dir(out, t) / "evaluations.csv", newline="") as fh:
+            rows.extend(csv.DictReader(fh))
+    return rows
+
+
+def write_evaluations(out: pathlib.Path, rows: list[dict]) -> pathlib.Path:
+    path = out / "evaluations.csv"
+    with open(path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def _runs(rows: list[dict]) -> dict[tuple, dict[tuple, list[tuple[int, float]]]]:
+    """(agent, config, size) -> (dataset seed, seed) -> [(step, mean return)]."""
+    groups: dict = defaultdict(lambda: defaultdict(list))
+    for r in rows:
+        groups[(r["agent"], r["config"], r["dataset_size"])][(int(r["dataset_seed"]), int(r["seed"]))].append(
+            (int(r["step"]), float(r["mean_return"]))
+        )
+    return groups
+
+
+def _interval(scores: dict[str, np.ndarray], func, reps: int, seed: int = 0):
+    rly = require("rliable.library", EXTRA)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # arch's note on RandomState, which rliable passes on
+        point, ci = rly.get_interval_estimates(
+            {k: v.reshape(-1, 1) for k, v in scores.items()}, func, reps=reps, random_state=np.random.RandomState(seed)
+        )
+    return point, ci
+
+
+def summary_table(rows: list[dict], trials: list[Trial], threshold: float, reps: int) -> tuple[str, list[dict]]:
+    """``summary.md``'s table and its rows as dicts."""
+    metrics = require("rliable.metrics", EXTRA)
+    budget = {(t.agent, t.config): t.steps for t in trials}
+    records = []
+    for (agent, config, size), runs in _runs(rows).items():
+        final = np.array([sorted(points)[-1][1] for points in runs.values()])
+        steps = budget.get((agent, config), max(s for points in runs.values() for s, _ in points))
+        quarter = np.array(
+            [np.mean([v for s, v in points if s > 0.75 * steps] or [sorted(points)[-1][1]]) for points in runs.values()]
+        )
+        scores = dict(final=final, quarter=quarter)
+        iqm, iqm_ci = _interval(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps)
+        mean, mean_ci = _interval(scores, lambda x: np.array([metrics.aggregate_mean(x)]), reps)
+        records.append(
+            dict(
+                agent=agent,
+                config=config,
+                dataset_size=size,
+                runs=len(final),
+                datasets=len({d for d, _ in runs}),
+                seeds=len({s for _, s in runs}),
+                final_iqm=float(iqm["final"][0]),
+                final_iqm_ci=[float(c) for c in iqm_ci["final"][:, 0]],
+                final_mean=float(mean["final"][0]),
+                final_mean_ci=[float(c) for c in mean_ci["final"][:, 0]],
+                solved=int((final >= threshold).sum()),
+                quarter_iqm=float(iqm["quarter"][0]),
+                quarter_iqm_ci=[float(c) for c in iqm_ci["quarter"][:, 0]],
+                steps=steps,
+            )
+        )
+    records.sort(key=lambda r: (str(r["dataset_size"]).zfill(12), r["agent"], r["config"]))
+    lines = [
+        f"| agent | config | dataset size | runs (datasets x seeds) | final IQM [95% CI] | final mean [95% CI] "
+        f"| runs >= {threshold:g} | last-quarter IQM [95% CI] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in records:
+        lines.append(
+            f"| {r['agent']} | {r['config']} | {r['dataset_size'] or 'all'} | {r['runs']} ({r['datasets']} x {r['seeds']}) "
+            f"| {r['final_iqm']:.1f} [{r['final_iqm_ci'][0]:.1f}, {r['final_iqm_ci'][1]:.1f}] "
+            f"| {r['final_mean']:.1f} [{r['final_mean_ci'][0]:.1f}, {r['final_mean_ci'][1]:.1f}] "
+            f"| {r['solved']}/{r['runs']} ({r['solved'] / r['runs']:.0%}) "
+            f"| {r['quarter_iqm']:.1f} [{r['quarter_iqm_ci'][0]:.1f}, {r['quarter_iqm_ci'][1]:.1f}] |"
+        )
+    return "\n".join(lines) + "\n", records
+
+
+def _curves(rows: list[dict]) -> dict[tuple, tuple[np.ndarray, np.ndarray]]:
+    """(agent, config, size) -> (steps, scores (runs, steps)); a run that stopped early keeps its last value."""
+    out = {}
+    for key, runs in _runs(rows).items():
+        steps = sorted({s for points in runs.values() for s, _ in points})
+        matrix = []
+        for points in runs.values():
+            values = dict(points)
+            last, row = np.nan, []
+            for s in steps:
+                last = values.get(s, last)
+                row.append(last)
+            matrix.append(row)
+        out[key] = (np.array(steps), np.array(matrix, dtype=float))
+    return out
+
+
+def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[pathlib.Path]:
+    """``learning_curves.png`` (IQM over runs with 95% CI bands, one panel per dataset size) and
+    ``performance_profiles.png`` (fraction of runs with a final return above tau, with CI bands)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("matplotlib is not installed (pip install 'sb3-bcqq[plots]'): no plots")
+        return []
+    metrics = require("rliable.metrics", EXTRA)
+    rly = require("rliable.library", EXTRA)
+    curves = _curves(rows)
+    sizes = sorted({k[2] for k in curves}, key=lambda s: str(s).zfill(12))
+    written = []
+    fig, axes = plt.subplots(1, len(sizes), figsize=(5 * len(sizes), 3.8), squeeze=False, sharey=True)
+    for ax, size in zip(axes[0], sizes, strict=True):
+        for (agent, config, s), (steps, matrix) in curves.items():
+            if s != size:
+                continue
+            matrix = np.where(np.isnan(matrix), np.nanmean(matrix, axis=0, keepdims=True), matrix)
+            iqm, ci = [], []
+            for j in range(matrix.shape[1]):
+                point, interval = _interval({"x": matrix[:, j]}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps, seed=j)
+                iqm.append(point["x"][0])
+                ci.append(interval["x"][:, 0])
+            ci = np.array(ci)
+            label = agent if config == "default" else f"{agent} ({config})"
+            ax.plot(steps, iqm, label=f"{label}, {matrix.shape[0]} runs")
+            ax.fill_between(steps, ci[:, 0], ci[:, 1], alpha=0.2)
+        ax.set_title(f"dataset size {size or 'all'}")
+        ax.set_xlabel("gradient steps")
+    axes[0][0].set_ylabel("IQM of the mean return (95% CI)")
+    axes[0][-1].legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path = out / "learning_curves.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+    plot_utils = require("rliable.plot_utils", EXTRA)
+    fig, axes = plt.subplots(1, len(sizes), figsize=(5 * len(sizes), 3.8), squeeze=False)
+    top = max(float(r["mean_return"]) for r in rows)
+    taus = np.linspace(0.0, max(top, 1.0), 101)
+    state = np.random.get_state()
+    np.random.seed(0)  # rliable's profile bootstrap draws from numpy's global generator
+    try:
+        for ax, size in zip(axes[0], sizes, strict=True):
+            scores = {}
+            for (agent, config, s), (_, matrix) in curves.items():
+                if s == size:
+                    label = agent if config == "default" else f"{agent} ({config})"
+                    scores[label] = matrix[:, -1:].copy()
+            profiles, cis = rly.create_performance_profile(scores, taus, reps=reps)
+            plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=cis, ax=ax, xlabel="return (tau)")
+            ax.set_title(f"dataset size {size or 'all'}: final returns")
+            ax.legend(list(scores), fontsize=7)
+    finally:
+        np.random.set_state(state)
+    fig.tight_layout()
+    path = out / "performance_profiles.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    written.append(path)
+    return written
+
+
+def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
+    """Rebuild ``evaluations.csv``, ``summary.md`` (and ``summary.json``) and the plots from the trials in ``out``;
+    returns the summary's text."""
+    out = pathlib.Path(out)
+    if not (out / "trials.json").exists():
+        raise FileNotFoundError(f"{out} holds no experiment (no trials.json); run one with `sb3-bcqq experiment run`")
+    spec = json.loads((out / "spec.json").read_text())
+    trials = [Trial.from_dict(d) for d in json.loads((out / "trials.json").read_text())]
+    rows = collect_rows(out)
+    write_evaluations(out, rows)
+    summary = spec.get("summary") or {}
+    threshold, reps = float(summary.get("threshold", 475.0)), int(summary.get("bootstrap", 2000))
+    complete = sum(is_complete(out, t) for t in trials)
+    header = f"# {spec['name']}\n\n{complete} of {len(trials)} trials complete; {len(rows)} evaluation rows.\n\n"
+    if not rows:
+        text = header + "No trial is complete yet.\n"
+        (out / "summary.md").write_text(text)
+        return text
+    table, records = summary_table(rows, trials, threshold, reps)
+    note = (
+        f"Scores: the mean return of each run's last evaluation (final) and of its evaluations after 75% of the steps "
+        f"(last quarter); IQM and mean over the runs (datasets x seeds) with 95% stratified-bootstrap intervals "
+        f"({reps} resamples, rliable).\n\n"
+    )
+    failures = out / "failures.csv"
+    failed = ""
+    if failures.exists():
+        with open(failures, newline="") as fh:
+            failed_rows = list(csv.DictReader(fh))
+        if failed_rows:
+            failed = "\nFailed trials:\n\n" + "".join(f"* {r['trial']}: {r['error']}\n" for r in failed_rows)
+    text = header + note + table + failed
+    (out / "summary.md").write_text(text)
+    (out / "summary.json").write_text(json.dumps(records, indent=1) + "\n")
+    if plots:
+        plot_results(out, rows)
+    return text

@@ -1,0 +1,181 @@
+"""Run an experiment's trials on Ray Tune: a local Ray with N workers, or an existing Ray cluster.
+
+``OUT`` holds everything: ``spec.json`` (the spec the folder belongs to), ``trials/<key>/`` (each trial's
+checkpoints and results, :mod:`~sb3_bcqq.experiments.trial`), ``datasets/`` (the datasets, made once),
+``ray/`` (Tune's own records), ``failures.csv`` (trials that failed, with their errors), and the results that
+:mod:`~sb3_bcqq.experiments.results` writes: ``evaluations.csv``, ``summary.md``, the plots.
+
+On a cluster every node needs this package installed and ``OUT`` on a shared filesystem (the trials write their
+checkpoints there). Start one with ``ray start --head --num-cpus N`` on the head node, ``ray start --address
+HEAD:6379`` on every other node, then ``sb3-bcqq experiment run SPEC --out DIR --address HEAD:6379`` (or ``auto``).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import pathlib
+import time
+from dataclasses import dataclass, field
+
+from sb3_bcqq.common.imports import require
+from sb3_bcqq.experiments.spec import ExperimentSpec, Trial, load_spec
+from sb3_bcqq.experiments.trial import is_complete, run_trial, trial_dir
+
+EXTRA = "pip install 'sb3-bcqq[experiments]' (Ray Tune, rliable, PyYAML)"
+
+
+class ExperimentError(ValueError):
+    """An experiment folder or run that cannot go on as asked; the message says what to do."""
+
+
+@dataclass
+class RunSummary:
+    """What :func:`run_experiment` did."""
+
+    out: pathlib.Path
+    trials: int
+    already_done: int
+    completed: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    wall_s: float = 0.0
+
+
+def _tune_trial(config: dict) -> None:
+    """The Ray Tune trainable: one trial, its metrics reported to Tune after every evaluation."""
+    from ray import tune
+
+    run_trial(config["trial"], config["out"], report=tune.report)
+
+
+def prepare_folder(spec: ExperimentSpec, out: pathlib.Path, resume: bool) -> None:
+    """Record the spec in ``out`` on the first run; refuse to mix runs of two different specs in one folder."""
+    out.mkdir(parents=True, exist_ok=True)
+    recorded = out / "spec.json"
+    if recorded.exists():
+        saved = json.loads(recorded.read_text())
+        if not resume:
+            raise ExperimentError(
+                f"{out} holds a run of the experiment {saved.get('name')!r}; pass --resume to continue it, or choose "
+                "another --out"
+            )
+        if saved != spec.raw:
+            changed = sorted(k for k in set(saved) | set(spec.raw) if saved.get(k) != spec.raw.get(k))
+            raise ExperimentError(
+                f"{out} holds a run of another spec (the keys {', '.join(changed)} differ from {spec.source}); resume it "
+                "with the same spec, or choose another --out"
+            )
+    else:
+        recorded.write_text(json.dumps(spec.raw, indent=1, sort_keys=True) + "\n")
+    (out / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()], indent=1) + "\n")
+
+
+def _record_failures(out: pathlib.Path, failed: dict[str, str]) -> None:
+    path = out / "failures.csv"
+    if not failed:
+        path.unlink(missing_ok=True)
+        return
+    with open(path, "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["trial", "error"])
+        for key, error in sorted(failed.items()):
+            writer.writerow([key, error])
+
+
+def _last_line(text: str) -> str:
+    lines = [line for line in text.strip().splitlines() if line.strip()]
+    return lines[-1] if lines else text
+
+
+def run_experiment(
+    spec_path: str | pathlib.Path,
+    out: str | pathlib.Path,
+    workers: int | None = None,
+    address: str | None = None,
+    resume: bool = False,
+    verbose: int = 1,
+    report: bool = True,
+) -> RunSummary:
+    """Run every trial of a spec that ``out`` does not hold yet, on Ray Tune, then write the results.
+
+    :param spec_path: a spec file or the name of a shipped spec
+    :param out: the experiment's folder
+    :param workers: trials at a time on a local Ray (default: the CPU count); one torch thread each
+    :param address: join this Ray cluster instead of starting a local Ray (``"auto"``, ``"HOST:PORT"``)
+    :param resume: continue the run that ``out`` holds (finished trials are kept, interrupted ones continue from
+        their checkpoints)
+    :param verbose: Tune's verbosity (0 quiet, 1 status tables)
+    :param report: write ``evaluations.csv``, ``summary.md`` and the plots at the end
+    """
+    ray = require("ray", EXTRA)
+    tune = require("ray.tune", EXTRA)
+    spec = load_spec(spec_path)
+    out = pathlib.Path(out).resolve()
+    prepare_folder(spec, out, resume)
+    trials = spec.trials()
+    pending = [t for t in trials if not is_complete(out, t)]
+    summary = RunSummary(out=out, trials=len(trials), already_done=len(trials) - len(pending))
+    start = time.perf_counter()
+    if pending:
+        started = not ray.is_initialized()
+        if started:
+            if address is not None:
+                ray.init(address=address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False)
+        try:
+            concurrent = workers if workers is not None else None
+            tuner = tune.Tuner(
+                tune.with_resources(_tune_trial, {"cpu": 1}),
+                param_space=dict(trial=tune.grid_search([t.as_dict() for t in pending]), out=str(out)),
+                tune_config=tune.TuneConfig(
+                    max_concurrent_trials=concurrent,
+                    reuse_actors=True,
+                    trial_name_creator=lambda t: t.config["trial"]["key"],
+                    trial_dirname_creator=lambda t: t.config["trial"]["key"],
+                ),
+                run_config=tune.RunConfig(
+                    name=spec.name,
+                    storage_path=str(out / "ray"),
+                    failure_config=tune.FailureConfig(max_failures=1),  # a killed worker: its trial continues once
+                    verbose=verbose,
+                ),
+            )
+            tuner.fit()
+        finally:
+            if started:
+                ray.shutdown()
+    for t in pending:
+        if is_complete(out, t):
+            summary.completed.append(t.key)
+        else:
+            error = trial_dir(out, t) / "error.txt"
+            summary.failed[t.key] = _last_line(error.read_text()) if error.exists() else "did not finish"
+    _record_failures(out, summary.failed)
+    summary.wall_s = time.perf_counter() - start
+    if report:
+        from sb3_bcqq.experiments.results import write_report
+
+        write_report(out)
+    return summary
+
+
+def run_in_process_pool(spec_path: str | pathlib.Path, out: str | pathlib.Path, workers: int) -> RunSummary:
+    """The same trials in a plain ``multiprocessing`` pool (no Ray): the baseline of the engine-overhead benchmark."""
+    import multiprocessing as mp
+
+    spec = load_spec(spec_path)
+    out = pathlib.Path(out).resolve()
+    prepare_folder(spec, out, resume=False)
+    trials = spec.trials()
+    start = time.perf_counter()
+    with mp.get_context("spawn").Pool(workers) as pool:
+        pool.starmap(run_trial, [(t.as_dict(), str(out)) for t in trials])
+    return RunSummary(out=out, trials=len(trials), already_done=0, completed=[t.key for t in trials], wall_s=time.perf_counter() - start)
+
+
+def pending_trials(out: str | pathlib.Path) -> list[Trial]:
+    """The trials of the run in ``out`` that are not complete."""
+    out = pathlib.Path(out)
+    return [t for t in (Trial.from_dict(d) for d in json.loads((out / "trials.json").read_text())) if not is_complete(out, t)]

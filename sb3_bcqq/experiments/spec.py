@@ -1,0 +1,371 @@
+"""An experiment as a spec: a YAML file, validated on load, expanded into trials.
+
+::
+
+    name: noisy-expert
+    env: CartPole-v1
+    datasets: {kind: noisy_expert, size: [25, 50, 100], epsilon: 0.1, seeds: [0, 1, 2]}
+    agents:
+      vqc: {policy: VQCPolicy, learning_rate: 0.001, policy_kwargs: {angle_scaling: cartpole}}
+      mlp4: {policy: MlpPolicy, learning_rate: 0.0003, policy_kwargs: {net_arch: [4, 4]}}
+    seeds: [0, 1, 2]
+    steps: 60000
+    evaluation: {every: 1000, episodes: 10, seed: 1000}
+
+Keys (``*`` required):
+
+* ``name`` *: the experiment's name; ``env`` *: the gymnasium id the agents are evaluated in;
+* ``datasets`` *: ``kind`` (``random``, ``noisy_expert``, ``minari``, ``file``), ``size`` (one or a list of
+  transition counts; for ``minari`` and ``file`` the first ``size`` transitions, default all), ``seeds`` (dataset
+  seeds: the collection seed of ``random`` and ``noisy_expert``; a list, or a mapping size -> list for a different
+  number of datasets per size), ``epsilon`` (``noisy_expert``), ``id`` (a Minari id or dataset folder), ``path`` (a
+  ``.npz`` file, relative to the spec);
+* ``agents`` *: name -> the keyword arguments of :class:`~sb3_bcqq.bcqq.bcqq.BCQQ` (``policy`` *, ``learning_rate``,
+  ``policy_kwargs``, ...), plus optionally ``dataset_seeds`` (a subset of the datasets' seeds for this agent) and
+  ``steps`` (its own budget);
+* ``seeds`` *: training seeds; ``steps`` *: gradient steps per trial;
+* ``evaluation``: ``every`` (steps between evaluations, default 1000), ``episodes`` (10), ``seed`` (1000: episode
+  ``i`` is reset with ``seed + i``);
+* ``early_stopping``: ``rule`` ``paper`` (stop when every episode of an evaluation reaches ``threshold``) or
+  ``authors`` (one episode every ``every`` steps from fresh seeds, stop at the first that reaches ``threshold``),
+  ``threshold`` (500), ``every`` (``authors``: 50);
+* ``search``: a grid over agent keyword arguments, ``agents`` (names, default all) and ``grid`` (dotted key ->
+  list of values, e.g. ``policy_kwargs.output_lr_scale: [1, 10]``); every point is a configuration of its own;
+* ``summary``: ``threshold`` (return counted as solved, default 475), ``bootstrap`` (resamples, default 2000);
+* ``checkpoint_every``: evaluations between checkpoints of a trial (default 1: after every evaluation).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import pathlib
+from dataclasses import dataclass, field
+from typing import Any
+
+import yaml
+
+DATASET_KINDS = ("random", "noisy_expert", "minari", "file")
+EARLY_STOPPING_RULES = ("paper", "authors")
+TOP_KEYS = {
+    "name",
+    "env",
+    "datasets",
+    "agents",
+    "seeds",
+    "steps",
+    "evaluation",
+    "early_stopping",
+    "search",
+    "summary",
+    "checkpoint_every",
+    "description",
+}
+SPECS_DIR = pathlib.Path(__file__).parent / "specs"
+
+
+class SpecError(ValueError):
+    """A spec that cannot be run: the message names the file and the key."""
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One run of an experiment: one dataset, one agent configuration, one training seed.
+
+    :param key: a unique, file-name-safe identifier
+    """
+
+    key: str
+    agent: str
+    config: str  # the search point's name ("default" without a search)
+    overrides: dict  # the search point's values (dotted keys)
+    dataset: dict  # kind, size, seed and the kind's settings
+    seed: int
+    steps: int
+    kwargs: dict  # the BCQQ keyword arguments (policy included), after the overrides
+    env: str
+    evaluation: dict
+    early_stopping: dict | None
+    checkpoint_every: int
+
+    def as_dict(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> Trial:
+        return cls(**data)
+
+
+@dataclass
+class ExperimentSpec:
+    """A validated experiment spec (see the module docstring); :meth:`trials` expands it."""
+
+    name: str
+    env: str
+    datasets: dict
+    agents: dict
+    seeds: list[int]
+    steps: int
+    evaluation: dict
+    early_stopping: dict | None = None
+    search: dict | None = None
+    summary: dict = field(default_factory=dict)
+    checkpoint_every: int = 1
+    description: str = ""
+    source: str = ""
+    raw: dict = field(default_factory=dict, repr=False)
+
+    def sizes(self) -> list[int | None]:
+        size = self.datasets.get("size")
+        return [None] if size is None else (list(size) if isinstance(size, list) else [size])
+
+    def configs(self, agent: str) -> list[tuple[str, dict]]:
+        """The agent's configurations: ``("default", {})`` or one per grid point of the search."""
+        search = self.search or {}
+        if not search or agent not in search.get("agents", list(self.agents)):
+            return [("default", {})]
+        keys = list(search["grid"])
+        out = []
+        for values in itertools.product(*(search["grid"][k] for k in keys)):
+            point = dict(zip(keys, values, strict=True))
+            name = ",".join(f"{k.split('.')[-1]}={v}" for k, v in point.items())
+            out.append((name, point))
+        return out
+
+    def trials(self) -> list[Trial]:
+        """Every trial: datasets (sizes x seeds) x agents x configurations x training seeds, in that order."""
+        out = []
+        for size in self.sizes():
+            for agent, settings in self.agents.items():
+                settings = dict(settings)
+                seeds = self.datasets.get("seeds", [0])
+                seeds = seeds[size] if isinstance(seeds, dict) else seeds
+                dataset_seeds = [s for s in settings.pop("dataset_seeds", seeds) if s in seeds]
+                steps = int(settings.pop("steps", self.steps))
+                for data_seed in dataset_seeds:
+                    for config, overrides in self.configs(agent):
+                        kwargs = _apply_overrides(settings, overrides)
+                        for seed in self.seeds:
+                            dataset = {k: v for k, v in self.datasets.items() if k not in ("size", "seeds")}
+                            dataset.update(size=size, seed=int(data_seed))
+                            out.append(
+                                Trial(
+                                    key=_key(agent, config, size, data_seed, seed),
+                                    agent=agent,
+                                    config=config,
+                                    overrides=overrides,
+                                    dataset=dataset,
+                                    seed=int(seed),
+                                    steps=steps,
+                                    kwargs=kwargs,
+                                    env=self.env,
+                                    evaluation=dict(self.evaluation),
+                                    early_stopping=None if self.early_stopping is None else dict(self.early_stopping),
+                                    checkpoint_every=self.checkpoint_every,
+                                )
+                            )
+        keys = [t.key for t in out]
+        if len(set(keys)) != len(keys):
+            raise SpecError(f"{self.source}: two trials share a name; give the agents distinct names")
+        return out
+
+    def fingerprint(self) -> str:
+        """The spec's content, canonical (what ``--resume`` compares)."""
+        return json.dumps(self.raw, sort_keys=True)
+
+
+def _key(agent: str, config: str, size: int | None, data_seed: int, seed: int) -> str:
+    safe = "".join(c if c.isalnum() or c in "-_.=" else "_" for c in config)
+    return f"{agent}__{safe}__n{'all' if size is None else size}__d{data_seed}__s{seed}"
+
+
+def _apply_overrides(settings: dict, overrides: dict) -> dict:
+    out = json.loads(json.dumps(settings))  # a deep copy of plain data
+    for dotted, value in overrides.items():
+        target = out
+        parts = dotted.split(".")
+        for part in parts[:-1]:
+            target = target.setdefault(part, {})
+        target[parts[-1]] = value
+    return out
+
+
+def _fail(source: str, key: str, message: str) -> SpecError:
+    return SpecError(f"{source}: '{key}' {message}")
+
+
+def _int_list(source: str, key: str, value: Any) -> list[int]:
+    values = value if isinstance(value, list) else [value]
+    if not values or not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
+        raise _fail(source, key, f"must be an integer or a list of integers, got {value!r}")
+    return values
+
+
+def _positive_int(source: str, key: str, value: Any) -> int:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise _fail(source, key, f"must be a positive integer, got {value!r}")
+    return value
+
+
+def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None) -> ExperimentSpec:  # noqa: C901
+    """Check a spec's keys and values; raise :class:`SpecError` naming the file and the key."""
+    if not isinstance(raw, dict):
+        raise SpecError(f"{source}: a spec is a mapping of keys (name, env, datasets, agents, seeds, steps, ...)")
+    unknown = set(raw) - TOP_KEYS
+    if unknown:
+        raise _fail(source, sorted(unknown)[0], f"is not a spec key; the keys are {sorted(TOP_KEYS)}")
+    for key in ("name", "env", "datasets", "agents", "seeds", "steps"):
+        if key not in raw:
+            raise _fail(source, key, "is required")
+    if not isinstance(raw["name"], str) or not raw["name"]:
+        raise _fail(source, "name", f"must be a non-empty string, got {raw['name']!r}")
+    if not isinstance(raw["env"], str):
+        raise _fail(source, "env", f"must be a gymnasium id, got {raw['env']!r}")
+    datasets = raw["datasets"]
+    if not isinstance(datasets, dict):
+        raise _fail(source, "datasets", "must be a mapping with a 'kind'")
+    kind = datasets.get("kind")
+    if kind not in DATASET_KINDS:
+        raise _fail(source, "datasets.kind", f"must be one of {DATASET_KINDS}, got {kind!r}")
+    allowed = {"kind", "size", "seeds", "epsilon", "id", "path"}
+    if set(datasets) - allowed:
+        raise _fail(source, f"datasets.{sorted(set(datasets) - allowed)[0]}", f"is not a dataset key ({sorted(allowed)})")
+    if "size" in datasets:
+        _int_list(source, "datasets.size", datasets["size"])
+    elif kind in ("random", "noisy_expert"):
+        raise _fail(source, "datasets.size", f"is required for kind {kind!r}")
+    datasets = dict(datasets)
+    seeds_given = datasets.get("seeds", [0])
+    if isinstance(seeds_given, dict):
+        sizes = datasets.get("size") if isinstance(datasets.get("size"), list) else [datasets.get("size")]
+        if set(seeds_given) != set(sizes):
+            raise _fail(source, "datasets.seeds", f"as a mapping needs one entry per size {sizes}, got {sorted(seeds_given)}")
+        datasets["seeds"] = {int(k): _int_list(source, f"datasets.seeds.{k}", v) for k, v in seeds_given.items()}
+        all_seeds = sorted({s for v in datasets["seeds"].values() for s in v})
+    else:
+        datasets["seeds"] = _int_list(source, "datasets.seeds", seeds_given)
+        all_seeds = datasets["seeds"]
+    if kind == "noisy_expert":
+        eps = datasets.setdefault("epsilon", 0.1)
+        if not isinstance(eps, (int, float)) or not 0 <= eps <= 1:
+            raise _fail(source, "datasets.epsilon", f"must lie in [0, 1], got {eps!r}")
+        if raw["env"] != "CartPole-v1":
+            raise _fail(source, "datasets.kind", "noisy_expert uses the CartPole expert: env must be CartPole-v1")
+    if kind == "minari" and not isinstance(datasets.get("id"), str):
+        raise _fail(source, "datasets.id", "must name a Minari dataset (an id or a dataset folder)")
+    if kind == "file":
+        if not isinstance(datasets.get("path"), str):
+            raise _fail(source, "datasets.path", "must be the path of a .npz dataset")
+        path = pathlib.Path(datasets["path"])
+        if not path.is_absolute() and base is not None:
+            path = base / path
+        if not path.exists():
+            raise _fail(source, "datasets.path", f"names {path}, which does not exist")
+        datasets["path"] = str(path)
+    agents = raw["agents"]
+    if not isinstance(agents, dict) or not agents:
+        raise _fail(source, "agents", "must map agent names to BCQQ settings")
+    from sb3_bcqq.bcqq.bcqq import BCQQ  # the keyword arguments the agents may set
+
+    import inspect
+
+    bcqq_args = set(inspect.signature(BCQQ.__init__).parameters) - {"self", "env", "replay_buffer", "_init_setup_model"}
+    for name, settings in agents.items():
+        if not isinstance(settings, dict) or "policy" not in settings:
+            raise _fail(source, f"agents.{name}", "must be a mapping with a 'policy' (MlpPolicy or VQCPolicy)")
+        if settings["policy"] not in ("MlpPolicy", "VQCPolicy"):
+            raise _fail(source, f"agents.{name}.policy", f"must be MlpPolicy or VQCPolicy, got {settings['policy']!r}")
+        for key in settings:
+            if key not in bcqq_args | {"dataset_seeds", "steps"}:
+                raise _fail(source, f"agents.{name}.{key}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
+        if "dataset_seeds" in settings:
+            seeds = _int_list(source, f"agents.{name}.dataset_seeds", settings["dataset_seeds"])
+            if set(seeds) - set(all_seeds):
+                raise _fail(source, f"agents.{name}.dataset_seeds", f"must be among datasets.seeds {all_seeds}")
+        if "steps" in settings:
+            _positive_int(source, f"agents.{name}.steps", settings["steps"])
+        for key in ("device", "tensorboard_log", "verbose", "seed"):
+            if key in settings:
+                raise _fail(source, f"agents.{name}.{key}", "is set by the runner, not the spec")
+    seeds = _int_list(source, "seeds", raw["seeds"])
+    steps = _positive_int(source, "steps", raw["steps"])
+    evaluation = dict(every=1000, episodes=10, seed=1000)
+    given = raw.get("evaluation") or {}
+    if not isinstance(given, dict) or set(given) - set(evaluation):
+        raise _fail(source, "evaluation", f"takes the keys {sorted(evaluation)}, got {given!r}")
+    evaluation.update(given)
+    for key in ("every", "episodes"):
+        _positive_int(source, f"evaluation.{key}", evaluation[key])
+    if not isinstance(evaluation["seed"], int):
+        raise _fail(source, "evaluation.seed", f"must be an integer, got {evaluation['seed']!r}")
+    early = raw.get("early_stopping")
+    if early is not None:
+        if not isinstance(early, dict) or early.get("rule") not in EARLY_STOPPING_RULES:
+            raise _fail(source, "early_stopping.rule", f"must be one of {EARLY_STOPPING_RULES}")
+        early = dict(dict(threshold=500.0, every=50), **early)
+        if set(early) - {"rule", "threshold", "every"}:
+            raise _fail(source, "early_stopping", "takes the keys rule, threshold, every")
+        _positive_int(source, "early_stopping.every", early["every"])
+    search = raw.get("search")
+    if search is not None:
+        if not isinstance(search, dict) or not isinstance(search.get("grid"), dict) or not search["grid"]:
+            raise _fail(source, "search.grid", "must map agent settings (dotted keys) to lists of values")
+        for dotted, values in search["grid"].items():
+            if not isinstance(values, list) or not values:
+                raise _fail(source, f"search.grid.{dotted}", "must be a non-empty list of values")
+            if dotted.split(".")[0] not in bcqq_args:
+                raise _fail(source, f"search.grid.{dotted}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
+        names = search.get("agents", list(agents))
+        if not isinstance(names, list) or set(names) - set(agents):
+            raise _fail(source, "search.agents", f"must list agents of the spec ({sorted(agents)})")
+    summary = dict(threshold=475.0, bootstrap=2000)
+    given = raw.get("summary") or {}
+    if not isinstance(given, dict) or set(given) - set(summary):
+        raise _fail(source, "summary", f"takes the keys {sorted(summary)}")
+    summary.update(given)
+    every = _positive_int(source, "checkpoint_every", raw.get("checkpoint_every", 1))
+    spec = ExperimentSpec(
+        name=raw["name"],
+        env=raw["env"],
+        datasets=datasets,
+        agents={k: dict(v) for k, v in agents.items()},
+        seeds=seeds,
+        steps=steps,
+        evaluation=evaluation,
+        early_stopping=early,
+        search=search,
+        summary=summary,
+        checkpoint_every=every,
+        description=str(raw.get("description", "")),
+        source=source,
+        raw=json.loads(json.dumps(raw)),
+    )
+    spec.trials()  # names unique
+    return spec
+
+
+def resolve(path_or_name: str | pathlib.Path) -> pathlib.Path:
+    """A spec file: a path, or the name of a shipped spec (``sb3_bcqq/experiments/specs/<name>.yml``)."""
+    path = pathlib.Path(path_or_name)
+    if path.exists():
+        return path
+    shipped = SPECS_DIR / f"{path_or_name}.yml"
+    if shipped.exists():
+        return shipped
+    names = sorted(p.stem for p in SPECS_DIR.glob("*.yml"))
+    raise SpecError(f"No spec at {path_or_name}; give a YAML file or one of the shipped specs: {', '.join(names)}")
+
+
+def load_spec(path_or_name: str | pathlib.Path) -> ExperimentSpec:
+    """Read and validate a spec file (or a shipped spec by name)."""
+    path = resolve(path_or_name)
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise SpecError(f"{path}: not valid YAML ({err})") from err
+    return validate(raw, str(path), path.parent)
+
+
+def shipped_specs() -> list[str]:
+    """The names of the specs that come with the package."""
+    return sorted(p.stem for p in SPECS_DIR.glob("*.yml"))

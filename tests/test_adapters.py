@@ -1,0 +1,193 @@
+"""Bring your own data: arrays, .npz files, Minari and d3rlpy datasets as SB3 replay buffers, and back to Minari."""
+
+import pathlib
+import warnings
+from types import SimpleNamespace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+
+from sb3_bcqq import BCQQ, collect_transitions, from_arrays, from_d3rlpy, from_minari, load_npz, save_npz, to_minari
+from sb3_bcqq.data import buffer_arrays, n_transitions
+
+DATA = pathlib.Path(__file__).parent / "data"
+
+
+@pytest.fixture
+def minari_store(tmp_path, monkeypatch):
+    """A private local Minari store (MINARI_DATASETS_PATH)."""
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    return tmp_path / "minari"
+
+
+def test_arrays_in_sb3_column_layout_and_flat():
+    rng = np.random.default_rng(0)
+    n = 30
+    obs, next_obs = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+    action, reward = rng.integers(0, 4, n), rng.normal(size=n)
+    terminated = rng.random(n) < 0.1
+    flat = from_arrays(obs, action, reward, next_obs=next_obs, terminated=terminated, n_actions=4)
+    column = from_arrays(obs, action[:, None], reward[:, None], next_obs=next_obs, terminated=terminated[:, None], n_actions=4)
+    a, b = buffer_arrays(flat), buffer_arrays(column)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert flat.action_space == spaces.Discrete(4) and n_transitions(flat) == n
+    np.testing.assert_array_equal(a["action"], action)
+    np.testing.assert_allclose(a["obs"], obs.astype(np.float32))
+    model = BCQQ("MlpPolicy", None, replay_buffer=column, policy_kwargs=dict(net_arch=[8]))
+    model.learn(3)
+    assert model.action_space.n == 4
+
+
+def test_next_observations_from_the_episode_order():
+    data = buffer_arrays(collect_transitions(gym.make("CartPole-v1", max_episode_steps=8), 30, seed=1))
+    assert data["truncated"].any() and data["terminated"].any() is not None
+    with pytest.warns(UserWarning, match=r"rows have no known next observation .truncated, or the last row. and are left out"):
+        derived = from_arrays(data["obs"], data["action"], data["reward"], terminated=data["terminated"],
+                              truncated=data["truncated"], n_actions=2)
+    out = buffer_arrays(derived)
+    keep = data["terminated"] | ~(data["truncated"] | (np.arange(30) == 29))
+    np.testing.assert_array_equal(out["obs"], data["obs"][keep])
+    chained = ~out["terminated"]
+    np.testing.assert_array_equal(out["next_obs"][chained], data["next_obs"][keep][chained])  # the true next states
+
+
+def test_arrays_are_refused_with_the_reason():
+    obs, action, reward = np.zeros((5, 2)), np.array([0, 1, 2, 1, 0]), np.zeros(5)
+    with pytest.raises(ValueError, match=r"number of actions is unknown: pass n_actions="):
+        from_arrays(obs, action, reward, next_obs=obs)
+    with pytest.raises(ValueError, match=r"actions must lie in 0..1 for 2 actions, got 0..2"):
+        from_arrays(obs, action, reward, next_obs=obs, n_actions=2)
+    with pytest.raises(ValueError, match=r"reward has 4 rows, obs has 5"):
+        from_arrays(obs, action, reward[:4], next_obs=obs, n_actions=3)
+    with pytest.raises(ValueError, match=r"action must have shape \(N,\) or \(N, 1\)"):
+        from_arrays(obs, np.zeros((5, 2)), reward, next_obs=obs, n_actions=3)
+    with pytest.raises(ValueError, match="integer action indices"):
+        from_arrays(obs, action + 0.5, reward, next_obs=obs, n_actions=3)
+    with pytest.raises(ValueError, match="terminated="):
+        from_arrays(obs, action, reward, n_actions=3)
+    with pytest.raises(ValueError, match="disagree"):
+        from_arrays(obs, action, reward, next_obs=obs, n_actions=3, action_space=spaces.Discrete(4))
+    with pytest.raises(ValueError, match="discrete action space"):
+        from_arrays(obs, action, reward, next_obs=obs, action_space=spaces.Box(-1, 1, (2,)))
+
+
+def test_npz_round_trip_and_the_action_count_rule(tmp_path):
+    buffer = collect_transitions("Acrobot-v1", 50, seed=0)
+    path = save_npz(buffer, tmp_path / "acrobot")
+    assert path.name == "acrobot.npz"
+    loaded = load_npz(path)
+    original, back = buffer_arrays(buffer), buffer_arrays(loaded)
+    assert all(np.array_equal(original[k], back[k]) for k in original)
+    assert loaded.env_id == "Acrobot-v1" and loaded.action_space.n == 3
+    with np.load(path) as f:
+        assert set(f.files) >= {"obs", "action", "reward", "next_obs", "terminated", "truncated", "n_actions", "env_id"}
+    # a file without n_actions: data that never used action 2 must not become a 2-action model
+    data = {k: v for k, v in original.items()}
+    data["action"] = np.minimum(data["action"], 1)
+    np.savez(tmp_path / "bare.npz", **data)
+    with pytest.raises(ValueError, match=r"does not record the number of actions: pass n_actions="):
+        load_npz(tmp_path / "bare.npz")
+    assert load_npz(tmp_path / "bare.npz", n_actions=3).action_space.n == 3
+    np.savez(tmp_path / "bad.npz", obs=np.zeros((2, 4)))
+    with pytest.raises(ValueError, match="missing arrays"):
+        load_npz(tmp_path / "bad.npz")
+
+
+def test_a_minari_dataset_made_by_its_data_collector_trains(minari_store):
+    import minari
+    env = minari.DataCollector(gym.make("CartPole-v1"))
+    env.reset(seed=0)
+    for _ in range(4):
+        done = False
+        while not done:
+            _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+            done = terminated or truncated
+        env.reset()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        dataset = env.create_dataset("cartpole/collector-v0", algorithm_name="random")
+    steps = dataset.total_steps
+    for source in (dataset, "cartpole/collector-v0"):  # the object, and the id in the local store
+        buffer = from_minari(source)
+        assert n_transitions(buffer) == steps and buffer.env_id == "CartPole-v1"
+    data = buffer_arrays(buffer)
+    assert data["terminated"].sum() == 4  # every episode ends in a terminal state
+    model = BCQQ("VQCPolicy", None, replay_buffer=buffer, seed=0)
+    model.learn(10)
+    assert model.env_id == "CartPole-v1"
+
+
+def test_to_minari_and_back_is_the_same_data(minari_store):
+    buffer = collect_transitions("CartPole-v1", 120, seed=0)
+    dataset = to_minari(buffer, "cartpole/random-v0", env="CartPole-v1", algorithm_name="random")
+    assert dataset.total_steps == 120 and dataset.spec.env_spec.id == "CartPole-v1"
+    assert (minari_store / "cartpole" / "random-v0").is_dir()
+    back = from_minari("cartpole/random-v0")
+    a, b = buffer_arrays(buffer), buffer_arrays(back)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    BCQQ("MlpPolicy", None, replay_buffer=back, policy_kwargs=dict(net_arch=[8])).learn(5)
+    assert n_transitions(from_minari(minari_store / "cartpole" / "random-v0")) == 120  # a dataset folder works too
+
+
+def _expected_d3rlpy_transitions():
+    """The transitions of the fixture (written by d3rlpy 2.8.1 from these arrays): d3rlpy's own rule, one row per step
+    except the last step of an episode that ended without termination."""
+    with np.load(DATA / "d3rlpy_cartpole_source.npz") as f:
+        src = {k: f[k] for k in f.files}
+    ends = np.flatnonzero((src["terminals"] + src["timeouts"]) > 0)
+    rows, start = [], 0
+    for end in ends:
+        for t in range(start, end + 1):
+            if t == end and not src["terminals"][t]:
+                continue
+            nxt = src["observations"][t + 1] if t < end else src["observations"][t]
+            rows.append((src["observations"][t], src["actions"][t], src["rewards"][t], nxt, bool(src["terminals"][t])))
+        start = end + 1
+    return src, rows
+
+
+def test_a_d3rlpy_dump_file_trains_without_d3rlpy():
+    src, rows = _expected_d3rlpy_transitions()
+    with pytest.warns(UserWarning, match="end without termination"):
+        buffer = from_d3rlpy(DATA / "d3rlpy_cartpole.h5", n_actions=2)
+    data = buffer_arrays(buffer)
+    assert len(rows) == n_transitions(buffer) == 39  # d3rlpy's transition_count for this dataset
+    np.testing.assert_array_equal(data["obs"], np.array([r[0] for r in rows]))
+    np.testing.assert_array_equal(data["action"], np.array([r[1] for r in rows]))
+    np.testing.assert_array_equal(data["terminated"], np.array([r[4] for r in rows]))
+    live = ~data["terminated"]
+    np.testing.assert_array_equal(data["next_obs"][live], np.array([r[3] for r in rows])[live])
+    with pytest.raises(ValueError, match="number of actions is unknown"):
+        from_d3rlpy(DATA / "d3rlpy_cartpole.h5")  # the file does not record it
+    BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=[8])).learn(5)
+
+
+def test_a_d3rlpy_dataset_object_is_read_through_its_episodes():
+    """d3rlpy's ``MDPDataset`` API (``episodes`` with ``observations``, ``actions``, ``rewards``, ``terminated``;
+    ``dataset_info.action_size``), rebuilt from the fixture's source arrays, as d3rlpy's EpisodeGenerator cuts them."""
+    src, rows = _expected_d3rlpy_transitions()
+    ends = np.flatnonzero((src["terminals"] + src["timeouts"]) > 0)
+    episodes, start = [], 0
+    for end in ends:
+        cut = slice(start, end + 1)
+        episodes.append(
+            SimpleNamespace(
+                observations=src["observations"][cut],
+                actions=src["actions"][cut].reshape(-1, 1),
+                rewards=src["rewards"][cut].reshape(-1, 1),
+                terminated=bool(src["terminals"][end]),
+            )
+        )
+        start = end + 1
+    dataset = SimpleNamespace(episodes=episodes, dataset_info=SimpleNamespace(action_size=2))
+    with pytest.warns(UserWarning):
+        from_object = buffer_arrays(from_d3rlpy(dataset))
+    with pytest.warns(UserWarning):
+        from_file = buffer_arrays(from_d3rlpy(DATA / "d3rlpy_cartpole.h5", n_actions=2))
+    assert all(np.array_equal(from_object[k], from_file[k]) for k in from_file)
+    with pytest.raises(ValueError, match="action_size=2, got n_actions=3"):
+        from_d3rlpy(dataset, n_actions=3)
+    with pytest.raises(TypeError, match="Expected a d3rlpy dataset"):
+        from_d3rlpy(42)

@@ -1,0 +1,118 @@
+"""The command line as an experiment tool (rl-zoo's conventions): collect -> train -> evaluate, options, errors."""
+
+import subprocess
+import sys
+
+import pytest
+from stable_baselines3 import DQN, PPO
+
+from sb3_bcqq import BCQQ
+from sb3_bcqq.cli import main, parse_hyperparams
+
+
+def run_cli(*args, ok=True):
+    """(stdout, stderr) of ``python -m sb3_bcqq ARGS`` in a fresh process."""
+    out = subprocess.run([sys.executable, "-m", "sb3_bcqq", *map(str, args)], capture_output=True, text=True, check=False)
+    assert (out.returncode == 0) is ok, out.stderr[-3000:]
+    return out.stdout, out.stderr
+
+
+def test_collect_from_a_dqn_zip_train_with_hyperparams_and_evaluate_without_env(tmp_path, capsys):
+    DQN("MlpPolicy", "Acrobot-v1", learning_starts=0, buffer_size=500, seed=0).learn(100).save(tmp_path / "dqn.zip")
+    data, model = tmp_path / "acrobot.npz", tmp_path / "model.zip"
+    main(["collect", "--env", "Acrobot-v1", "--policy", str(tmp_path / "dqn.zip"), "--n", "200", "--epsilon", "0.2",
+          "--out", str(data)])
+    main(["train", "--data", str(data), "--steps", "30", "--policy", "MlpPolicy", "--hyperparams", "batch_size:64",
+          "gamma:0.95", "policy_kwargs:{'net_arch': [16]}", "--out", str(model)])
+    trained = BCQQ.load(model)
+    assert (trained.batch_size, trained.gamma, trained.policy.net_arch) == (64, 0.95, [16])
+    assert trained.env_id == "Acrobot-v1" and trained.action_space.n == 3
+    main(["evaluate", "--model", str(model), "--episodes", "2"])
+    out = capsys.readouterr().out
+    assert "saved 200 transitions of Acrobot-v1" in out and "Acrobot-v1, 2 episodes (seeds 1000..1001)" in out
+
+
+def test_collect_with_any_sb3_algorithm_and_into_minari(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=32, seed=0).save(tmp_path / "ppo.zip")
+    main(["collect", "--policy", str(tmp_path / "ppo.zip"), "--n", "50", "--out", "minari:cartpole/ppo-v0"])
+    main(["collect", "--policy", str(tmp_path / "ppo.zip"), "--algo", "ppo", "--n", "20", "--out", str(tmp_path / "p.pkl")])
+    assert "to the local Minari dataset 'cartpole/ppo-v0'" in capsys.readouterr().out
+    main(["train", "--data", "minari:cartpole/ppo-v0", "--steps", "5", "--out", str(tmp_path / "m")])
+    main(["train", "--data", str(tmp_path / "p.pkl"), "--steps", "5", "--policy", "MlpPolicy", "--out", str(tmp_path / "p")])
+    assert BCQQ.load(tmp_path / "m.zip").env_id == "CartPole-v1"
+
+
+def test_the_cli_defaults_are_the_apis(tmp_path):
+    main(["collect", "--n", "40", "--out", str(tmp_path / "d.npz")])
+    main(["train", "--data", str(tmp_path / "d.npz"), "--steps", "2", "--policy", "MlpPolicy", "--out", str(tmp_path / "m")])
+    cli = BCQQ.load(tmp_path / "m.zip")
+    api = BCQQ("MlpPolicy", None, replay_buffer=cli.replay_buffer or __import__("sb3_bcqq").load_npz(tmp_path / "d.npz"))
+    for key in ("learning_rate", "batch_size", "gamma", "threshold", "tau", "target_update_interval", "loss", "generator_l2"):
+        assert getattr(cli, key) == getattr(api, key), key
+
+
+def test_train_options_eval_stop_checkpoints_tensorboard_and_conf_file(tmp_path, capsys):
+    main(["collect", "--n", "200", "--policy", "expert", "--epsilon", "0.1", "--out", str(tmp_path / "d.npz")])
+    (tmp_path / "conf.yml").write_text("CartPole-v1:\n  learning_rate: 0.001\n  policy_kwargs: {net_arch: [8], activation_fn: Tanh}\n")
+    main([
+        "train", "--data", str(tmp_path / "d.npz"), "--policy", "MlpPolicy", "--steps", "60", "--conf-file",
+        str(tmp_path / "conf.yml"), "--hyperparams", "tau:0.01", "--eval-freq", "20", "--eval-episodes", "2",
+        "--stop-at", "0", "--save-freq", "10", "--tensorboard-log", str(tmp_path / "tb"), "--seed", "3",
+        "--out", str(tmp_path / "run" / "model.zip"),
+    ])
+    model = BCQQ.load(tmp_path / "run" / "model.zip")
+    assert model.num_timesteps == 20  # the first evaluation beats --stop-at 0
+    assert model.learning_rate == 0.001 and model.tau == 0.01 and model.seed == 3
+    assert model.policy.activation_fn.__name__ == "Tanh"
+    assert sorted(p.name for p in (tmp_path / "run" / "model_checkpoints").iterdir()) == ["bcqq_10_steps.zip", "bcqq_20_steps.zip"]
+    assert (tmp_path / "run" / "eval" / "evaluations.npz").exists() and list((tmp_path / "tb").iterdir())
+    assert "trained 20 gradient steps" in capsys.readouterr().out
+
+
+def test_hyperparameter_values_are_python_literals_or_names():
+    parsed = parse_hyperparams(["gamma:0.95", "loss:huber", "policy_kwargs.net_arch:[64, 64]", "policy_kwargs.activation_fn:Tanh",
+                                "fast_paths:False"])
+    assert parsed["gamma"] == 0.95 and parsed["loss"] == "huber" and parsed["fast_paths"] is False
+    assert parsed["policy_kwargs"]["net_arch"] == [64, 64] and parsed["policy_kwargs"]["activation_fn"].__name__ == "Tanh"
+
+
+def test_bad_values_give_one_line_and_no_traceback(tmp_path):
+    run_cli("collect", "--n", "30", "--out", tmp_path / "d.npz")
+    cases = [
+        (["train", "--data", tmp_path / "d.npz", "--hyperparams", "threshold:1.5"], "threshold must lie in [0, 1], got 1.5"),
+        (["train", "--data", tmp_path / "d.npz", "--hyperparams", "learning_rate:0"], "learning_rate must be > 0"),
+        (["train", "--data", tmp_path / "nothing.npz"], "no dataset at"),
+        (["train", "--data", tmp_path / "d.npz", "--hyperparams", "nonsense"], "KEY:VALUE pairs"),
+        (["train", "--data", tmp_path / "d.npz", "--hyperparams", "colour:1"], "unexpected keyword argument 'colour'"),
+        (["collect", "--n", "0"], "--n must be >= 1"),
+        (["collect", "--policy", "missing.zip"], "no file 'missing.zip'"),
+        (["evaluate", "--model", tmp_path / "none.zip"], "no model at"),
+        (["train", "--data", tmp_path / "d.npz", "--steps", "x"], "invalid int value: 'x'"),
+        (["experiment", "run", "no-such-spec", "--out", tmp_path / "x"], "No spec at no-such-spec"),
+    ]
+    for args, message in cases:
+        _, err = run_cli(*args, ok=False)
+        assert err.count("\n") == 1 and message in err and "Traceback" not in err, (args, err)
+
+
+def test_out_without_suffix_reports_the_file_written_and_evaluate_refuses_another_env(tmp_path):
+    run_cli("collect", "--env", "Acrobot-v1", "--n", "30", "--out", tmp_path / "a.npz")
+    out, _ = run_cli("train", "--data", tmp_path / "a.npz", "--steps", "3", "--policy", "MlpPolicy", "--out", tmp_path / "noext")
+    assert f"saved the model to {tmp_path / 'noext.zip'}" in out and (tmp_path / "noext.zip").exists()
+    _, err = run_cli("evaluate", "--model", tmp_path / "noext.zip", "--env", "CartPole-v1", ok=False)
+    assert "was trained on data of Acrobot-v1, not CartPole-v1" in err and err.count("\n") == 1
+
+
+def test_the_demo_runs_end_to_end(tmp_path, capsys):
+    main(["demo", "--steps", "30", "--out", str(tmp_path / "demo.zip")])
+    out = capsys.readouterr().out
+    assert "| BCQQ VQCPolicy (cyclic DRU) | 42+42 |" in out and "| BCQQ MlpPolicy 4x4 | 50+50 |" in out
+    assert "reset seeds 10000..10009" in out and (tmp_path / "demo.zip").exists()
+
+
+@pytest.mark.parametrize("args", [["--help"], ["train", "--help"], ["experiment", "--help"]])
+def test_help(args):
+    with pytest.raises(SystemExit) as exit_info:
+        main(args)
+    assert exit_info.value.code == 0
