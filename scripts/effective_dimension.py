@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
-from _experiments import pyplot
+from _common import pyplot
 
 from sb3_bcqq import collect_transitions
 from sb3_bcqq.analysis import effective_dimension, fisher_information, fisher_spectrum, sample_parameters

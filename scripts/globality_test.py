@@ -1,80 +1,83 @@
 """The paper's globality test: trained agents in CartPole-v1 with the time limit lifted, until the pole falls or the
 return reaches 100,000.
 
-    python scripts/globality_test.py --models results/random_buffers/models --out results/globality
+    python scripts/globality_test.py --experiment results/random-buffers --out results/globality
 
-Loads every ``.zip`` saved by ``scripts/paper_random_buffers.py`` (the model at the paper protocol's stop, or at
-the end of its budget), plays one episode per model and episode seed (``--episode-seeds``, default 0), and writes
-``globality.csv``, ``globality.md`` (per agent and buffer: returns over seeds, how many reached the cap) and, with
-matplotlib, ``globality.png`` (return per run, log scale, the paper's figure). Results already in the CSV are
-skipped. Each step calls the policy directly on one observation (no SB3 ``predict`` bookkeeping).
+Reads every complete trial of an experiment run (``sb3-bcqq experiment run``): its last checkpoint, the model at the
+early stop or at the end of its budget. Plays one episode per model and episode seed (``--episode-seeds``, default
+0), and writes ``globality.csv``, ``globality.md`` (per agent and dataset size: returns over the runs, how many
+reached the cap) and, with matplotlib, ``globality.png`` (return per run, log scale, the paper's figure). Results
+already in the CSV are skipped.
 """
 
 from __future__ import annotations
 
 import argparse
-import re
+import json
 import time
 from pathlib import Path
 
 import numpy as np
 import torch as th
-from _experiments import append_rows, pyplot, read_rows
+from _common import append_rows, pyplot, read_rows
 
 from sb3_bcqq import BCQQ
 from sb3_bcqq.evaluation import run_until_failure
 
-NAME = re.compile(r"(?P<variant>.+)_(?P<agent>vqc|mlp256|mlp5)_n(?P<buffer>\d+)_lr(?P<lr>[^_]+)_s(?P<seed>\d+)")
+
+def trained_models(experiment: Path) -> list[tuple[dict, Path]]:
+    """(trial, model path) of every complete trial of a run."""
+    out = []
+    for trial_dir in sorted((experiment / "trials").iterdir()):
+        model = trial_dir / "checkpoint" / "model.zip"
+        if (trial_dir / "result.json").exists() and model.exists():
+            out.append((json.loads((trial_dir / "trial.json").read_text()), model))
+    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--models", type=Path, default=Path("results/random_buffers/models"))
+    parser.add_argument("--experiment", type=Path, required=True, help="the folder of an experiment run")
     parser.add_argument("--out", type=Path, default=Path("results/globality"))
     parser.add_argument("--cap", type=float, default=100_000)
     parser.add_argument("--episode-seeds", type=int, nargs="+", default=[0])
-    parser.add_argument("--plot-only", action="store_true")
     args = parser.parse_args()
     th.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "globality.csv"
-    if not args.plot_only:
-        done = {(r["model"], int(r["episode_seed"])) for r in read_rows(csv_path)}
-        files = sorted(args.models.glob("*.zip"))
-        if not files:
-            raise SystemExit(f"No models in {args.models}: run scripts/paper_random_buffers.py first")
-        for path in files:
-            match = NAME.fullmatch(path.stem)
-            for seed in args.episode_seeds:
-                if (path.stem, seed) in done:
-                    continue
-                model = BCQQ.load(path, device="cpu")
-                start = time.perf_counter()
-                total, steps, fell = run_until_failure(model, "CartPole-v1", seed=seed, max_return=args.cap)
-                wall = time.perf_counter() - start
-                row = dict(
-                    model=path.stem,
-                    episode_seed=seed,
-                    **(match.groupdict() if match else {}),
-                    episode_return=total,
-                    steps=steps,
-                    pole_fell=fell,
-                    wall_s=round(wall, 2),
-                )
-                append_rows(csv_path, [row])
-                print(
-                    f"{path.stem:45s} seed {seed}: return {total:9.0f} ({'fell' if fell else 'cap'}) {wall:6.1f} s", flush=True
-                )
+    done = {(r["trial"], int(r["episode_seed"])) for r in read_rows(csv_path)}
+    models = trained_models(args.experiment)
+    if not models:
+        raise SystemExit(f"No complete trial in {args.experiment}: run `sb3-bcqq experiment run` first")
+    for trial, path in models:
+        for seed in args.episode_seeds:
+            if (trial["key"], seed) in done:
+                continue
+            model = BCQQ.load(path, device="cpu")
+            start = time.perf_counter()
+            total, steps, fell = run_until_failure(model, "CartPole-v1", seed=seed, max_return=args.cap)
+            row = dict(
+                trial=trial["key"],
+                agent=trial["agent"],
+                dataset_size=trial["dataset"].get("size"),
+                dataset_seed=trial["dataset"]["seed"],
+                seed=trial["seed"],
+                episode_seed=seed,
+                episode_return=total,
+                steps=steps,
+                pole_fell=fell,
+                wall_s=round(time.perf_counter() - start, 2),
+            )
+            append_rows(csv_path, [row])
+            print(f"{trial['key']:45s} episode seed {seed}: return {total:9.0f} ({'fell' if fell else 'cap'})", flush=True)
     rows = read_rows(csv_path)
     groups: dict[tuple, list[float]] = {}
     for r in rows:
-        groups.setdefault((r.get("variant", ""), r.get("agent", r["model"]), int(r.get("buffer") or 0)), []).append(
-            float(r["episode_return"])
-        )
-    lines = ["| variant | agent | buffer | runs | returns | reached the cap |", "|---|---|---|---|---|---|"]
-    for (variant, agent, n), values in sorted(groups.items()):
+        groups.setdefault((r["agent"], int(r["dataset_size"] or 0)), []).append(float(r["episode_return"]))
+    lines = ["| agent | dataset size | runs | returns | reached the cap |", "|---|---|---|---|---|"]
+    for (agent, n), values in sorted(groups.items()):
         lines.append(
-            f"| {variant} | {agent} | {n:.0e} | {len(values)} | {', '.join(f'{v:.0f}' for v in values)} "
+            f"| {agent} | {n:.0e} | {len(values)} | {', '.join(f'{v:.0f}' for v in values)} "
             f"| {sum(v >= args.cap for v in values)}/{len(values)} |"
         )
     text = "\n".join(lines) + "\n"
@@ -84,11 +87,11 @@ def main() -> None:
     if plt is None:
         return
     fig, ax = plt.subplots(figsize=(10, 4))
-    labels = [f"{a} {n:.0e}" for (_, a, n) in sorted(groups)]
-    for i, key in enumerate(sorted(groups)):
+    keys = sorted(groups)
+    for i, key in enumerate(keys):
         values = groups[key]
-        ax.scatter(np.full(len(values), i), values, color="tab:purple" if key[1] == "vqc" else "tab:gray")
-    ax.set_xticks(range(len(labels)), labels, rotation=30, ha="right")
+        ax.scatter(np.full(len(values), i), values, color="tab:purple" if key[0].startswith("vqc") else "tab:gray", s=12)
+    ax.set_xticks(range(len(keys)), [f"{a} {n:.0e}" for a, n in keys], rotation=30, ha="right")
     ax.set_yscale("log")
     ax.axhline(args.cap, ls="--", color="k", lw=0.8)
     ax.axhline(500, ls=":", color="k", lw=0.8)

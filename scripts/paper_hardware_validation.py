@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import torch as th
-from _experiments import append_rows, pyplot, read_rows
+from _common import append_rows, pyplot, read_rows
 
 from sb3_bcqq import BCQQ
 from sb3_bcqq import evaluate_seeded, set_estimates

@@ -216,8 +216,9 @@ class BCQQPolicy(BasePolicy):
 
     def evaluate(self, obs: th.Tensor, next_obs: th.Tensor, joint: bool = True) -> BCQValues:
         """Q(s), G(s) (differentiable), Q(s'), G(s') and the target's Q(s') of a mini-batch. When the three networks
-        are VQCs of one circuit with exact gradients and ``joint`` is on, they run in one kernel call on the ``2B``
-        rows (the kernel's cost is per call, not per parameter set).
+        are VQCs of one circuit with exact gradients and ``joint`` is on, they run as parameter sets of one kernel call:
+        on the fused path one call on the ``2B`` rows (its cost is per call, not per set), on the statevector path
+        (whose cost is arithmetic) one call with gradient on ``s`` and one without on ``s'``.
 
         :param obs: observations ``(B, *obs_shape)``
         :param next_obs: next observations ``(B, *obs_shape)``
@@ -225,9 +226,16 @@ class BCQQPolicy(BasePolicy):
         """
         obs, next_obs = self.features(obs), self.features(next_obs)
         if joint and self._joins():
-            n = obs.shape[0]
-            q_all, g_all, t_all = joint_forward([self.q_net, self.generator, self.q_net_target], th.cat([obs, next_obs]))
-            return BCQValues(q_all[:n], g_all[:n], q_all[n:].detach(), g_all[n:].detach(), t_all[n:].detach())
+            nets = [self.q_net, self.generator, self.q_net_target]
+            if self.q_net.vqc.kernel.path_name == "fused":  # its cost is per call: all 2B rows and three sets at once
+                n = obs.shape[0]
+                q_all, g_all, t_all = joint_forward(nets, th.cat([obs, next_obs]))
+                return BCQValues(q_all[:n], g_all[:n], q_all[n:].detach(), g_all[n:].detach(), t_all[n:].detach())
+            # the statevector path's cost is arithmetic: the backward only over s, the rows of s' without gradient
+            q_values, logits = joint_forward(nets[:2], obs)
+            with th.no_grad():
+                next_q, next_logits, next_q_target = joint_forward(nets, next_obs)
+            return BCQValues(q_values, logits, next_q, next_logits, next_q_target)
         q_values, next_q_values = self._with_next(self.q_net, obs, next_obs)
         logits, next_logits = self._with_next(self.generator, obs, next_obs)
         with th.no_grad():

@@ -108,6 +108,30 @@ def qubit_groups(n_qubits: int, max_size: int = 4) -> list[int]:
     return [size + (1 if i < extra else 0) for i in range(count)]
 
 
+class _Outer(th.autograd.Function):
+    """The outer product ``(N, a) x (N, b) -> (N, a b)`` of complex vectors, with a backward of two batched
+    matrix-vector products (autograd's would reduce a broadcast product, several times slower here)."""
+
+    @staticmethod
+    def forward(ctx, a, b):
+        ctx.save_for_backward(a, b)
+        return (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)
+
+    @staticmethod
+    def backward(ctx, grad):
+        a, b = ctx.saved_tensors
+        g = grad.view(a.shape[0], a.shape[1], b.shape[1])
+        grad_a = th.bmm(g, b.conj().unsqueeze(-1)).squeeze(-1) if ctx.needs_input_grad[0] else None
+        grad_b = th.bmm(a.conj().unsqueeze(-2), g).squeeze(-2) if ctx.needs_input_grad[1] else None
+        return grad_a, grad_b
+
+
+def _outer(a: th.Tensor, b: th.Tensor) -> th.Tensor:
+    if th._C._are_functorch_transforms_active():  # torch.func: plain ops compose
+        return (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)
+    return _Outer.apply(a, b)
+
+
 def apply_factors(psi: th.Tensor, factors: list[th.Tensor]) -> th.Tensor:
     """``(F_0 (x) F_1 (x) ...) psi`` for states ``(N, D)`` and factors ``(N, d_j, d_j)`` (factor 0 on the most
     significant qubits), one batched product per factor."""
@@ -328,6 +352,7 @@ class StatevectorPath:
                     enc_map=real(c["enc_map"]),
                     enc_offset=real(c["enc_offset"]),
                     to_products=real(c["to_products"]).to(cdtype),
+                    layout=th.as_tensor(_choice_layout(c["size"]), device=device),
                 )
                 for c in program["size_classes"]
             ],
@@ -365,16 +390,15 @@ class StatevectorPath:
         tables = []
         for c in rt["size_classes"]:
             size, count = c["size"], len(c["groups"])
-            grouped = e.index_select(2, c["qubits"]).view(p, s_count, count, size, 2, 2, 2)
-            table = grouped[:, :, :, 0]
-            for q in range(1, size):  # Kronecker products, the choices multiplied out: (..., 2**q, 2**q, 2**q)
-                nxt = grouped[:, :, :, q]
-                t, d = table.shape[-3], table.shape[-1]
-                table = (
-                    table.reshape(p, s_count, count, t, 1, d, 1, d, 1) * nxt.reshape(p, s_count, count, 1, 2, 1, 2, 1, 2)
-                ).reshape(p, s_count, count, 2 * t, 2 * d, 2 * d)
-            dd = table.shape[-1] ** 2
-            table = c["to_products"] @ table.reshape(p, s_count * count, 2**size, dd)  # in the features' basis
+            grouped = e.index_select(2, c["qubits"]).view(p * s_count * count, size, 8)  # (choice, row, col) flat
+            table = grouped[:, 0]
+            for q in range(1, size):  # the outer product of the qubits' (choice, row, col) entries
+                table = _outer(table, grouped[:, q])
+            # (c_0 i_0 j_0 c_1 i_1 j_1 ...) -> (c_0 c_1 ..., i_0 i_1 ..., j_0 j_1 ...): choices, rows, columns, by one
+            # gather (a many-axis permute copies slowly)
+            dd = 4**size
+            table = table.index_select(-1, c["layout"]).view(p, s_count * count, 2**size, dd)
+            table = c["to_products"] @ table  # in the features' basis
             tables.append(table.permute(1, 2, 0, 3).reshape(s_count * count, 2**size, p * dd))
         return tables
 
@@ -483,6 +507,13 @@ class StatevectorPath:
             per_stage = self._factors(program, rt, angles, self._weight_side(program, rt, sets))
             out.append([StageOp(per_stage[s], rt["perms"][s], rt["signs"][s]) for s in range(program["n_stages"])])
         return out
+
+
+def _choice_layout(size: int) -> np.ndarray:
+    """The gather index from the outer product's order ``(c_0 i_0 j_0 c_1 i_1 j_1 ...)`` to ``(c_0 c_1 ..., i_0 i_1 ...,
+    j_0 j_1 ...)`` (choices, rows, columns of the Kronecker factors)."""
+    order = [3 * q + axis for axis in range(3) for q in range(size)]
+    return np.arange(8**size).reshape([2] * (3 * size)).transpose(order).reshape(-1)
 
 
 def _monomial_map(size: int) -> np.ndarray:

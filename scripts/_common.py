@@ -1,10 +1,9 @@
-"""Helpers shared by the experiment scripts: CSV files that several commands may append to, and resumption."""
+"""Helpers shared by the scripts: CSV files that several commands may append to (resumption), the plotting backend."""
 
 from __future__ import annotations
 
 import csv
 import fcntl
-import json
 import os
 from pathlib import Path
 
@@ -31,22 +30,6 @@ def append_rows(path: Path, rows: list[dict]) -> None:
         if new:
             writer.writeheader()
         writer.writerows(rows)
-
-
-def check_settings(path: Path, settings: dict) -> None:
-    """Record a run's settings in ``path`` (JSON) on the first call; refuse to resume into it with other settings,
-    which would mix runs of two experiments under one name."""
-    if path.exists():
-        saved = json.loads(path.read_text())
-        if saved != settings:
-            changed = sorted(k for k in set(saved) | set(settings) if saved.get(k) != settings.get(k))
-            details = ", ".join(f"{k}: {saved.get(k)!r} there, {settings.get(k)!r} now" for k in changed)
-            raise SystemExit(
-                f"{path.parent} holds runs with other settings ({details}); give a new --out directory or the same "
-                "settings to resume"
-            )
-    else:
-        path.write_text(json.dumps(settings, indent=1, sort_keys=True) + "\n")
 
 
 def read_rows(path: Path) -> list[dict]:

@@ -1,0 +1,196 @@
+"""Experiments as specs on Ray Tune: the rows a grid gives, exact resume after a kill, failures, spec errors, a
+Ray cluster joined by address, the rliable report."""
+
+import csv
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+import yaml
+
+from sb3_bcqq.experiments import SpecError, load_spec, shipped_specs
+from sb3_bcqq.experiments.results import write_report
+from sb3_bcqq.experiments.runner import ExperimentError, run_experiment
+
+SPEC = dict(
+    name="tiny",
+    env="CartPole-v1",
+    datasets=dict(kind="noisy_expert", size=[25], epsilon=0.1, seeds=[0, 1]),
+    agents=dict(
+        vqc=dict(policy="VQCPolicy", learning_rate=0.001, policy_kwargs=dict(angle_scaling="cartpole", vqc_kwargs=dict(n_layers=2))),
+        mlp=dict(policy="MlpPolicy", learning_rate=0.0003, policy_kwargs=dict(net_arch=[4, 4])),
+    ),
+    seeds=[0],
+    steps=400,
+    evaluation=dict(every=100, episodes=2, seed=1000),
+)
+
+
+def write_spec(path, **changes):
+    spec = json.loads(json.dumps(SPEC))
+    spec.update(changes)
+    path.write_text(yaml.safe_dump(spec))
+    return path
+
+
+def rows_of(out):
+    with open(out / "evaluations.csv", newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def kill_session(sid):
+    """Kill every process of a session (a killed driver's Ray head and workers, which share it)."""
+    listing = subprocess.run(["ps", "-eo", "pid=,sid="], capture_output=True, text=True).stdout.split("\n")
+    for line in listing:
+        parts = line.split()
+        if len(parts) == 2 and int(parts[1]) == sid and int(parts[0]) != os.getpid():
+            try:
+                os.kill(int(parts[0]), signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
+
+def test_a_grid_gives_exactly_the_expected_rows_and_a_summary(tmp_path):
+    spec = write_spec(tmp_path / "tiny.yml")
+    summary = run_experiment(spec, tmp_path / "out", workers=2, verbose=0)
+    assert summary.trials == 4 and len(summary.completed) == 4 and not summary.failed
+    rows = rows_of(tmp_path / "out")
+    keys = [(r["agent"], r["dataset_size"], r["dataset_seed"], r["seed"], r["step"]) for r in rows]
+    expected = [(a, "25", str(d), "0", str(s)) for a in ("vqc", "mlp") for d in (0, 1) for s in (100, 200, 300, 400)]
+    assert sorted(keys) == sorted(expected) and len(keys) == len(set(keys)) == 16
+    for column in ("agent", "dataset_size", "dataset_seed", "seed", "step", "mean_return"):
+        assert column in rows[0]
+    text = (tmp_path / "out" / "summary.md").read_text()
+    assert "final IQM [95% CI]" in text and "| vqc | default | 25 | 2 (2 x 1) |" in text and "| mlp | default | 25 | 2 (2 x 1) |" in text
+    records = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert {r["agent"] for r in records} == {"vqc", "mlp"} and all(0 <= r["final_iqm"] <= 500 for r in records)
+    assert (tmp_path / "out" / "learning_curves.png").exists() and (tmp_path / "out" / "performance_profiles.png").exists()
+    assert write_report(tmp_path / "out") == text  # the report is rebuilt identically
+    with pytest.raises(ExperimentError, match="pass --resume to continue it"):
+        run_experiment(spec, tmp_path / "out", workers=1, verbose=0)
+    other = write_spec(tmp_path / "other.yml", steps=500)
+    with pytest.raises(ExperimentError, match="the keys steps differ"):
+        run_experiment(other, tmp_path / "out", workers=1, verbose=0, resume=True)
+    again = run_experiment(spec, tmp_path / "out", workers=1, verbose=0, resume=True)
+    assert again.already_done == 4 and not again.completed and rows_of(tmp_path / "out") == rows
+
+
+@pytest.mark.slow
+def test_a_run_killed_mid_trial_and_resumed_gives_the_uninterrupted_table(tmp_path):
+    spec = write_spec(tmp_path / "tiny.yml", steps=1200, evaluation=dict(every=200, episodes=2, seed=1000),
+                      datasets=dict(kind="noisy_expert", size=[25], epsilon=0.1, seeds=[0]))
+    run_experiment(spec, tmp_path / "straight", workers=1, verbose=0)
+    out = tmp_path / "killed"
+    process = subprocess.Popen([sys.executable, "-m", "sb3_bcqq", "experiment", "run", str(spec), "--out", str(out),
+                                "--workers", "1", "-v", "0"], start_new_session=True, stdout=subprocess.DEVNULL,
+                               stderr=subprocess.DEVNULL)
+    first = out / "trials" / "vqc__default__n25__d0__s0" / "checkpoint" / "state.json"
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline:  # kill after the first trial's second checkpoint, before its end
+            if first.exists() and len(json.loads(first.read_text())["rows"]) >= 2:
+                break
+            time.sleep(0.05)
+        else:
+            pytest.fail("no checkpoint appeared")
+    finally:
+        kill_session(process.pid)
+        process.wait()
+    state = json.loads(first.read_text())
+    assert 2 <= len(state["rows"]) < 6 and not (first.parent.parent / "result.json").exists()
+    resumed = run_experiment(spec, out, workers=1, verbose=0, resume=True)
+    assert not resumed.failed
+    assert rows_of(out) == rows_of(tmp_path / "straight")  # no row lost, none twice, the same values
+    assert (out / "summary.md").read_text() == (tmp_path / "straight" / "summary.md").read_text()
+
+
+def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
+    spec = write_spec(tmp_path / "bad.yml", agents=dict(
+        good=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4])),
+        bad=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4], no_such_option=1)),
+    ), datasets=dict(kind="noisy_expert", size=[25], epsilon=0.1, seeds=[0]), steps=200)
+    summary = run_experiment(spec, tmp_path / "out", workers=2, verbose=0)
+    assert summary.completed == ["good__default__n25__d0__s0"]
+    assert list(summary.failed) == ["bad__default__n25__d0__s0"] and "no_such_option" in summary.failed["bad__default__n25__d0__s0"]
+    with open(tmp_path / "out" / "failures.csv", newline="") as fh:
+        assert [r["trial"] for r in csv.DictReader(fh)] == ["bad__default__n25__d0__s0"]
+    assert {r["agent"] for r in rows_of(tmp_path / "out")} == {"good"}
+    assert "Failed trials" in (tmp_path / "out" / "summary.md").read_text()
+
+
+def test_spec_errors_name_the_file_and_the_key(tmp_path):
+    cases = [
+        (dict(steps=0), "'steps' must be a positive integer"),
+        (dict(colour="red"), "'colour' is not a spec key"),
+        (dict(datasets=dict(kind="expert", size=[25])), "'datasets.kind' must be one of"),
+        (dict(datasets=dict(kind="random")), "'datasets.size' is required"),
+        (dict(agents=dict(a=dict(policy="CnnPolicy"))), "'agents.a.policy' must be MlpPolicy or VQCPolicy"),
+        (dict(agents=dict(a=dict(policy="MlpPolicy", learnin_rate=0.1))), "'agents.a.learnin_rate' is not a BCQQ argument"),
+        (dict(evaluation=dict(every=0)), "'evaluation.every' must be a positive integer"),
+        (dict(early_stopping=dict(rule="never")), "'early_stopping.rule' must be one of"),
+        (dict(search=dict(grid=dict(learning_rate=[]))), "'search.grid.learning_rate' must be a non-empty list"),
+        (dict(datasets=dict(kind="file", path="missing.npz")), "'datasets.path' names"),
+        (dict(seeds="zero"), "'seeds' must be an integer or a list of integers"),
+    ]
+    for changes, message in cases:
+        path = write_spec(tmp_path / "spec.yml", **changes)
+        with pytest.raises(SpecError, match=message) as err:
+            load_spec(path)
+        assert str(path) in str(err.value)
+    missing = tmp_path / "missing.yml"
+    missing.write_text(yaml.safe_dump({k: v for k, v in SPEC.items() if k != "env"}))
+    with pytest.raises(SpecError, match="'env' is required"):
+        load_spec(missing)
+
+
+def test_the_shipped_specs_load_and_expand():
+    names = shipped_specs()
+    assert {"noisy-expert", "noisy-expert-tuning", "random-buffers", "reproduction-study"} <= set(names)
+    for name in names:
+        spec = load_spec(name)
+        assert spec.trials()
+    noisy = load_spec("noisy-expert")
+    trials = noisy.trials()
+    vqc = {(t.dataset["size"], t.dataset["seed"], t.seed) for t in trials if t.agent == "vqc"}
+    assert len(vqc) == 3 * 10 * 3  # three sizes, 10 datasets, 3 seeds
+    tuning = {t.dataset["seed"] for t in load_spec("noisy-expert-tuning").trials()}
+    assert not tuning & {t.dataset["seed"] for t in trials}  # settings chosen on other datasets than reported on
+    table = load_spec("random-buffers").trials()
+    assert {(t.dataset["size"], len({u.dataset["seed"] for u in table if u.dataset["size"] == t.dataset["size"]})) for t in table} == {
+        (100, 5), (10_000, 5), (1_000_000, 3)}
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_joining_a_ray_cluster_by_address(tmp_path):
+    """``ray start --head`` on this machine, the experiment joins it with --address, the cluster is stopped after."""
+    port = _free_port()
+    head = subprocess.Popen(
+        [os.path.join(os.path.dirname(sys.executable), "ray"), "start", "--head", f"--port={port}", "--num-cpus=2",
+         "--include-dashboard=false", "--block"],
+        start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )
+    try:
+        spec = write_spec(tmp_path / "tiny.yml", agents=dict(mlp=SPEC["agents"]["mlp"]), steps=200)
+        for _ in range(60):
+            out = subprocess.run([sys.executable, "-m", "sb3_bcqq", "experiment", "run", str(spec), "--out", str(tmp_path / "out"),
+                                  "--address", f"127.0.0.1:{port}", "-v", "0"], capture_output=True, text=True, check=False)
+            if out.returncode == 0 or "Failed to connect" not in out.stderr + out.stdout:
+                break
+            time.sleep(1)  # the head is still starting
+        assert out.returncode == 0, out.stderr[-2000:]
+        assert "2 trials run, 0 were done, 0 failed" in out.stdout
+        assert len(rows_of(tmp_path / "out")) == 4
+    finally:
+        kill_session(head.pid)
+        head.wait()

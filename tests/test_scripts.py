@@ -1,0 +1,65 @@
+"""The scripts that are not experiment grids, end to end on tiny budgets; they read models from experiment runs."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sb3_bcqq.experiments.spec import validate
+from sb3_bcqq.experiments.trial import run_trial
+
+SCRIPTS = Path(__file__).parent.parent / "scripts"
+
+
+def run(script, *args, ok=True):
+    """stdout of a successful run, or (``ok=False``) stderr of a run that must fail."""
+    out = subprocess.run([sys.executable, str(SCRIPTS / script), *map(str, args)], capture_output=True, text=True, check=False)
+    assert (out.returncode == 0) is ok, out.stderr[-2000:]
+    return out.stdout if ok else out.stderr
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory):
+    """An experiment folder with two complete trials, run in this process (no Ray needed)."""
+    out = tmp_path_factory.mktemp("experiment")
+    spec = validate(
+        dict(
+            name="tiny",
+            env="CartPole-v1",
+            datasets=dict(kind="random", size=[40], seeds=[0]),
+            agents=dict(vqc=dict(policy="VQCPolicy", policy_kwargs=dict(vqc_kwargs=dict(n_layers=2))),
+                        mlp5=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[5, 5]))),
+            seeds=[0],
+            steps=60,
+            evaluation=dict(every=30, episodes=2),
+        )
+    )
+    (out / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()]))
+    for trial in spec.trials():
+        run_trial(trial, out)
+    return out
+
+
+def test_globality_test_reads_the_runs_of_an_experiment(experiment, tmp_path):
+    text = run("globality_test.py", "--experiment", experiment, "--out", tmp_path, "--cap", 1000)
+    assert "| vqc | 4e+01 | 1 |" in text and "| mlp5 | 4e+01 | 1 |" in text and "reached the cap" in text
+    assert len((tmp_path / "globality.csv").read_text().splitlines()) == 3
+    again = run("globality_test.py", "--experiment", experiment, "--out", tmp_path, "--cap", 1000)
+    assert "episode seed" not in again and len((tmp_path / "globality.csv").read_text().splitlines()) == 3  # resumed
+    (tmp_path / "empty" / "trials").mkdir(parents=True)
+    assert "No complete trial" in run("globality_test.py", "--experiment", tmp_path / "empty", "--out", tmp_path, ok=False)
+
+
+def test_diagnosis_of_trained_models(experiment, tmp_path):
+    models = sorted(experiment.glob("trials/*/checkpoint/model.zip"))
+    buffer = next(experiment.glob("datasets/*.npz"))
+    text = run("diagnose_models.py", *models, "--buffer", buffer)
+    assert text.count("| buffer |") == 2 and text.count("| expert-visited |") == 2
+
+
+def test_effective_dimension_script(tmp_path):
+    text = run("effective_dimension.py", "--out", tmp_path, "--states", 20, "--sets", 3)
+    assert "| VQC cyclic | 42 |" in text and "| MLP 4-4-4-2 | 50 |" in text
+    assert (tmp_path / "effective_dimension.csv").exists()
