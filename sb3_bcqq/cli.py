@@ -9,6 +9,7 @@ import ast
 import pathlib
 import sys
 import time
+from dataclasses import dataclass
 from typing import Any, NoReturn
 
 import numpy as np
@@ -48,8 +49,10 @@ def parse_value(text: str) -> Any:
 def _named_classes(value: Any) -> Any:
     """Activation and optimizer names (from YAML) as classes, inside nested settings."""
     if isinstance(value, dict):
-        return {k: (parse_value(v) if k in ("activation_fn", "optimizer_class") and isinstance(v, str) else _named_classes(v))
-                for k, v in value.items()}
+        return {
+            k: (parse_value(v) if k in ("activation_fn", "optimizer_class") and isinstance(v, str) else _named_classes(v))
+            for k, v in value.items()
+        }
     return value
 
 
@@ -152,8 +155,10 @@ def cmd_collect(args: argparse.Namespace) -> None:
     env = gym.make(args.env)
     policy = _behaviour(args.policy, args.algo, args.env)
     if hasattr(policy, "observation_space") and policy.observation_space.shape != env.observation_space.shape:
-        raise CliError(f"the model acts on observations of shape {policy.observation_space.shape}, {args.env} has "
-                       f"{env.observation_space.shape}: collect in the env it was trained on")
+        raise CliError(
+            f"the model acts on observations of shape {policy.observation_space.shape}, {args.env} has "
+            f"{env.observation_space.shape}: collect in the env it was trained on"
+        )
     buffer = collect_transitions(env, args.n, policy, args.epsilon, args.seed)
     out = args.out
     if out.startswith("minari:"):
@@ -187,13 +192,19 @@ def training_settings(args: argparse.Namespace, env_id: str | None) -> tuple[str
 
 
 def cmd_train(args: argparse.Namespace) -> None:
-    from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback, StopTrainingOnRewardThreshold
+    from stable_baselines3.common.callbacks import (
+        BaseCallback,
+        CheckpointCallback,
+        EvalCallback,
+        StopTrainingOnRewardThreshold,
+    )
 
     from sb3_bcqq.bcqq.bcqq import BCQQ
     from sb3_bcqq.data import check_matching_spaces, npz_env_id
+    from sb3_bcqq.data.buffers import env_id_of
 
     buffer = load_data(args.data, args.n_actions)
-    env_id = args.env or getattr(buffer, "env_id", None)
+    env_id = args.env or env_id_of(buffer)
     if env_id is None and str(args.data).endswith(".npz"):
         env_id = npz_env_id(args.data)
     policy, settings = training_settings(args, env_id)
@@ -211,7 +222,7 @@ def cmd_train(args: argparse.Namespace) -> None:
         device=args.device,
         **settings,
     )
-    callbacks = []
+    callbacks: list[BaseCallback] = []
     if args.eval_freq or args.stop_at is not None or args.eval_env:
         import gymnasium as gym
         from stable_baselines3.common.monitor import Monitor
@@ -258,7 +269,9 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     if env_id is None:
         raise CliError(f"{path} records no environment (it was trained without one): pass --env ID")
     if args.env and recorded and args.env != recorded:
-        raise CliError(f"{path} was trained on data of {recorded}, not {args.env}; evaluate it on {recorded} (leave out --env)")
+        raise CliError(
+            f"{path} was trained on data of {recorded}, not {args.env}; evaluate it on {recorded} (leave out --env)"
+        )
     if args.episodes < 1:
         raise CliError(f"--episodes must be >= 1, got {args.episodes}")
     returns = evaluate_seeded(model, env_id, args.episodes, args.seed)
@@ -269,7 +282,20 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ demo
-DEMO = dict(env="CartPole-v1", n=50, epsilon=0.1, data_seed=0, seed=0, eval_seed=10_000, episodes=10)
+@dataclass(frozen=True)
+class DemoSettings:
+    """The demo's data and evaluation (the trained agents are in :func:`cmd_demo`)."""
+
+    env: str = "CartPole-v1"
+    n: int = 50
+    epsilon: float = 0.1
+    data_seed: int = 0
+    seed: int = 0
+    eval_seed: int = 10_000
+    episodes: int = 10
+
+
+DEMO = DemoSettings()
 
 
 def cmd_demo(args: argparse.Namespace) -> None:
@@ -280,11 +306,13 @@ def cmd_demo(args: argparse.Namespace) -> None:
     from sb3_bcqq.evaluation import evaluate_seeded
 
     d = DEMO
-    print(f"1/3 collecting {d['n']} transitions of the CartPole expert with epsilon {d['epsilon']} (dataset seed {d['data_seed']})")
-    buffer = noisy_expert_transitions(d["n"], epsilon=d["epsilon"], seed=d["data_seed"])
-    agents = {
+    print(f"1/3 collecting {d.n} transitions of the CartPole expert (epsilon {d.epsilon}, data seed {d.data_seed})")
+    buffer = noisy_expert_transitions(d.n, epsilon=d.epsilon, seed=d.data_seed)
+    agents: dict[str, dict[str, Any]] = {
         "BCQQ VQCPolicy (cyclic DRU)": dict(
-            policy="VQCPolicy", learning_rate=1e-3, policy_kwargs=dict(angle_scaling="cartpole", optimizer_kwargs=dict(amsgrad=True))
+            policy="VQCPolicy",
+            learning_rate=1e-3,
+            policy_kwargs=dict(angle_scaling="cartpole", optimizer_kwargs=dict(amsgrad=True)),
         ),
         "BCQQ MlpPolicy 4x4": dict(
             policy="MlpPolicy", learning_rate=3e-4, policy_kwargs=dict(net_arch=[4, 4], optimizer_kwargs=dict(amsgrad=True))
@@ -295,17 +323,17 @@ def cmd_demo(args: argparse.Namespace) -> None:
         settings = dict(settings)
         print(f"{i}/3 training {label} for {args.steps} gradient steps", flush=True)
         start = time.perf_counter()
-        model = BCQQ(settings.pop("policy"), None, replay_buffer=buffer, seed=d["seed"], device="cpu", **settings)
+        model = BCQQ(settings.pop("policy"), None, replay_buffer=buffer, seed=d.seed, device="cpu", **settings)
         model.learn(args.steps, progress_bar=args.progress)
         seconds = time.perf_counter() - start
-        returns = evaluate_seeded(model, d["env"], d["episodes"], seed=d["eval_seed"])
-        params = sum(p.numel() for p in model.q_net.parameters()), sum(p.numel() for p in model.generator.parameters())
-        rows.append((label, f"{params[0]}+{params[1]}", returns, seconds))
+        returns = evaluate_seeded(model, d.env, d.episodes, seed=d.eval_seed)
+        counts = sum(p.numel() for p in model.q_net.parameters()), sum(p.numel() for p in model.generator.parameters())
+        rows.append((label, f"{counts[0]}+{counts[1]}", returns, seconds))
         if i == 2:
             model.save(args.out)
     rng = np.random.default_rng(0)
-    random_returns = evaluate_seeded(lambda o: int(rng.integers(2)), d["env"], d["episodes"], seed=d["eval_seed"])
-    print(f"\nevaluation: {d['episodes']} episodes, reset seeds {d['eval_seed']}..{d['eval_seed'] + d['episodes'] - 1}\n")
+    random_returns = evaluate_seeded(lambda o: int(rng.integers(2)), d.env, d.episodes, seed=d.eval_seed)
+    print(f"\nevaluation: {d.episodes} episodes, reset seeds {d.eval_seed}..{d.eval_seed + d.episodes - 1}\n")
     print("| agent | parameters | mean return | min | max | training time |")
     print("|---|---|---|---|---|---|")
     print(f"| random policy | - | {random_returns.mean():.1f} | {random_returns.min():.0f} | {random_returns.max():.0f} | - |")
@@ -334,7 +362,9 @@ def cmd_experiment(args: argparse.Namespace) -> None:
         raise CliError("experiment run needs --out DIR (the folder of the run's checkpoints and results)")
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers must be >= 1, got {args.workers}")
-    summary = run_experiment(args.target, args.out, workers=args.workers, address=args.address, resume=args.resume, verbose=args.verbose)
+    summary = run_experiment(
+        args.target, args.out, workers=args.workers, address=args.address, resume=args.resume, verbose=args.verbose
+    )
     print(
         f"{len(summary.completed)} trials run, {summary.already_done} were done, {len(summary.failed)} failed "
         f"({summary.wall_s:.0f} s); results in {summary.out}"
@@ -354,7 +384,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("collect", help="collect a dataset with a behaviour policy")
     p.add_argument("--env", default="CartPole-v1", help="gymnasium id")
     p.add_argument("--n", type=int, default=1000, help="number of transitions")
-    p.add_argument("--policy", default="random", help="'random', 'expert' (CartPole-v1) or a saved SB3 / sb3-contrib model .zip")
+    p.add_argument(
+        "--policy", default="random", help="'random', 'expert' (CartPole-v1) or a saved SB3 / sb3-contrib model .zip"
+    )
     p.add_argument("--algo", default=None, help="the algorithm of --policy (default: read from the zip), e.g. dqn, ppo, qrdqn")
     p.add_argument("--epsilon", type=float, default=0.0, help="probability of a uniformly random action")
     p.add_argument("--seed", type=int, default=0)
@@ -365,8 +397,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True, help="FILE.npz, FILE.pkl, FILE.h5 (d3rlpy), minari:ID or a Minari dataset folder")
     p.add_argument("--policy", default="VQCPolicy", choices=["MlpPolicy", "VQCPolicy"])
     p.add_argument("--steps", type=int, default=None, help="gradient steps (default 10,000)")
-    p.add_argument("--hyperparams", nargs="+", default=[], metavar="KEY:VALUE",
-                   help="BCQQ and policy options, e.g. batch_size:64 gamma:0.95 policy_kwargs.net_arch:[64,64]")
+    p.add_argument(
+        "--hyperparams",
+        nargs="+",
+        default=[],
+        metavar="KEY:VALUE",
+        help="BCQQ and policy options, e.g. batch_size:64 gamma:0.95 policy_kwargs.net_arch:[64,64]",
+    )
     p.add_argument("--conf-file", default=None, help="a YAML file of the same options (rl-zoo's layout works too)")
     p.add_argument("--env", default=None, help="the env id to record with the model (default: the data's)")
     p.add_argument("--n-actions", type=int, default=None, help="number of actions, for data that does not record it")
@@ -391,7 +428,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i")
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("demo", help="the main job in about 3 minutes: the VQC against a 4x4 MLP on 50 noisy-expert transitions")
+    p = sub.add_parser(
+        "demo", help="the main job in about 3 minutes: the VQC against a 4x4 MLP on 50 noisy-expert transitions"
+    )
     p.add_argument("--steps", type=int, default=20_000, help="gradient steps per agent")
     p.add_argument("--out", default="bcqq_demo.zip")
     p.add_argument("--progress", action="store_true")
@@ -399,7 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("experiment", help="run an experiment spec on Ray Tune, or rebuild its report")
     p.add_argument("action", choices=["run", "report", "list"])
-    p.add_argument("target", nargs="?", default=None, help="run: a spec file or a shipped spec's name; report: the run's folder")
+    p.add_argument(
+        "target", nargs="?", default=None, help="run: a spec file or a shipped spec's name; report: the run's folder"
+    )
     p.add_argument("--out", default=None, help="the run's folder")
     p.add_argument("--workers", type=int, default=None, help="trials at a time on a local Ray (default: the CPU count)")
     p.add_argument("--address", default=None, help="join a Ray cluster (auto, HOST:PORT) instead of a local Ray")

@@ -35,7 +35,7 @@ def evaluate_seeded(
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     act = action_function(model, batched=True)
     if isinstance(env, str):
-        kwargs = dict(max_episode_steps=max_episode_steps) if max_episode_steps else {}
+        kwargs: dict[str, Any] = dict(max_episode_steps=max_episode_steps) if max_episode_steps else {}
         envs = [gym.make(env, **kwargs) for _ in range(n_episodes)]
         try:
             return _run_side_by_side(envs, act, seed)
@@ -62,7 +62,9 @@ def _run_side_by_side(envs: list[gym.Env], act, seed: int) -> np.ndarray:
     return returns
 
 
-def run_until_failure(model: Any, env: str | gym.Env = "CartPole-v1", seed: int = 0, max_return: float = 100_000.0):
+def run_until_failure(
+    model: Any, env: str | gym.Env = "CartPole-v1", seed: int = 0, max_return: float = 100_000.0
+) -> tuple[float, int, bool]:
     """The paper's globality test: one episode with the time limit lifted, until the episode terminates (the pole
     falls) or the return reaches ``max_return``. Returns ``(return, steps, terminated)``.
 
@@ -73,19 +75,19 @@ def run_until_failure(model: Any, env: str | gym.Env = "CartPole-v1", seed: int 
     :param max_return: cap of the return
     """
     own = isinstance(env, str)
-    if own:
-        env = gym.make(env).unwrapped  # no TimeLimit: a 500-step truncation would end the test early
+    # an id is made without its TimeLimit: a 500-step truncation would end the test early
+    environment: gym.Env = gym.make(env).unwrapped if isinstance(env, str) else env
     act = action_function(model)
     total, steps, terminated = 0.0, 0, False
     try:
-        obs, _ = env.reset(seed=seed)
+        obs, _ = environment.reset(seed=seed)
         while total < max_return:
-            obs, reward, terminated, truncated, _ = env.step(act(obs))
+            obs, reward, terminated, truncated, _ = environment.step(act(obs))
             total += float(reward)
             steps += 1
             if terminated or truncated:
                 break
     finally:
         if own:
-            env.close()
+            environment.close()
     return total, steps, bool(terminated)

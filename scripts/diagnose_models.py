@@ -18,8 +18,8 @@ import numpy as np
 import torch as th
 
 from sb3_bcqq import BCQQ, CartPoleExpert, collect_transitions, load_npz
-from sb3_bcqq.data import buffer_arrays
 from sb3_bcqq.bcqq.losses import allowed_actions
+from sb3_bcqq.data import buffer_arrays
 
 
 def main() -> None:

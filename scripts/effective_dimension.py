@@ -24,8 +24,8 @@ from _common import pyplot
 
 from sb3_bcqq import collect_transitions
 from sb3_bcqq.analysis import effective_dimension, fisher_information, fisher_spectrum, sample_parameters
-from sb3_bcqq.data import buffer_arrays
 from sb3_bcqq.bcqq.networks import MlpNetwork, VQCNetwork
+from sb3_bcqq.data import buffer_arrays
 
 SIZES = [5_000, 10_000, 20_000, 50_000, 100_000, 200_000, 500_000, 1_000_000]
 

@@ -25,8 +25,7 @@ from pathlib import Path
 import torch as th
 from _common import append_rows, pyplot, read_rows
 
-from sb3_bcqq import BCQQ
-from sb3_bcqq import evaluate_seeded, set_estimates
+from sb3_bcqq import BCQQ, evaluate_seeded, set_estimates
 
 PAPER = "paper (Fig. 7): noisy simulator peaks at 128 shots; hardware about 90 without mitigation, 495 with ZNE at 1024 shots"
 

@@ -44,8 +44,14 @@ def test_next_observations_from_the_episode_order():
     data = buffer_arrays(collect_transitions(gym.make("CartPole-v1", max_episode_steps=8), 30, seed=1))
     assert data["truncated"].any() and data["terminated"].any() is not None
     with pytest.warns(UserWarning, match=r"rows have no known next observation .truncated, or the last row. and are left out"):
-        derived = from_arrays(data["obs"], data["action"], data["reward"], terminated=data["terminated"],
-                              truncated=data["truncated"], n_actions=2)
+        derived = from_arrays(
+            data["obs"],
+            data["action"],
+            data["reward"],
+            terminated=data["terminated"],
+            truncated=data["truncated"],
+            n_actions=2,
+        )
     out = buffer_arrays(derived)
     keep = data["terminated"] | ~(data["truncated"] | (np.arange(30) == 29))
     np.testing.assert_array_equal(out["obs"], data["obs"][keep])
@@ -97,6 +103,7 @@ def test_npz_round_trip_and_the_action_count_rule(tmp_path):
 
 def test_a_minari_dataset_made_by_its_data_collector_trains(minari_store):
     import minari
+
     env = minari.DataCollector(gym.make("CartPole-v1"))
     env.reset(seed=0)
     for _ in range(4):
@@ -149,7 +156,7 @@ def _expected_d3rlpy_transitions():
 
 
 def test_a_d3rlpy_dump_file_trains_without_d3rlpy():
-    src, rows = _expected_d3rlpy_transitions()
+    _src, rows = _expected_d3rlpy_transitions()
     with pytest.warns(UserWarning, match="end without termination"):
         buffer = from_d3rlpy(DATA / "d3rlpy_cartpole.h5", n_actions=2)
     data = buffer_arrays(buffer)
@@ -167,7 +174,7 @@ def test_a_d3rlpy_dump_file_trains_without_d3rlpy():
 def test_a_d3rlpy_dataset_object_is_read_through_its_episodes():
     """d3rlpy's ``MDPDataset`` API (``episodes`` with ``observations``, ``actions``, ``rewards``, ``terminated``;
     ``dataset_info.action_size``), rebuilt from the fixture's source arrays, as d3rlpy's EpisodeGenerator cuts them."""
-    src, rows = _expected_d3rlpy_transitions()
+    src, _rows = _expected_d3rlpy_transitions()
     ends = np.flatnonzero((src["terminals"] + src["timeouts"]) > 0)
     episodes, start = [], 0
     for end in ends:

@@ -107,7 +107,11 @@ def test_callbacks(cartpole_buffer, tmp_path):
     every = EveryNTimesteps(n_steps=25, callback=CheckpointCallback(save_freq=1, save_path=str(tmp_path / "every")))
     model.learn(60, callback=[checkpoint, every, ConvertCallback(on_step)], progress_bar=True)
     assert len(calls) == 60 == model.num_timesteps == checkpoint.n_calls
-    assert sorted(p.name for p in tmp_path.glob("bcqq_*.zip")) == ["bcqq_20_steps.zip", "bcqq_40_steps.zip", "bcqq_60_steps.zip"]
+    assert sorted(p.name for p in tmp_path.glob("bcqq_*.zip")) == [
+        "bcqq_20_steps.zip",
+        "bcqq_40_steps.zip",
+        "bcqq_60_steps.zip",
+    ]
     assert len(list((tmp_path / "every").glob("*.zip"))) == 2
 
 

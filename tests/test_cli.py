@@ -20,10 +20,38 @@ def run_cli(*args, ok=True):
 def test_collect_from_a_dqn_zip_train_with_hyperparams_and_evaluate_without_env(tmp_path, capsys):
     DQN("MlpPolicy", "Acrobot-v1", learning_starts=0, buffer_size=500, seed=0).learn(100).save(tmp_path / "dqn.zip")
     data, model = tmp_path / "acrobot.npz", tmp_path / "model.zip"
-    main(["collect", "--env", "Acrobot-v1", "--policy", str(tmp_path / "dqn.zip"), "--n", "200", "--epsilon", "0.2",
-          "--out", str(data)])
-    main(["train", "--data", str(data), "--steps", "30", "--policy", "MlpPolicy", "--hyperparams", "batch_size:64",
-          "gamma:0.95", "policy_kwargs:{'net_arch': [16]}", "--out", str(model)])
+    main(
+        [
+            "collect",
+            "--env",
+            "Acrobot-v1",
+            "--policy",
+            str(tmp_path / "dqn.zip"),
+            "--n",
+            "200",
+            "--epsilon",
+            "0.2",
+            "--out",
+            str(data),
+        ]
+    )
+    main(
+        [
+            "train",
+            "--data",
+            str(data),
+            "--steps",
+            "30",
+            "--policy",
+            "MlpPolicy",
+            "--hyperparams",
+            "batch_size:64",
+            "gamma:0.95",
+            "policy_kwargs:{'net_arch': [16]}",
+            "--out",
+            str(model),
+        ]
+    )
     trained = BCQQ.load(model)
     assert (trained.batch_size, trained.gamma, trained.policy.net_arch) == (64, 0.95, [16])
     assert trained.env_id == "Acrobot-v1" and trained.action_space.n == 3
@@ -54,25 +82,54 @@ def test_the_cli_defaults_are_the_apis(tmp_path):
 
 def test_train_options_eval_stop_checkpoints_tensorboard_and_conf_file(tmp_path, capsys):
     main(["collect", "--n", "200", "--policy", "expert", "--epsilon", "0.1", "--out", str(tmp_path / "d.npz")])
-    (tmp_path / "conf.yml").write_text("CartPole-v1:\n  learning_rate: 0.001\n  policy_kwargs: {net_arch: [8], activation_fn: Tanh}\n")
-    main([
-        "train", "--data", str(tmp_path / "d.npz"), "--policy", "MlpPolicy", "--steps", "60", "--conf-file",
-        str(tmp_path / "conf.yml"), "--hyperparams", "tau:0.01", "--eval-freq", "20", "--eval-episodes", "2",
-        "--stop-at", "0", "--save-freq", "10", "--tensorboard-log", str(tmp_path / "tb"), "--seed", "3",
-        "--out", str(tmp_path / "run" / "model.zip"),
-    ])
+    (tmp_path / "conf.yml").write_text(
+        "CartPole-v1:\n  learning_rate: 0.001\n  policy_kwargs: {net_arch: [8], activation_fn: Tanh}\n"
+    )
+    main(
+        [
+            "train",
+            "--data",
+            str(tmp_path / "d.npz"),
+            "--policy",
+            "MlpPolicy",
+            "--steps",
+            "60",
+            "--conf-file",
+            str(tmp_path / "conf.yml"),
+            "--hyperparams",
+            "tau:0.01",
+            "--eval-freq",
+            "20",
+            "--eval-episodes",
+            "2",
+            "--stop-at",
+            "0",
+            "--save-freq",
+            "10",
+            "--tensorboard-log",
+            str(tmp_path / "tb"),
+            "--seed",
+            "3",
+            "--out",
+            str(tmp_path / "run" / "model.zip"),
+        ]
+    )
     model = BCQQ.load(tmp_path / "run" / "model.zip")
     assert model.num_timesteps == 20  # the first evaluation beats --stop-at 0
     assert model.learning_rate == 0.001 and model.tau == 0.01 and model.seed == 3
     assert model.policy.activation_fn.__name__ == "Tanh"
-    assert sorted(p.name for p in (tmp_path / "run" / "model_checkpoints").iterdir()) == ["bcqq_10_steps.zip", "bcqq_20_steps.zip"]
+    assert sorted(p.name for p in (tmp_path / "run" / "model_checkpoints").iterdir()) == [
+        "bcqq_10_steps.zip",
+        "bcqq_20_steps.zip",
+    ]
     assert (tmp_path / "run" / "eval" / "evaluations.npz").exists() and list((tmp_path / "tb").iterdir())
     assert "trained 20 gradient steps" in capsys.readouterr().out
 
 
 def test_hyperparameter_values_are_python_literals_or_names():
-    parsed = parse_hyperparams(["gamma:0.95", "loss:huber", "policy_kwargs.net_arch:[64, 64]", "policy_kwargs.activation_fn:Tanh",
-                                "fast_paths:False"])
+    parsed = parse_hyperparams(
+        ["gamma:0.95", "loss:huber", "policy_kwargs.net_arch:[64, 64]", "policy_kwargs.activation_fn:Tanh", "fast_paths:False"]
+    )
     assert parsed["gamma"] == 0.95 and parsed["loss"] == "huber" and parsed["fast_paths"] is False
     assert parsed["policy_kwargs"]["net_arch"] == [64, 64] and parsed["policy_kwargs"]["activation_fn"].__name__ == "Tanh"
 
@@ -98,7 +155,9 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
 
 def test_out_without_suffix_reports_the_file_written_and_evaluate_refuses_another_env(tmp_path):
     run_cli("collect", "--env", "Acrobot-v1", "--n", "30", "--out", tmp_path / "a.npz")
-    out, _ = run_cli("train", "--data", tmp_path / "a.npz", "--steps", "3", "--policy", "MlpPolicy", "--out", tmp_path / "noext")
+    out, _ = run_cli(
+        "train", "--data", tmp_path / "a.npz", "--steps", "3", "--policy", "MlpPolicy", "--out", tmp_path / "noext"
+    )
     assert f"saved the model to {tmp_path / 'noext.zip'}" in out and (tmp_path / "noext.zip").exists()
     _, err = run_cli("evaluate", "--model", tmp_path / "noext.zip", "--env", "CartPole-v1", ok=False)
     assert "was trained on data of Acrobot-v1, not CartPole-v1" in err and err.count("\n") == 1

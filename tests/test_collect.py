@@ -4,7 +4,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from sb3_bcqq import BCQQ, CartPoleExpert, collect_transitions, load_npz, save_npz
+from sb3_bcqq import BCQQ, CartPoleExpert, collect_transitions
 from sb3_bcqq.data import buffer_arrays, n_transitions
 from sb3_bcqq.evaluation import evaluate_seeded
 

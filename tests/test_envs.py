@@ -36,13 +36,20 @@ def test_fewer_qubits_than_features_upload_every_feature():
     cyclic = BCQQ("VQCPolicy", None, replay_buffer=buffer, seed=0, policy_kwargs=dict(vqc_kwargs=dict(n_qubits=4)))
     fmap = cyclic.policy.q_net.vqc.circuit.feature_map()
     assert {f for layer in fmap for f in layer.values()} == set(range(8))
-    linear = BCQQ("VQCPolicy", None, replay_buffer=buffer, seed=0, policy_kwargs=dict(vqc_kwargs=dict(n_qubits=4), input_map="linear"))
+    linear = BCQQ(
+        "VQCPolicy", None, replay_buffer=buffer, seed=0, policy_kwargs=dict(vqc_kwargs=dict(n_qubits=4), input_map="linear")
+    )
     assert linear.policy.angles(buffer.observations[:5, 0]).shape == (5, 4)
     before = linear.policy.q_net.input_map.weight.detach().clone()
     linear.learn(10)
     assert not th.equal(before, linear.policy.q_net.input_map.weight)  # the input map trains with the circuit
     with pytest.raises(ValueError, match="input_map='linear' is trained through the circuit's input gradient"):
-        BCQQ("VQCPolicy", None, replay_buffer=buffer, policy_kwargs=dict(input_map="linear", vqc_kwargs=dict(gradient_method="spsa")))
+        BCQQ(
+            "VQCPolicy",
+            None,
+            replay_buffer=buffer,
+            policy_kwargs=dict(input_map="linear", vqc_kwargs=dict(gradient_method="spsa")),
+        )
 
 
 def test_five_actions_on_two_features_train():

@@ -22,7 +22,9 @@ SPEC = dict(
     env="CartPole-v1",
     datasets=dict(kind="noisy_expert", size=[25], epsilon=0.1, seeds=[0, 1]),
     agents=dict(
-        vqc=dict(policy="VQCPolicy", learning_rate=0.001, policy_kwargs=dict(angle_scaling="cartpole", vqc_kwargs=dict(n_layers=2))),
+        vqc=dict(
+            policy="VQCPolicy", learning_rate=0.001, policy_kwargs=dict(angle_scaling="cartpole", vqc_kwargs=dict(n_layers=2))
+        ),
         mlp=dict(policy="MlpPolicy", learning_rate=0.0003, policy_kwargs=dict(net_arch=[4, 4])),
     ),
     seeds=[0],
@@ -66,7 +68,11 @@ def test_a_grid_gives_exactly_the_expected_rows_and_a_summary(tmp_path):
     for column in ("agent", "dataset_size", "dataset_seed", "seed", "step", "mean_return"):
         assert column in rows[0]
     text = (tmp_path / "out" / "summary.md").read_text()
-    assert "final IQM [95% CI]" in text and "| vqc | default | 25 | 2 (2 x 1) |" in text and "| mlp | default | 25 | 2 (2 x 1) |" in text
+    assert (
+        "final IQM [95% CI]" in text
+        and "| vqc | default | 25 | 2 (2 x 1) |" in text
+        and "| mlp | default | 25 | 2 (2 x 1) |" in text
+    )
     records = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert {r["agent"] for r in records} == {"vqc", "mlp"} and all(0 <= r["final_iqm"] <= 500 for r in records)
     assert (tmp_path / "out" / "learning_curves.png").exists() and (tmp_path / "out" / "performance_profiles.png").exists()
@@ -82,13 +88,20 @@ def test_a_grid_gives_exactly_the_expected_rows_and_a_summary(tmp_path):
 
 @pytest.mark.slow
 def test_a_run_killed_mid_trial_and_resumed_gives_the_uninterrupted_table(tmp_path):
-    spec = write_spec(tmp_path / "tiny.yml", steps=1200, evaluation=dict(every=200, episodes=2, seed=1000),
-                      datasets=dict(kind="noisy_expert", size=[25], epsilon=0.1, seeds=[0]))
+    spec = write_spec(
+        tmp_path / "tiny.yml",
+        steps=1200,
+        evaluation=dict(every=200, episodes=2, seed=1000),
+        datasets=dict(kind="noisy_expert", size=[25], epsilon=0.1, seeds=[0]),
+    )
     run_experiment(spec, tmp_path / "straight", workers=1, verbose=0)
     out = tmp_path / "killed"
-    process = subprocess.Popen([sys.executable, "-m", "sb3_bcqq", "experiment", "run", str(spec), "--out", str(out),
-                                "--workers", "1", "-v", "0"], start_new_session=True, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        [sys.executable, "-m", "sb3_bcqq", "experiment", "run", str(spec), "--out", str(out), "--workers", "1", "-v", "0"],
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     first = out / "trials" / "vqc__default__n25__d0__s0" / "checkpoint" / "state.json"
     try:
         deadline = time.time() + 300
@@ -110,13 +123,21 @@ def test_a_run_killed_mid_trial_and_resumed_gives_the_uninterrupted_table(tmp_pa
 
 
 def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
-    spec = write_spec(tmp_path / "bad.yml", agents=dict(
-        good=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4])),
-        bad=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4], no_such_option=1)),
-    ), datasets=dict(kind="noisy_expert", size=[25], epsilon=0.1, seeds=[0]), steps=200)
+    spec = write_spec(
+        tmp_path / "bad.yml",
+        agents=dict(
+            good=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4])),
+            bad=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4], no_such_option=1)),
+        ),
+        datasets=dict(kind="noisy_expert", size=[25], epsilon=0.1, seeds=[0]),
+        steps=200,
+    )
     summary = run_experiment(spec, tmp_path / "out", workers=2, verbose=0)
     assert summary.completed == ["good__default__n25__d0__s0"]
-    assert list(summary.failed) == ["bad__default__n25__d0__s0"] and "no_such_option" in summary.failed["bad__default__n25__d0__s0"]
+    assert (
+        list(summary.failed) == ["bad__default__n25__d0__s0"]
+        and "no_such_option" in summary.failed["bad__default__n25__d0__s0"]
+    )
     with open(tmp_path / "out" / "failures.csv", newline="") as fh:
         assert [r["trial"] for r in csv.DictReader(fh)] == ["bad__default__n25__d0__s0"]
     assert {r["agent"] for r in rows_of(tmp_path / "out")} == {"good"}
@@ -161,8 +182,9 @@ def test_the_shipped_specs_load_and_expand():
     tuning = {t.dataset["seed"] for t in load_spec("noisy-expert-tuning").trials()}
     assert not tuning & {t.dataset["seed"] for t in trials}  # settings chosen on other datasets than reported on
     table = load_spec("random-buffers").trials()
-    assert {(t.dataset["size"], len({u.dataset["seed"] for u in table if u.dataset["size"] == t.dataset["size"]})) for t in table} == {
-        (100, 5), (10_000, 5), (1_000_000, 3)}
+    assert {
+        (t.dataset["size"], len({u.dataset["seed"] for u in table if u.dataset["size"] == t.dataset["size"]})) for t in table
+    } == {(100, 5), (10_000, 5), (1_000_000, 3)}
 
 
 def _free_port():
@@ -176,15 +198,41 @@ def test_joining_a_ray_cluster_by_address(tmp_path):
     """``ray start --head`` on this machine, the experiment joins it with --address, the cluster is stopped after."""
     port = _free_port()
     head = subprocess.Popen(
-        [os.path.join(os.path.dirname(sys.executable), "ray"), "start", "--head", f"--port={port}", "--num-cpus=2",
-         "--include-dashboard=false", "--block"],
-        start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        [
+            os.path.join(os.path.dirname(sys.executable), "ray"),
+            "start",
+            "--head",
+            f"--port={port}",
+            "--num-cpus=2",
+            "--include-dashboard=false",
+            "--block",
+        ],
+        start_new_session=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     try:
         spec = write_spec(tmp_path / "tiny.yml", agents=dict(mlp=SPEC["agents"]["mlp"]), steps=200)
         for _ in range(60):
-            out = subprocess.run([sys.executable, "-m", "sb3_bcqq", "experiment", "run", str(spec), "--out", str(tmp_path / "out"),
-                                  "--address", f"127.0.0.1:{port}", "-v", "0"], capture_output=True, text=True, check=False)
+            out = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "sb3_bcqq",
+                    "experiment",
+                    "run",
+                    str(spec),
+                    "--out",
+                    str(tmp_path / "out"),
+                    "--address",
+                    f"127.0.0.1:{port}",
+                    "-v",
+                    "0",
+                ],
+                capture_output=True,
+                text=True,
+                check=False,
+            )
             if out.returncode == 0 or "Failed to connect" not in out.stderr + out.stdout:
                 break
             time.sleep(1)  # the head is still starting

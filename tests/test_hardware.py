@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_bcqq.hardware import statevector_expectations, to_qiskit
 from sb3_bcqq.common.imports import require
+from sb3_bcqq.hardware import statevector_expectations, to_qiskit
 from sb3_bcqq.quantum import VQC
 
 
@@ -85,8 +85,8 @@ def test_fake_device_without_the_runtime_extra_is_named(monkeypatch):
 
 def test_fake_device_noise_and_policy_estimates(cartpole_buffer):
     from sb3_bcqq import BCQQ
-    from sb3_bcqq.quantum import set_estimates
     from sb3_bcqq.hardware.backends import BackendEstimator, noisy_simulator
+    from sb3_bcqq.quantum import set_estimates
     from sb3_bcqq.quantum.noise import NoiseModel
 
     model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0)

@@ -83,7 +83,12 @@ def test_save_load_continue_equals_uninterrupted_training(case, cartpole_buffer,
     def make():
         kwargs = dict(policy_kwargs, optimizer_kwargs=optimizer)
         return BCQQ(
-            policy, None, replay_buffer=cartpole_buffer, learning_rate=1e-2, seed=3, spsa_fixed_directions=fixed,
+            policy,
+            None,
+            replay_buffer=cartpole_buffer,
+            learning_rate=1e-2,
+            seed=3,
+            spsa_fixed_directions=fixed,
             policy_kwargs=kwargs,
         )
 

@@ -29,7 +29,9 @@ def test_the_fitted_scaling_never_maps_two_values_of_the_range_to_one_rotation()
     assert th.all(span < 2 * math.pi - 0.1) and th.all(span > math.pi)  # a wide interval that cannot wrap
     assert th.all(angles.abs() < math.pi)
     # outside the range: clipped, never wrapped
-    th.testing.assert_close(scaling(th.as_tensor(np.array([high + 10 * (high - low)]), dtype=th.float32))[0].double(), angles[-1])
+    th.testing.assert_close(
+        scaling(th.as_tensor(np.array([high + 10 * (high - low)]), dtype=th.float32))[0].double(), angles[-1]
+    )
 
 
 def test_the_fitted_scaling_uses_the_data_where_the_bounds_are_infinite():
@@ -45,7 +47,7 @@ def test_the_fitted_scaling_uses_the_data_where_the_bounds_are_infinite():
     assert constant.range_high.item() - constant.range_low.item() == pytest.approx(1.0)  # span 1, widened
     with pytest.raises(RuntimeError, match="never fitted"):
         FittedScaling(2)(th.zeros(1, 2))
-    with pytest.raises(ValueError, match="shorter|lie in"):
+    with pytest.raises(ValueError, match=r"angle must lie in \(0, pi\)"):
         FittedScaling(2, angle=math.pi)
 
 

@@ -29,8 +29,10 @@ def experiment(tmp_path_factory):
             name="tiny",
             env="CartPole-v1",
             datasets=dict(kind="random", size=[40], seeds=[0]),
-            agents=dict(vqc=dict(policy="VQCPolicy", policy_kwargs=dict(vqc_kwargs=dict(n_layers=2))),
-                        mlp5=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[5, 5]))),
+            agents=dict(
+                vqc=dict(policy="VQCPolicy", policy_kwargs=dict(vqc_kwargs=dict(n_layers=2))),
+                mlp5=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[5, 5])),
+            ),
             seeds=[0],
             steps=60,
             evaluation=dict(every=30, episodes=2),

@@ -1,6 +1,8 @@
 """BCQQ training with each gradient method: loss-level SPSA and parameter-shift against their definitions (with the
 dense reference), fresh and seeded SPSA directions, the paper's authors'-code options."""
 
+import itertools
+
 import numpy as np
 import pytest
 import reference
@@ -83,7 +85,7 @@ def circuit_weights(model):
 
 
 def test_the_batch_is_the_data_in_order():
-    model, data, batch = tiny_model("backprop")
+    _model, data, batch = tiny_model("backprop")
     np.testing.assert_array_equal(batch.observations.numpy(), data["obs"])
     np.testing.assert_array_equal(batch.next_observations.numpy(), data["next_obs"])
     np.testing.assert_array_equal(batch.actions.numpy(), data["action"])
@@ -132,8 +134,14 @@ def test_parameter_shift_step_is_the_exact_loss_gradient():
     model.train_on_batch(batch)
     h = 1e-5
     eye = np.eye(wq.size)
-    fd_q = [(reference_losses(model, data, wq + h * e, wg)[0] - reference_losses(model, data, wq - h * e, wg)[0]) / (2 * h) for e in eye]
-    fd_g = [(reference_losses(model, data, wq, wg + h * e)[1] - reference_losses(model, data, wq, wg - h * e)[1]) / (2 * h) for e in eye]
+    fd_q = [
+        (reference_losses(model, data, wq + h * e, wg)[0] - reference_losses(model, data, wq - h * e, wg)[0]) / (2 * h)
+        for e in eye
+    ]
+    fd_g = [
+        (reference_losses(model, data, wq, wg + h * e)[1] - reference_losses(model, data, wq, wg - h * e)[1]) / (2 * h)
+        for e in eye
+    ]
     np.testing.assert_allclose(model.policy.q_net.vqc.weights.grad.reshape(-1).numpy(), fd_q, atol=5e-5)
     np.testing.assert_allclose(model.policy.generator.vqc.weights.grad.reshape(-1).numpy(), fd_g, atol=5e-5)
 
@@ -148,7 +156,7 @@ def test_spsa_directions_are_fresh_every_step_and_repeated_by_the_seed():
         return out
 
     fresh = states()
-    assert all(not th.equal(a, b) for a, b in zip(fresh, fresh[1:]))  # new directions at every step
+    assert all(not th.equal(a, b) for a, b in itertools.pairwise(fresh))  # new directions at every step
     assert all(th.equal(a, b) for a, b in zip(fresh, states(), strict=True))  # the seed repeats them
     frozen = states(spsa_fixed_directions=True)
     assert not th.equal(frozen[0], frozen[1]) and all(th.equal(frozen[1], s) for s in frozen[2:])  # drawn once

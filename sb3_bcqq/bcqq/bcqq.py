@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import io
+import itertools
 import pathlib
 import time
 from collections import deque
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar, TypeVar, cast
 
 import gymnasium as gym
 import numpy as np
@@ -14,6 +15,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common import utils
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
@@ -30,6 +32,7 @@ from sb3_bcqq.data.buffers import (
     TransitionBatch,
     check_matching_spaces,
     check_replay_buffer,
+    env_id_of,
     validate_buffer,
 )
 
@@ -73,7 +76,7 @@ def _pickled_class_name(serialized: str) -> str | None:
         strings = [arg for op, arg, _ in pickletools.genops(base64.b64decode(serialized)) if isinstance(arg, str)]
     except Exception:
         return None
-    for module, name in zip(strings, strings[1:]):
+    for module, name in itertools.pairwise(strings):
         if module.startswith("sb3_bcqq") and name.isidentifier():
             return name
     return None
@@ -152,7 +155,9 @@ class BCQQ(OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ):
-        self._check_settings(learning_rate, batch_size, gamma, threshold, tau, target_update_interval, loss, target_action_state)
+        self._check_settings(
+            learning_rate, batch_size, gamma, threshold, tau, target_update_interval, loss, target_action_state
+        )
         check_replay_buffer(replay_buffer)
         if isinstance(env, str):
             env = gym.make(env)
@@ -160,10 +165,10 @@ class BCQQ(OffPolicyAlgorithm):
             check_spaces(env.observation_space, env.action_space)
             if replay_buffer is not None:
                 check_matching_spaces(replay_buffer, env.observation_space, env.action_space, owner="env")
-        self.env_id = env_id or _env_id(env) or getattr(replay_buffer, "env_id", None)
+        self.env_id = env_id or _env_id(env) or env_id_of(replay_buffer)
         super().__init__(
             policy,
-            env,
+            env,  # type: ignore[arg-type]  # None: offline, the spaces come from the buffer
             learning_rate,
             buffer_size=0,
             learning_starts=0,
@@ -243,8 +248,8 @@ class BCQQ(OffPolicyAlgorithm):
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
-        self.policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
-        self.policy = self.policy.to(self.device)
+        policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
+        self.policy = cast(BCQQPolicy, policy.to(self.device))
         self.policy.threshold = self.threshold
         self._create_aliases()
         if self.env is None:
@@ -268,7 +273,10 @@ class BCQQ(OffPolicyAlgorithm):
         self.q_net = self.policy.q_net
         self.q_net_target = self.policy.q_net_target
         self.generator = self.policy.generator
-        self._target_pairs = (list(self.q_net_target.parameters()), list(self.q_net.parameters()))
+        self._target_pairs: tuple[list[th.Tensor], list[th.Tensor]] = (
+            list(self.q_net_target.parameters()),
+            list(self.q_net.parameters()),
+        )
 
     # ------------------------------------------------------------------ data
     def _setup_data(self) -> None:
@@ -352,6 +360,7 @@ class BCQQ(OffPolicyAlgorithm):
             self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
         for _ in range(gradient_steps):
+            assert self._rng is not None
             self._last_step = self.train_on_batch(self._dataset.sample(batch_size, self._rng))
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
@@ -449,6 +458,7 @@ class BCQQ(OffPolicyAlgorithm):
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
         )
+        assert isinstance(callback, BaseCallback)
         callback.on_training_start(locals(), globals())
         dumped_at = -1
         while self.num_timesteps < total_timesteps:
@@ -517,7 +527,7 @@ class BCQQ(OffPolicyAlgorithm):
         return out
 
     @classmethod
-    def load(  # type: ignore[override]
+    def load(
         cls: type[SelfBCQQ],
         path: str | pathlib.Path | io.BufferedIOBase,
         env: GymEnv | None = None,

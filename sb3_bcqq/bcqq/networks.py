@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Any
+from collections.abc import Callable
+from typing import Any, cast
 
 import torch as th
 from gymnasium import spaces
@@ -77,14 +78,16 @@ class MlpNetwork(nn.Module):
         modules = list(self.net)
         g = grad_out
         for i in range(len(modules) - 1, -1, -2):  # linear layers at even positions, activations between them
-            weight, bias, x = modules[i].weight, modules[i].bias, inputs[i // 2][:rows]
+            linear = cast(nn.Linear, modules[i])
+            weight, bias, x = linear.weight, linear.bias, inputs[i // 2][:rows]
             if weight.grad is None or bias.grad is None:
                 weight.grad, bias.grad = g.t() @ x, g.sum(dim=0)
             else:  # into the last step's gradient tensors: no fresh allocation
                 th.mm(g.t(), x, out=weight.grad)
                 th.sum(g, dim=0, out=bias.grad)
             if i > 0:
-                g = _ANALYTIC_ACTIVATIONS[type(modules[i - 1])][1](g @ weight, x)
+                derivative = cast(Callable[[th.Tensor, th.Tensor], th.Tensor], _ANALYTIC_ACTIVATIONS[type(modules[i - 1])][1])
+                g = derivative(g @ weight, x)
 
 
 class LinearInputMap(nn.Module):
@@ -147,7 +150,9 @@ class VQCNetwork(nn.Module):
         if input_map not in INPUT_MAPS:
             raise ValueError(f"input_map must be one of {INPUT_MAPS}, got {input_map!r}")
         if input_map is not None and kwargs.get("gradient_method", "backprop") != "backprop":
-            raise ValueError("input_map='linear' is trained through the circuit's input gradient: use gradient_method='backprop'")
+            raise ValueError(
+                "input_map='linear' is trained through the circuit's input gradient: use gradient_method='backprop'"
+            )
         if "n_inputs" in kwargs:
             raise ValueError("n_inputs is set by the network (the features, or n_qubits with an input map); do not pass it")
         self.scaling = make_scaling(angle_scaling, n_features, observation_space)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -129,14 +129,15 @@ class BCQQPolicy(BasePolicy):
         self.q_net_target.requires_grad_(False)
         self.q_net_target.train(False)
         self.generator = self._make(self.generator_network)
-        output_params, other_params = [], []
+        output_params: list[nn.Parameter] = []
+        other_params: list[nn.Parameter] = []
         for module in (self.q_net, self.generator):
             for name, param in module.named_parameters():
                 (output_params if name.endswith("output_weights") else other_params).append(param)
         groups = [dict(params=other_params, lr_scale=1.0)]
         if output_params:
             groups.append(dict(params=output_params, lr_scale=self.output_lr_scale))
-        self.optimizer = self.optimizer_class(groups, lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.optimizer = self.optimizer_class(groups, lr=lr_schedule(1), **self.optimizer_kwargs)  # type: ignore[call-arg]
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -162,7 +163,8 @@ class BCQQPolicy(BasePolicy):
     # ------------------------------------------------------------------ data
     def features(self, obs: PyTorchObs) -> th.Tensor:
         """Observations as a flat float tensor ``(B, n_features)``."""
-        return preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images).reshape(-1, self.n_features)
+        features = preprocess_obs(obs, self.observation_space, normalize_images=self.normalize_images)
+        return cast(th.Tensor, features).reshape(-1, self.n_features)
 
     def prepare(self, observations: np.ndarray | th.Tensor) -> None:
         """Get ready to train on a dataset: fit the data-dependent angle scalings on its observations (once: a fitted
@@ -183,19 +185,20 @@ class BCQQPolicy(BasePolicy):
         if network not in ("q_net", "generator") or not isinstance(net, VQCNetwork):
             raise ValueError(f"network must name a VQC network of this policy ('q_net' or 'generator'), got {network!r}")
         x = th.as_tensor(np.asarray(obs), dtype=th.float32, device=self.device)
+        shape = tuple(self.observation_space.shape or ())
         with th.no_grad():
-            return net.angles(self.features(x.reshape(-1, *self.observation_space.shape))).cpu().numpy()
+            return net.angles(self.features(x.reshape(-1, *shape))).cpu().numpy()
 
     # ------------------------------------------------------------------ training values
     def _joins(self) -> bool:
         """One kernel call can evaluate the Q-network, generator and target (:meth:`VQCNetwork.joins`); the structure
         is checked once per :meth:`prepare`, the estimators (which a callback may change) at every call."""
         q, g, target = self.q_net, self.generator, self.q_net_target
+        if not (isinstance(q, VQCNetwork) and isinstance(g, VQCNetwork) and isinstance(target, VQCNetwork)):
+            return False
         if self._joint_structure is None:
-            self._joint_structure = (
-                all(isinstance(n, VQCNetwork) for n in (q, g, target)) and q.joins(g) and q.joins(target)
-            )
-        return self._joint_structure and q.vqc.exact_backprop and g.vqc.exact_backprop and target.vqc.exact_backprop
+            self._joint_structure = q.joins(g) and q.joins(target)
+        return bool(self._joint_structure and q.vqc.exact_backprop and g.vqc.exact_backprop and target.vqc.exact_backprop)
 
     @property
     def joint_evaluation(self) -> bool:
@@ -226,8 +229,8 @@ class BCQQPolicy(BasePolicy):
         """
         obs, next_obs = self.features(obs), self.features(next_obs)
         if joint and self._joins():
-            nets = [self.q_net, self.generator, self.q_net_target]
-            if self.q_net.vqc.kernel.path_name == "fused":  # its cost is per call: all 2B rows and three sets at once
+            nets = [cast(VQCNetwork, net) for net in (self.q_net, self.generator, self.q_net_target)]
+            if nets[0].vqc.kernel.path_name == "fused":  # its cost is per call: all 2B rows and three sets at once
                 n = obs.shape[0]
                 q_all, g_all, t_all = joint_forward(nets, th.cat([obs, next_obs]))
                 return BCQValues(q_all[:n], g_all[:n], q_all[n:].detach(), g_all[n:].detach(), t_all[n:].detach())
@@ -275,5 +278,6 @@ class VQCPolicy(BCQQPolicy):
     """:class:`BCQQPolicy` whose Q-network and generator are both VQCs (the paper's "42x2" on CartPole).
     Mixed policies: ``policy_kwargs=dict(generator_network="mlp")``."""
 
-    def __init__(self, *args: Any, q_network: str = "vqc", **kwargs: Any):
-        super().__init__(*args, q_network=q_network, **kwargs)
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space, lr_schedule: Schedule, **kwargs: Any):
+        kwargs.setdefault("q_network", "vqc")
+        super().__init__(observation_space, action_space, lr_schedule, **kwargs)

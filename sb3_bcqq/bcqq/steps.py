@@ -17,7 +17,7 @@ Every strategy has the same two calls, used by :meth:`~sb3_bcqq.bcqq.bcqq.BCQQ.t
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import torch as th
 import torch.nn.functional as F
@@ -102,12 +102,13 @@ class ManualMlpStep(GradientStep):
 
     def evaluate(self, obs: th.Tensor, next_obs: th.Tensor) -> BCQValues:
         policy = self.policy
+        q_net, generator, target = (cast(MlpNetwork, n) for n in (policy.q_net, policy.generator, policy.q_net_target))
         with th.no_grad():
             both = policy.features(th.cat([obs, next_obs], dim=0))
             n = obs.shape[0]
-            q_both, q_inputs = policy.q_net.forward_cached(both)
-            g_both, g_inputs = policy.generator.forward_cached(both)
-            next_q_target = policy.q_net_target.forward_cached(both[n:])[0]
+            q_both, q_inputs = q_net.forward_cached(both)
+            g_both, g_inputs = generator.forward_cached(both)
+            next_q_target = target.forward_cached(both[n:])[0]
         self._inputs = (q_inputs, g_inputs)
         return BCQValues(q_both[:n], g_both[:n], q_both[n:], g_both[n:], next_q_target)
 
@@ -117,8 +118,9 @@ class ManualMlpStep(GradientStep):
         with th.no_grad():
             q_taken = values.q_values.gather(1, actions[:, None])[:, 0]
             onehot = F.one_hot(actions, values.q_values.shape[1]).to(values.q_values.dtype)
-            self.policy.q_net.backward_from(q_inputs, q_loss_grad(q_taken, target, onehot, self.loss))
-            self.policy.generator.backward_from(g_inputs, generator_loss_grad(values.logits, onehot, self.generator_l2))
+            q_net, generator = cast(MlpNetwork, self.policy.q_net), cast(MlpNetwork, self.policy.generator)
+            q_net.backward_from(q_inputs, q_loss_grad(q_taken, target, onehot, self.loss))
+            generator.backward_from(g_inputs, generator_loss_grad(values.logits, onehot, self.generator_l2))
         self._inputs = None
 
 

@@ -11,6 +11,8 @@ AdamW, a tensor learning rate, a step wrapped on the instance, a torch without t
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch as th
 from torch.optim import optimizer as _optimizer_module
 
@@ -25,7 +27,7 @@ class FusedAdamStep:
 
     def __init__(self, optimizer: th.optim.Optimizer):
         self.optimizer = optimizer
-        self._plan: tuple | None = None  # (state, param_groups, [(group, params, exp_avgs, exp_avg_sqs, max_sqs, steps)])
+        self._plan: Any = None  # (state, param_groups, [(group, params, exp_avgs, exp_avg_sqs, max_sqs, steps)])
 
     def _eligible(self) -> bool:
         opt = self.optimizer
@@ -50,7 +52,7 @@ class FusedAdamStep:
             ):
                 return None
             params = list(group["params"])
-            states = [opt.state.get(p) for p in params]
+            states: list[Any] = [opt.state.get(p) for p in params]
             if not params or any(not s or "exp_avg" not in s for s in states):
                 return None  # no state yet: the first step makes it
             dtypes = {(p.device, p.dtype) for p in params}
@@ -93,7 +95,7 @@ class FusedAdamStep:
         for (group, _, _, params, exp_avgs, exp_avg_sqs, max_sqs, steps), grads in zip(plan[3], grads_per_group, strict=True):
             beta1, beta2 = group["betas"]
             th._foreach_add_(steps, 1)
-            _KERNEL(
+            _KERNEL(  # type: ignore[misc]  # checked in _eligible
                 params,
                 grads,
                 exp_avgs,

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import pathlib
 import warnings
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from gymnasium import spaces
@@ -23,7 +23,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.common.spaces import check_spaces
-from sb3_bcqq.data.buffers import arrays_to_buffer, buffer_arrays, n_transitions
+from sb3_bcqq.data.buffers import arrays_to_buffer, buffer_arrays, env_id_of, n_transitions, record_env_id
 
 _MINARI_EXTRA = "pip install 'sb3-bcqq[data]' (or: pip install 'minari[hdf5,create]')"
 _H5_EXTRA = "pip install 'sb3-bcqq[data]' (or: pip install h5py)"
@@ -134,7 +134,9 @@ def from_arrays(
     check_spaces(observation_space, space)
     if observation_space.shape != observations.shape[1:]:
         raise ValueError(f"observation_space has shape {observation_space.shape}, the observations {observations.shape[1:]}")
-    data = dict(obs=observations, action=actions, reward=rewards, next_obs=next_observations, terminated=terminal, truncated=cut)
+    data = dict(
+        obs=observations, action=actions, reward=rewards, next_obs=next_observations, terminated=terminal, truncated=cut
+    )
     return arrays_to_buffer(data, observation_space, space, device=device)
 
 
@@ -146,18 +148,17 @@ def save_npz(buffer: ReplayBuffer, path: str | pathlib.Path, env_id: str | None 
     if path.suffix != ".npz":
         path = path.with_suffix(path.suffix + ".npz")
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = buffer_arrays(buffer)
-    obs_space = buffer.observation_space
-    env_id = env_id if env_id is not None else getattr(buffer, "env_id", None)
-    extra = {} if env_id is None else dict(env_id=np.array(env_id))
-    np.savez(
-        path,
-        **data,
-        n_actions=np.int64(buffer.action_space.n),
+    obs_space = cast(spaces.Box, buffer.observation_space)
+    arrays: dict[str, Any] = dict(buffer_arrays(buffer))
+    arrays.update(
+        n_actions=np.int64(cast(spaces.Discrete, buffer.action_space).n),
         obs_low=np.asarray(obs_space.low, dtype=np.float32),
         obs_high=np.asarray(obs_space.high, dtype=np.float32),
-        **extra,
     )
+    env_id = env_id if env_id is not None else env_id_of(buffer)
+    if env_id is not None:
+        arrays["env_id"] = np.array(env_id)
+    np.savez(path, **arrays)
     return path
 
 
@@ -205,8 +206,7 @@ def load_npz(
         observation_space=spaces.Box(low=low, high=high, shape=shape, dtype=np.float32),
         device=device,
     )
-    buffer.env_id = env_id
-    return buffer
+    return record_env_id(buffer, env_id)
 
 
 # ---------------------------------------------------------------------------------------------------------- Minari
@@ -261,8 +261,7 @@ def from_minari(dataset: Any, device: str = "cpu", download: bool = False) -> Re
         device=device,
     )
     env_spec = getattr(dataset.spec, "env_spec", None)
-    buffer.env_id = getattr(env_spec, "id", None)
-    return buffer
+    return record_env_id(buffer, getattr(env_spec, "id", None))
 
 
 def buffer_episodes(buffer: ReplayBuffer) -> list[dict[str, np.ndarray]]:
@@ -347,7 +346,9 @@ def _d3rlpy_episodes_from_file(path: pathlib.Path) -> list[dict[str, Any]]:
     episodes = []
     with h5py.File(path, "r") as h5:
         if "columns" not in h5 or "num_episodes" not in h5:
-            raise ValueError(f"{path} is not a d3rlpy dataset file (no 'columns' / 'num_episodes'); write it with dataset.dump")
+            raise ValueError(
+                f"{path} is not a d3rlpy dataset file (no 'columns' / 'num_episodes'); write it with dataset.dump"
+            )
         columns = [c.decode() if isinstance(c, bytes) else str(c) for c in h5["columns"][()]]
         for key in ("observations", "actions", "rewards", "terminated"):
             if key not in columns:

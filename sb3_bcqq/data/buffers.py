@@ -19,7 +19,7 @@ key            dtype, shape   meaning
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -27,6 +27,18 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.spaces import check_spaces
+
+
+def env_id_of(buffer: object) -> str | None:
+    """The gymnasium id that :mod:`sb3_bcqq.data` recorded on a buffer it made (``None`` if unknown)."""
+    return getattr(buffer, "env_id", None)
+
+
+def record_env_id(buffer: ReplayBuffer, env_id: str | None) -> ReplayBuffer:
+    """Record the id of the environment the data comes from on the buffer (kept when SB3 pickles it)."""
+    buffer.env_id = env_id  # type: ignore[attr-defined]
+    return buffer
+
 
 ADAPTERS = (
     "sb3_bcqq.data.from_arrays(obs=..., action=..., reward=..., terminated=..., n_actions=...), "
@@ -79,7 +91,7 @@ def check_matching_spaces(
         buffer.observation_space.shape != observation_space.shape
         or not isinstance(buffer.action_space, spaces.Discrete)
         or not isinstance(action_space, spaces.Discrete)
-        or buffer.action_space.n != action_space.n
+        or int(buffer.action_space.n) != int(action_space.n)
     ):
         raise ValueError(
             f"The replay buffer's spaces ({buffer.observation_space}, {buffer.action_space}) do not match the {owner}'s "
@@ -105,9 +117,9 @@ def validate_buffer(buffer: ReplayBuffer | None, observation_space: spaces.Space
             raise ValueError(
                 f"The replay buffer holds NaN or inf in '{key}' (first at transition {row}); clean the data first"
             )
-    actions = data["action"]
-    if actions.min() < 0 or actions.max() >= action_space.n:
-        raise ValueError(f"Buffer actions must lie in 0..{action_space.n - 1}, got range {actions.min()}..{actions.max()}")
+    actions, n_actions = data["action"], int(cast(spaces.Discrete, action_space).n)
+    if actions.min() < 0 or actions.max() >= n_actions:
+        raise ValueError(f"Buffer actions must lie in 0..{n_actions - 1}, got range {actions.min()}..{actions.max()}")
     return data
 
 

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.actions import action_function
 from sb3_bcqq.common.spaces import check_spaces
-from sb3_bcqq.data.buffers import arrays_to_buffer
+from sb3_bcqq.data.buffers import arrays_to_buffer, record_env_id
 
 
 def collect_transitions(
@@ -38,9 +39,9 @@ def collect_transitions(
     if not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must lie in [0, 1], got {epsilon}")
     own_env = isinstance(env, str)
-    env = gym.make(env) if own_env else env
+    environment: gym.Env = gym.make(env) if isinstance(env, str) else env
     try:
-        check_spaces(env.observation_space, env.action_space)
+        check_spaces(environment.observation_space, environment.action_space)
         if policy is None or (isinstance(policy, str) and policy == "random"):
             act = None
         elif callable(policy) or hasattr(policy, "predict"):
@@ -48,9 +49,11 @@ def collect_transitions(
         else:
             raise ValueError(f"policy must be 'random', a callable obs -> action or an SB3 model, got {policy!r}")
         rng = np.random.default_rng(seed)
-        n_actions = int(env.action_space.n)
-        obs_shape = env.observation_space.shape
-        data = dict(
+        observation_space = cast(spaces.Box, environment.observation_space)
+        action_space = cast(spaces.Discrete, environment.action_space)
+        n_actions = int(action_space.n)
+        obs_shape = tuple(observation_space.shape)
+        data: dict[str, np.ndarray] = dict(
             obs=np.empty((n, *obs_shape), dtype=np.float32),
             next_obs=np.empty((n, *obs_shape), dtype=np.float32),
             action=np.empty(n, dtype=np.int64),
@@ -58,21 +61,20 @@ def collect_transitions(
             terminated=np.zeros(n, dtype=bool),
             truncated=np.zeros(n, dtype=bool),
         )
-        obs, _ = env.reset(seed=None if seed is None else int(rng.integers(2**31)))
+        obs, _ = environment.reset(seed=None if seed is None else int(rng.integers(2**31)))
         for i in range(n):
             if act is None or rng.random() < epsilon:
                 action = int(rng.integers(n_actions))
             else:
                 action = act(obs)
-            next_obs, reward, terminated, truncated, _ = env.step(action)
+            next_obs, reward, terminated, truncated, _ = environment.step(action)
             data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i] = obs, next_obs, action, reward
             data["terminated"][i], data["truncated"][i] = terminated, truncated and not terminated
             obs = next_obs
             if terminated or truncated:
-                obs, _ = env.reset()
-        buffer = arrays_to_buffer(data, env.observation_space, env.action_space, device=device)
-        buffer.env_id = getattr(env.spec, "id", None)  # recorded by BCQQ (and by save_npz through env_id=)
-        return buffer
+                obs, _ = environment.reset()
+        buffer = arrays_to_buffer(data, observation_space, action_space, device=device)
+        return record_env_id(buffer, getattr(environment.spec, "id", None))
     finally:
         if own_env:
-            env.close()
+            environment.close()

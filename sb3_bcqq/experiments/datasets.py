@@ -5,12 +5,14 @@ from __future__ import annotations
 import fcntl
 import json
 import pathlib
+from typing import Any, cast
 
 import numpy as np
+from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.data.adapters import from_arrays, from_minari, load_npz, save_npz
-from sb3_bcqq.data.buffers import buffer_arrays
+from sb3_bcqq.data.buffers import buffer_arrays, record_env_id
 from sb3_bcqq.data.collect import collect_transitions
 from sb3_bcqq.data.experts import CartPoleExpert
 
@@ -33,16 +35,15 @@ def _first(buffer: ReplayBuffer, size: int | None) -> ReplayBuffer:
     data = buffer_arrays(buffer)
     if size > len(data["action"]):
         raise ValueError(f"The dataset has {len(data['action'])} transitions, fewer than the size {size} asked for")
-    return from_arrays(
-        **{k: v[:size] for k, v in data.items()}, action_space=buffer.action_space, observation_space=buffer.observation_space
-    )
+    part: dict[str, Any] = {k: v[:size] for k, v in data.items()}
+    return from_arrays(**part, action_space=buffer.action_space, observation_space=cast(spaces.Box, buffer.observation_space))
 
 
 def build_dataset(dataset: dict, env_id: str) -> ReplayBuffer:
     """The transitions of a dataset entry: ``random`` and ``noisy_expert`` are collected in ``env_id`` with the
     dataset seed (the first ``size`` transitions of the behaviour policy: partial episodes as they come), ``minari``
     and ``file`` read (their first ``size`` transitions)."""
-    kind, size, seed = dataset["kind"], dataset.get("size"), int(dataset["seed"])
+    kind, size, seed = dataset["kind"], cast(Any, dataset.get("size")), int(dataset["seed"])
     if kind == "random":
         return collect_transitions(env_id, int(size), policy="random", seed=seed)
     if kind == "noisy_expert":
@@ -66,9 +67,7 @@ def load_dataset(dataset: dict, env_id: str, cache: pathlib.Path) -> ReplayBuffe
             tmp = save_npz(buffer, path.with_suffix(".tmp.npz"), env_id=env_id)
             tmp.replace(path)
             (cache / f"{path.stem}.json").write_text(json.dumps(dataset, sort_keys=True) + "\n")
-    buffer = load_npz(path)
-    buffer.env_id = env_id
-    return buffer
+    return record_env_id(load_npz(path), env_id)
 
 
 def dataset_transitions(buffer: ReplayBuffer) -> int:

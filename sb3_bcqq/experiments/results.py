@@ -27,7 +27,7 @@ EXTRA = "pip install 'sb3-bcqq[experiments]'"
 def collect_rows(out: pathlib.Path) -> list[dict]:
     """The evaluation rows of every complete trial, in the spec's trial order."""
     trials = [Trial.from_dict(d) for d in json.loads((out / "trials.json").read_text())]
-    rows = []
+    rows: list[dict] = []
     for t in trials:
         if not is_complete(out, t):
             continue
@@ -153,12 +153,12 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
             if s != size:
                 continue
             matrix = np.where(np.isnan(matrix), np.nanmean(matrix, axis=0, keepdims=True), matrix)
-            iqm, ci = [], []
+            iqm, bounds = [], []
             for j in range(matrix.shape[1]):
                 point, interval = _interval({"x": matrix[:, j]}, lambda x: np.array([metrics.aggregate_iqm(x)]), reps, seed=j)
                 iqm.append(point["x"][0])
-                ci.append(interval["x"][:, 0])
-            ci = np.array(ci)
+                bounds.append(interval["x"][:, 0])
+            ci = np.array(bounds)
             label = agent if config == "default" else f"{agent} ({config})"
             ax.plot(steps, iqm, label=f"{label}, {matrix.shape[0]} runs")
             ax.fill_between(steps, ci[:, 0], ci[:, 1], alpha=0.2)

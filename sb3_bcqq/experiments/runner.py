@@ -123,7 +123,9 @@ def run_experiment(
             if address is not None:
                 ray.init(address=address, log_to_driver=False)
             else:
-                ray.init(num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False)
+                ray.init(
+                    address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False
+                )
         try:
             concurrent = workers if workers is not None else None
             tuner = tune.Tuner(
@@ -172,7 +174,9 @@ def run_in_process_pool(spec_path: str | pathlib.Path, out: str | pathlib.Path, 
     start = time.perf_counter()
     with mp.get_context("spawn").Pool(workers) as pool:
         pool.starmap(run_trial, [(t.as_dict(), str(out)) for t in trials])
-    return RunSummary(out=out, trials=len(trials), already_done=0, completed=[t.key for t in trials], wall_s=time.perf_counter() - start)
+    return RunSummary(
+        out=out, trials=len(trials), already_done=0, completed=[t.key for t in trials], wall_s=time.perf_counter() - start
+    )
 
 
 def pending_trials(out: str | pathlib.Path) -> list[Trial]:

@@ -237,7 +237,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     datasets = dict(datasets)
     seeds_given = datasets.get("seeds", [0])
     if isinstance(seeds_given, dict):
-        sizes = datasets.get("size") if isinstance(datasets.get("size"), list) else [datasets.get("size")]
+        size = datasets.get("size")
+        sizes: list = size if isinstance(size, list) else [size]
         if set(seeds_given) != set(sizes):
             raise _fail(source, "datasets.seeds", f"as a mapping needs one entry per size {sizes}, got {sorted(seeds_given)}")
         datasets["seeds"] = {int(k): _int_list(source, f"datasets.seeds.{k}", v) for k, v in seeds_given.items()}
@@ -265,9 +266,9 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     agents = raw["agents"]
     if not isinstance(agents, dict) or not agents:
         raise _fail(source, "agents", "must map agent names to BCQQ settings")
-    from sb3_bcqq.bcqq.bcqq import BCQQ  # the keyword arguments the agents may set
-
     import inspect
+
+    from sb3_bcqq.bcqq.bcqq import BCQQ  # the keyword arguments the agents may set
 
     bcqq_args = set(inspect.signature(BCQQ.__init__).parameters) - {"self", "env", "replay_buffer", "_init_setup_model"}
     for name, settings in agents.items():

@@ -1,5 +1,6 @@
 """Torch statevector simulation of variational quantum circuits with data re-uploading."""
 
+from sb3_bcqq.quantum.budget import MAX_AMPLITUDES, check_qubit_budget
 from sb3_bcqq.quantum.circuit import Circuit, Gate, build_circuit, default_observables, parse_observables
 from sb3_bcqq.quantum.estimators import parameter_shift_jacobian, sample_expectations, spsa_gradient
 from sb3_bcqq.quantum.kernel import CircuitKernel
@@ -12,7 +13,6 @@ from sb3_bcqq.quantum.scaling import (
     MinMaxScaling,
     make_scaling,
 )
-from sb3_bcqq.quantum.budget import MAX_AMPLITUDES, check_qubit_budget
 from sb3_bcqq.quantum.vqc import VQC, set_estimates
 
 __all__ = [

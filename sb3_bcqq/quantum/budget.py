@@ -28,7 +28,7 @@ def check_qubit_budget(n_qubits: int, density_matrix: bool = False, n_features: 
     :param n_features: the observation size the qubits came from, if any (named in the message)
     """
     log2 = n_qubits * (2 if density_matrix else 1)
-    if 2**min(log2, 64) <= MAX_AMPLITUDES:
+    if 2 ** min(log2, 64) <= MAX_AMPLITUDES:
         return
     limit = (MAX_AMPLITUDES.bit_length() - 1) // (2 if density_matrix else 1)
     kind = "density matrix (noise simulation)" if density_matrix else "state vector"

@@ -91,7 +91,7 @@ class Circuit:
         their qubit, by diagonal gates only (``rz``, ``z``, ``cz``), which commute with the Z-string readout (in the
         paper's circuit: the last layer's Rz angles, 4 of 40). Their exact gradient is 0; a computed one would be
         round-off, which Adam's normalised step turns into moves of up to the learning rate."""
-        idle = {}
+        idle: dict[int, bool] = {}
         for i, gate in enumerate(self.gates):
             if gate.weight is None:
                 continue

@@ -17,7 +17,9 @@ expectation values to ``c = 0`` with Richardson's formula; on hardware the scali
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -51,7 +53,10 @@ class NoiseModel:
 
     @property
     def readout_pair(self) -> tuple[float, float]:
-        return (self.readout, self.readout) if isinstance(self.readout, (int, float)) else tuple(self.readout)
+        if isinstance(self.readout, (int, float)):
+            return float(self.readout), float(self.readout)
+        p01, p10 = self.readout
+        return float(p01), float(p10)
 
     def scaled(self, factor: float) -> NoiseModel:
         """The gate noise multiplied by ``factor`` (capped at 1), readout unchanged: the knob of zero-noise
@@ -134,7 +139,7 @@ class DensityMatrixKernel:
         return self.probabilities(angles, weights, noise) @ self.kernel.signs(weights)
 
 
-def richardson_extrapolate(scales: list[float] | np.ndarray, values: th.Tensor | np.ndarray):
+def richardson_extrapolate(scales: Sequence[float] | np.ndarray, values: Any) -> Any:
     """Richardson extrapolation to zero noise: ``sum_i gamma_i E(c_i)`` with
     ``gamma_i = prod_{j != i} c_j / (c_j - c_i)`` (exact for a polynomial of degree ``len(scales) - 1`` in ``c``).
 

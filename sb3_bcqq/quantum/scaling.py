@@ -75,10 +75,20 @@ class FittedScaling(AngleScaling):
     :param angle: the range is mapped onto ``[-angle, angle]`` (``0 < angle < pi``)
     """
 
+    bound_low: th.Tensor
+    bound_high: th.Tensor
+    range_low: th.Tensor
+    range_high: th.Tensor
+    scale: th.Tensor
+    offset: th.Tensor
+    fitted: th.Tensor
+
     def __init__(self, n_features: int, observation_space=None, margin: float = 0.5, angle: float = 0.9 * math.pi):
         super().__init__(n_features)
         if not 0.0 < angle < math.pi:
-            raise ValueError(f"angle must lie in (0, pi): a range of 2 pi or more maps two values to one rotation, got {angle}")
+            raise ValueError(
+                f"angle must lie in (0, pi): a range of 2 pi or more maps two values to one rotation, got {angle}"
+            )
         if margin < 0:
             raise ValueError(f"margin must be >= 0, got {margin}")
         self.margin, self.angle = float(margin), float(angle)
@@ -88,7 +98,9 @@ class FittedScaling(AngleScaling):
             space_low = np.asarray(observation_space.low, dtype=np.float64).reshape(-1)
             space_high = np.asarray(observation_space.high, dtype=np.float64).reshape(-1)
             if space_low.size == n_features:
-                finite = np.isfinite(space_low) & np.isfinite(space_high) & (np.abs(space_low) < 1e30) & (np.abs(space_high) < 1e30)
+                finite = (
+                    np.isfinite(space_low) & np.isfinite(space_high) & (np.abs(space_low) < 1e30) & (np.abs(space_high) < 1e30)
+                )
                 low[finite], high[finite] = space_low[finite], space_high[finite]
         self.register_buffer("bound_low", th.as_tensor(low, dtype=th.float32))
         self.register_buffer("bound_high", th.as_tensor(high, dtype=th.float32))
@@ -134,6 +146,10 @@ class MinMaxScaling(AngleScaling):
     and the largest value of a feature give the same circuit. ``low=-pi/2, high=pi/2`` avoids that; the default
     scaling (:class:`FittedScaling`) never wraps.
     """
+
+    data_min: th.Tensor
+    data_max: th.Tensor
+    fitted: th.Tensor
 
     def __init__(self, n_features: int, low: float = -math.pi, high: float = math.pi):
         super().__init__(n_features)

@@ -141,6 +141,7 @@ class VQC(nn.Module):
 
     def _noisy_estimate(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
         """Noisy ``<O>`` from density matrices, optionally sampled and zero-noise extrapolated (no gradient)."""
+        assert self.noisy_kernel is not None and self.noise is not None
         sets = weights.reshape(-1, weights.shape[-1])
         signs = self.kernel.signs(weights)
         scales = self.zne_scales or (1.0,)

@@ -36,6 +36,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -199,7 +200,7 @@ class FusedPath:
                         items[-1] = ("fixed", full @ items[-1][1])
                     else:
                         items.append(("fixed", full))
-            compiled = []
+            compiled: list[Any] = []
             for kind, payload in items:
                 if kind == "fixed":
                     compiled.append(_FixedItem(payload))
@@ -382,7 +383,7 @@ class FusedPath:
         # [c, s] @ (0.5 rot90 @ basis) is dR/dt
         groups = []
         for group in self.groups:
-            items = []
+            items: list[Any] = []
             for item in group.items:
                 if isinstance(item, _FixedItem):
                     items.append(("fixed", cplx(item.matrix)))
@@ -587,7 +588,7 @@ class FusedPath:
             mt = self._build_layered(lay, weights, lead=lead)
         dense = mt.unbind(0)
         batch, dim = angles.shape[0], self.dim
-        diags = ()
+        diags: tuple[th.Tensor, ...] = ()
         if self.n_encodings:
             ph = th.cos(th.addmm(lay["offset_single"], angles, lay["enc_single"]))
             diags = th.view_as_complex(ph.view(batch, self.n_encodings, dim, 2)).unbind(1)
@@ -620,7 +621,7 @@ class FusedPath:
         h = th.conj_physical(psi) * (grad_out @ lay["signs_grad"])
         dense = th.transpose_copy(mt, -1, -2).unbind(0)
         plan = lay["plan"]
-        hys = [None] * nb
+        hys: list[Any] = [None] * nb
         gph = [None] * self.n_encodings
         for pos in range(len(plan) - 1, -1, -1):
             e, v = plan[pos]
@@ -662,7 +663,7 @@ class FusedPath:
         if rt["layered"] is not None and not save:  # views of contiguous transposes
             return self._build_layered(rt["layered"], weights).movedim(0, -3).mT
         caches = []
-        built = [None] * self.n_blocks
+        built: list[Any] = [None] * self.n_blocks
         for gi, group in enumerate(self.groups):
             block_u, cache = self._build_group(rt, gi, weights, save=save)
             caches.append((cache, block_u))
@@ -803,7 +804,7 @@ class FusedPath:
     def _general_backward(self, rt: dict, grad_out: th.Tensor, psi: th.Tensor, saved, weights: th.Tensor, need_angles: bool):
         mats, diags, ins, outs, group_caches = saved
         g = (2.0 * (grad_out @ rt["signs"].T)) * psi
-        gys = [None] * self.n_blocks
+        gys: list[Any] = [None] * self.n_blocks
         gph = [None] * self.n_encodings
         mats_c = mats.conj_physical().unbind(-3)
         diags_c = [d.conj() for d in diags]
@@ -826,7 +827,6 @@ class FusedPath:
             item_caches, unitary = group_caches[gi]
             self._group_backward(rt, gi, item_caches, unitary, g_group, grad_w)
         return grad_angles, grad_w
-
 
     # ------------------------------------------------------------------ the public plan API (noise, caching)
     def prepare(self, weights: th.Tensor) -> th.Tensor:

@@ -28,6 +28,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
+from typing import cast
 
 import numpy as np
 import torch as th
@@ -242,7 +243,7 @@ class StatevectorPath:
         self._fits[pattern] = solved
         return solved
 
-    def _compile(self, stages: list[Stage]) -> dict:  # noqa: C901  (one compilation pass, kept in one place)
+    def _compile(self, stages: list[Stage]) -> dict:
         """The numeric program of a list of stages: the maps from weights to every (stage, qubit) matrix pair
         ``E0, E1``, from input angles to every (stage, group) factor's trigonometric features, and each stage's signed
         permutation."""
@@ -256,7 +257,7 @@ class StatevectorPath:
                 after = gates if split is None else gates[split + 1 :]
                 before = () if split is None else gates[:split]
                 if split is not None:
-                    feature_index[s, k], has_feature[s, k] = gates[split].feature, True
+                    feature_index[s, k], has_feature[s, k] = int(cast(int, gates[split].feature)), True
                 axis = None if split is None else gates[split].name
                 rotations = [g.weight for g in (*before, *after) if g.weight is not None]
                 pattern = (tuple(g.name for g in after), tuple(g.name for g in before), axis)
@@ -471,7 +472,7 @@ class StatevectorPath:
         """Exact expectation values ``(..., B, n_obs)`` (``(B, n_obs)`` with ``single_set``), differentiable."""
         return self.readout(self.statevector(angles, weights, single_set=single_set))
 
-    def prepare(self, weights: th.Tensor) -> th.Tensor:
+    def prepare(self, weights: th.Tensor) -> list[th.Tensor]:
         """The weight side of a no-gradient evaluation (``E0, E1`` of every stage), to reuse while the weights stay."""
         sets, _ = self._sets(weights, False)
         with th.no_grad():
