@@ -1,18 +1,21 @@
-"""Forward+backward time of the paper's circuit (4 qubits, 5 layers, cyclic re-uploading, Z0Z1/Z2Z3 readout) at
-batch 32 and 1024, one thread: our kernel, an MLP 4-256-256-2 for scale, and the peers that are installed
-(``pip install -e .[benchmarks]``): PennyLane default.qubit (backprop, broadcasting) and lightning.qubit (adjoint),
-and qiskit-machine-learning's ``EstimatorQNN`` + ``TorchConnector`` (batch 32 only: about 20 s per call).
+"""Forward + backward time of the paper's circuit family (n qubits, 5 layers, cyclic re-uploading, Z0Z1 / Z2Z3 readout)
+at batch 32 and 1024, one thread: our kernel (the path it chooses, and both paths where they are both sensible), an MLP
+4-256-256-2 for scale, and the peers that are installed (``pip install -e .[benchmarks]``): PennyLane default.qubit
+(backprop, broadcasting) and lightning.qubit (adjoint), and qiskit-machine-learning's ``EstimatorQNN`` +
+``TorchConnector`` (4 qubits, batch 32).
 
-    python scripts/bench_simulator.py [--repeats 1000] [--no-qiskit]
+    python scripts/bench_simulator.py [--qubits 4 6 8 10 12] [--repeats 200] [--no-qiskit] [--no-lightning]
 
-All figures come from one run; compare the ratios. Each figure is the median of 5 trials (3 for PennyLane, 1 for
-Qiskit), each trial the mean over its repeats. Every peer runs the same circuit on the same weights and inputs as
-ours; the largest difference of its values from ours is printed.
+Every figure comes from one run: compare the ratios. Each is the median of trials (5 for ours, 3 for PennyLane), each
+trial the mean over its repeats. Every peer runs the same circuit on the same weights and inputs as ours; the largest
+difference of its values from ours is printed. ``--profile`` adds, per size, the torch ops of one call of ours and the
+share of their time in matrix products (what limits it: dispatch, or arithmetic).
 """
 
 from __future__ import annotations
 
 import argparse
+import platform
 import statistics
 import time
 
@@ -22,9 +25,8 @@ from sb3_bcqq.quantum import VQC
 
 
 def timeit(fn, repeats: int, trials: int = 5, warmup: int | None = None) -> float:
-    """Median over ``trials`` of the mean time of ``repeats`` calls, in ms (the median damps a shared machine's
-    bursts; each trial is a mean, so it is not the best case)."""
-    for _ in range(max(3, repeats // 10) if warmup is None else warmup):
+    """Median over ``trials`` of the mean time of ``repeats`` calls, in ms."""
+    for _ in range(max(2, repeats // 10) if warmup is None else warmup):
         fn()
     means = []
     for _ in range(trials):
@@ -35,25 +37,35 @@ def timeit(fn, repeats: int, trials: int = 5, warmup: int | None = None) -> floa
     return statistics.median(means)
 
 
+def ours(vqc: VQC, x: th.Tensor):
+    def step():
+        vqc.zero_grad()
+        vqc(x).sum().backward()
+
+    return step
+
+
 def pennylane_peer(vqc: VQC, x: th.Tensor, device_name: str, diff_method: str):
-    """``(step, values)`` of the paper's circuit in PennyLane (float64, PennyLane's precision), or ``None``."""
+    """``(step, values)`` of the same circuit in PennyLane (float64), or ``None`` if it is not installed."""
     try:
         import pennylane as qml
     except ImportError:
         return None
-    dev = qml.device(device_name, wires=4)
+    n = vqc.n_qubits
+    dev = qml.device(device_name, wires=n)
+    observables = vqc.circuit.observables
 
     @qml.qnode(dev, interface="torch", diff_method=diff_method)
     def circuit(x, w):
-        for layer in range(5):
-            for k in range(4):
-                qml.RX(x[..., (k - layer) % 4], wires=k)
-            for k in range(4):
+        for layer in range(vqc.n_layers):
+            for k in range(n):
+                qml.RX(x[..., (k - layer) % n], wires=k)
+            for k in range(n):
                 qml.RY(w[layer, k, 0], wires=k)
                 qml.RZ(w[layer, k, 1], wires=k)
-            for k in range(3):
+            for k in range(n - 1):
                 qml.CZ(wires=[k, k + 1])
-        return [qml.expval(qml.PauliZ(0) @ qml.PauliZ(1)), qml.expval(qml.PauliZ(2) @ qml.PauliZ(3))]
+        return [qml.expval(qml.prod(*[qml.PauliZ(k) for k in obs])) for obs in observables]
 
     w = vqc.weights.detach().double().clone().requires_grad_()
     x = x.double()
@@ -68,8 +80,7 @@ def pennylane_peer(vqc: VQC, x: th.Tensor, device_name: str, diff_method: str):
 
 
 def qiskit_peer(vqc: VQC, x: th.Tensor):
-    """``(step, values)`` of the same circuit as qiskit-machine-learning's ``EstimatorQNN`` (exported from our gate
-    list) behind its ``TorchConnector``, or ``None`` if it is not installed."""
+    """``(step, values)`` of the circuit as qiskit-machine-learning's ``EstimatorQNN`` behind its ``TorchConnector``."""
     try:
         from qiskit_machine_learning.connectors import TorchConnector
         from qiskit_machine_learning.neural_networks import EstimatorQNN
@@ -96,58 +107,92 @@ def qiskit_peer(vqc: VQC, x: th.Tensor):
     return step, values
 
 
+def profile_call(step) -> str:
+    """Torch ops of one call, and the share of their time in matrix products."""
+    from torch.profiler import profile
+
+    step()
+    with profile() as prof:
+        for _ in range(5):
+            step()
+    events = [e for e in prof.key_averages() if e.key.startswith("aten::")]
+    total = sum(e.self_cpu_time_total for e in events)
+    products = sum(e.self_cpu_time_total for e in events if e.key in ("aten::bmm", "aten::mm", "aten::addmm", "aten::matmul"))
+    calls = sum(e.count for e in events) / 5
+    return f"{calls:.0f} aten ops per call, {products / max(total, 1):.0%} of their time in matrix products"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=1000, help="calls per trial of our kernel and the MLP")
+    parser.add_argument("--qubits", type=int, nargs="+", default=[4, 6, 8, 10, 12])
+    parser.add_argument("--batches", type=int, nargs="+", default=[32, 1024])
+    parser.add_argument("--repeats", type=int, default=200, help="calls per trial of our kernel at 4 qubits (fewer above)")
     parser.add_argument("--no-qiskit", action="store_true", help="skip qiskit-machine-learning (about 1 min)")
+    parser.add_argument("--no-lightning", action="store_true", help="skip PennyLane lightning.qubit (slow at batch 1024)")
+    parser.add_argument("--profile", action="store_true")
     args = parser.parse_args()
     th.set_num_threads(1)
-    th.manual_seed(0)
-    vqc = VQC()  # the paper's 42 parameters; the peers compute <O> without the 2 output weights
-    mlp = th.nn.Sequential(th.nn.Linear(4, 256), th.nn.ReLU(), th.nn.Linear(256, 256), th.nn.ReLU(), th.nn.Linear(256, 2))
-    print(f"torch {th.__version__}, 1 thread; forward + backward in ms")
-    print(
-        f"{'batch':>6s} {'sb3-bcqq VQC':>13s} {'MLP 256x256':>12s} {'PL default.qubit':>17s} {'PL lightning':>13s} "
-        f"{'qiskit-ml EstimatorQNN':>23s} {'speed-up vs default.qubit':>26s}"
+    print(f"{platform.processor() or platform.machine()}, torch {th.__version__}, 1 thread; forward + backward in ms")
+    header = (
+        f"{'qubits':>6s} {'batch':>6s} {'path':>12s} {'sb3-bcqq':>10s} {'other path':>11s} {'MLP':>8s} "
+        f"{'PL default':>11s} {'PL lightning':>13s} {'qiskit-ml':>10s} {'vs default.qubit':>17s}"
     )
+    print(header)
     agreement = []
-    for batch in (32, 1024):
-        x = th.randn(batch, 4)
-
-        def ours(x=x):
-            vqc.zero_grad()
-            vqc(x).sum().backward()
-
-        def classical(x=x):
-            mlp.zero_grad()
-            mlp(x).sum().backward()
-
-        t_ours = timeit(ours, args.repeats)
-        t_mlp = timeit(classical, args.repeats)
-        with th.no_grad():
-            reference = vqc.double().expectations(x.double())
-            vqc.float()
-        peers = []
-        for name, method in (("default.qubit", "backprop"), ("lightning.qubit", "adjoint")):
-            peer = pennylane_peer(vqc, x, name, method)
-            repeats = max(3, args.repeats // (50 if batch == 32 else 500))
-            if name == "lightning.qubit":
-                repeats = 3  # about 0.16 s and 5 s per call
-            peers.append(None if peer is None else timeit(peer[0], repeats, trials=3))
-            if peer is not None:
-                agreement.append((f"PennyLane {name}, batch {batch}", float((peer[1] - reference).abs().max())))
-        peer = None if args.no_qiskit or batch != 32 else qiskit_peer(vqc, x)
-        peers.append(None if peer is None else timeit(peer[0], 1, trials=1, warmup=1))
-        if peer is not None:
-            agreement.append(
-                (f"qiskit-machine-learning EstimatorQNN, batch {batch}", float((peer[1] - reference).abs().max()))
-            )
-        fmt = lambda t: "n/a" if t is None else f"{t:.3f}"  # noqa: E731
-        ratio = "n/a (pennylane not installed)" if peers[0] is None else f"{peers[0] / t_ours:.0f}x"
-        print(
-            f"{batch:6d} {t_ours:13.3f} {t_mlp:12.3f} {fmt(peers[0]):>17s} {fmt(peers[1]):>13s} {fmt(peers[2]):>23s} "
-            f"{ratio:>26s}"
+    mlp = th.nn.Sequential(th.nn.Linear(4, 256), th.nn.ReLU(), th.nn.Linear(256, 256), th.nn.ReLU(), th.nn.Linear(256, 2))
+    for n in args.qubits:
+        th.manual_seed(0)
+        vqc = VQC(n_qubits=n, n_layers=5, n_outputs=2, observables=[(0, 1), (2, 3)] if n >= 4 else None)
+        path = vqc.kernel.path_name
+        other_path = "statevector" if path == "fused" else ("fused" if n <= 8 else None)
+        other = (
+            None
+            if other_path is None
+            else VQC(n_qubits=n, n_layers=5, n_outputs=2, path=other_path, observables=[(0, 1), (2, 3)])
         )
+        if other is not None:
+            other.load_state_dict(vqc.state_dict())
+        scale = max(1, 4 ** max(0, n - 6) // 4)
+        repeats = max(3, args.repeats // scale)
+        for batch in args.batches:
+            x = th.randn(batch, n)
+            t_ours = timeit(ours(vqc, x), max(3, repeats // (8 if batch > 32 else 1)))
+            t_other = None if other is None else timeit(ours(other, x), max(3, repeats // (8 if batch > 32 else 1)))
+            t_mlp = timeit(ours(mlp, th.randn(batch, 4)), 200) if n == args.qubits[0] else None
+            with th.no_grad():
+                reference = vqc.double().expectations(x.double())
+                vqc.float()
+            peers = []
+            for name, method in (("default.qubit", "backprop"), ("lightning.qubit", "adjoint")):
+                if name == "lightning.qubit" and (args.no_lightning or (batch > 32 and n > 8)):
+                    peers.append(None)
+                    continue
+                peer = pennylane_peer(vqc, x, name, method)
+                cost = 2 ** max(0, n - 6) * (batch / 32)
+                reps = 3 if name == "default.qubit" and cost <= 4 else 1
+                peers.append(None if peer is None else timeit(peer[0], reps, trials=3 if cost <= 16 else 1, warmup=1))
+                if peer is not None:
+                    agreement.append(
+                        (f"PennyLane {name}, {n} qubits, batch {batch}", float((peer[1] - reference).abs().max()))
+                    )
+            peer = None if args.no_qiskit or batch != 32 or n != 4 else qiskit_peer(vqc, x)
+            peers.append(None if peer is None else timeit(peer[0], 1, trials=1, warmup=1))
+            if peer is not None:
+                agreement.append(
+                    (f"qiskit-machine-learning, {n} qubits, batch {batch}", float((peer[1] - reference).abs().max()))
+                )
+
+            def fmt(t):
+                return "-" if t is None else f"{t:.3f}" if t < 10 else f"{t:,.1f}"
+
+            ratio = "-" if peers[0] is None else f"{peers[0] / t_ours:.0f}x"
+            print(
+                f"{n:6d} {batch:6d} {path:>12s} {fmt(t_ours):>10s} {fmt(t_other):>11s} {fmt(t_mlp):>8s} {fmt(peers[0]):>11s} "
+                f"{fmt(peers[1]):>13s} {fmt(peers[2]):>10s} {ratio:>17s}",
+                flush=True,
+            )
+            if args.profile and batch == 32:
+                print(f"       {profile_call(ours(vqc, x))}")
     for name, diff in agreement:
         print(f"max |values - ours| (float64): {name}: {diff:.1e}")
 

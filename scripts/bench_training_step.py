@@ -1,27 +1,28 @@
-"""Gradient steps per second of BCQQ (MlpPolicy 256x256 and VQCPolicy), and of d3rlpy's DiscreteBCQ if installed.
+"""Gradient steps per second of BCQQ, with and without its fast paths, and of d3rlpy's DiscreteBCQ.
 
-    python scripts/bench_training_step.py [--steps 3000]
+    python scripts/bench_training_step.py [--steps 3000] [--d3rlpy-python /path/to/venv/bin/python]
 
-One thread (torch.set_num_threads(1)), batch 32, CartPole-v1 random buffer of 10,000 transitions; every figure from
-the same run, so compare the ratios. Reported with the machine in README.md.
+One thread, batch 32, a CartPole-v1 random buffer of 10,000 transitions (MlpPolicy 256x256, VQCPolicy with each
+gradient method), and a VQCPolicy on LunarLander's shape (8 features, 4 actions: 8 qubits, the statevector path) on a
+random buffer of that shape. d3rlpy pins an old gymnasium, so it lives in a virtual environment of its own: pass its
+Python and the same run measures it (``scripts/_d3rlpy_step.py``). Every figure comes from one run: compare the ratios.
 """
 
 from __future__ import annotations
 
 import argparse
 import platform
+import subprocess
 import time
+from pathlib import Path
 
 import numpy as np
 import torch as th
 
-from sb3_bcqq import BCQQ, collect_transitions
-from sb3_bcqq.data import buffer_arrays
+from sb3_bcqq import BCQQ, collect_transitions, from_arrays
 
 
-def time_bcqq(buffer, steps: int, policy: str, policy_kwargs: dict, lr: float, plain: bool = False) -> float:
-    """Gradient steps per second; ``plain``: ``fast_paths=False`` (no hand-written MLP backward, no joint kernel call
-    for the VQCs, ``optimizer.step()`` instead of the fused Adam step): autograd through one network at a time."""
+def steps_per_second(buffer, steps: int, policy: str, policy_kwargs: dict, lr: float, fast_paths: bool = True) -> float:
     model = BCQQ(
         policy,
         None,
@@ -31,7 +32,7 @@ def time_bcqq(buffer, steps: int, policy: str, policy_kwargs: dict, lr: float, p
         seed=0,
         device="cpu",
         policy_kwargs=policy_kwargs,
-        fast_paths=not plain,
+        fast_paths=fast_paths,
     )
     model.learn(200, log_interval=0)
     start = time.perf_counter()
@@ -39,70 +40,60 @@ def time_bcqq(buffer, steps: int, policy: str, policy_kwargs: dict, lr: float, p
     return steps / (time.perf_counter() - start)
 
 
-def time_d3rlpy(buffer, steps: int) -> float | None:
-    try:
-        import d3rlpy
-    except ImportError:
-        return None
-    data = buffer_arrays(buffer)
-    terminals = data["terminated"].astype(np.float32)
-    timeouts = data["truncated"].astype(np.float32)
-    timeouts[-1] = 1.0
-    dataset = d3rlpy.dataset.MDPDataset(data["obs"], data["action"], data["reward"], terminals, timeouts=timeouts)
-    encoder = d3rlpy.models.VectorEncoderFactory(hidden_units=[256, 256])
-    algo = d3rlpy.algos.DiscreteBCQConfig(batch_size=32, learning_rate=1e-3, encoder_factory=encoder).create(device="cpu:0")
-    algo.build_with_dataset(dataset)
-    start = time.perf_counter()
-    algo.fit(
-        dataset,
-        n_steps=steps,
-        n_steps_per_epoch=steps,
-        show_progress=False,
-        save_interval=10**9,
-        logger_adapter=d3rlpy.logging.NoopAdapterFactory(),  # no d3rlpy_logs/ folder
+def lunar_lander_shaped(n: int = 10_000):
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(n, 8)).astype(np.float32)
+    return from_arrays(
+        obs,
+        rng.integers(0, 4, n),
+        rng.normal(size=n),
+        next_obs=np.roll(obs, -1, 0),
+        terminated=rng.random(n) < 0.01,
+        n_actions=4,
     )
-    return steps / (time.perf_counter() - start)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000)
+    parser.add_argument("--d3rlpy-python", type=Path, default=None, help="the Python of a venv with d3rlpy installed")
     args = parser.parse_args()
     th.set_num_threads(1)
     buffer = collect_transitions("CartPole-v1", 10_000, seed=0)
+    lunar = lunar_lander_shaped()
+    n = args.steps
     rows = [
-        ("BCQQ MlpPolicy 256x256 (Adam)", time_bcqq(buffer, args.steps, "MlpPolicy", {}, 1e-3)),
-        ("  the same, fast_paths=False", time_bcqq(buffer, args.steps, "MlpPolicy", {}, 1e-3, plain=True)),
-        ("BCQQ VQCPolicy backprop (Adam)", time_bcqq(buffer, args.steps, "VQCPolicy", {}, 1e-2)),
+        ("MlpPolicy 256x256 (Adam)", steps_per_second(buffer, n, "MlpPolicy", {}, 1e-3)),
+        ("  the same, fast_paths=False", steps_per_second(buffer, n, "MlpPolicy", {}, 1e-3, fast_paths=False)),
+        ("VQCPolicy backprop (Adam), CartPole 4/2", steps_per_second(buffer, n, "VQCPolicy", {}, 1e-2)),
+        ("  the same, fast_paths=False", steps_per_second(buffer, n, "VQCPolicy", {}, 1e-2, fast_paths=False)),
         (
-            "  the same, fast_paths=False",
-            time_bcqq(buffer, args.steps, "VQCPolicy", {}, 1e-2, plain=True),
-        ),
-        (
-            "BCQQ VQCPolicy parameter-shift",
-            time_bcqq(
-                buffer, max(args.steps // 10, 100), "VQCPolicy", dict(vqc_kwargs=dict(gradient_method="parameter-shift")), 1e-2
+            "VQCPolicy parameter-shift",
+            steps_per_second(
+                buffer, max(n // 10, 100), "VQCPolicy", dict(vqc_kwargs=dict(gradient_method="parameter-shift")), 1e-2
             ),
         ),
         (
-            "BCQQ VQCPolicy SPSA K=32 (AMSGrad)",
-            time_bcqq(
+            "VQCPolicy SPSA K=32 (AMSGrad)",
+            steps_per_second(
                 buffer,
-                max(args.steps // 3, 100),
+                max(n // 3, 100),
                 "VQCPolicy",
                 dict(vqc_kwargs=dict(gradient_method="spsa"), optimizer_kwargs=dict(amsgrad=True)),
                 1e-2,
             ),
         ),
+        ("VQCPolicy backprop (Adam), LunarLander's 8/4", steps_per_second(lunar, max(n // 5, 200), "VQCPolicy", {}, 1e-3)),
     ]
-    d3 = time_d3rlpy(buffer, args.steps)
-    if d3 is not None:
-        rows.append(("d3rlpy DiscreteBCQ 256x256", d3))
-    mlp = rows[0][1]
-    print(f"machine: {platform.processor() or platform.machine()}, torch {th.__version__}, 1 thread, batch 32")
-    print(f"{'agent':40s} {'steps/s':>9s} {'ms/step':>8s} {'cost vs MLP':>12s}")
+    if args.d3rlpy_python is not None:
+        script = Path(__file__).parent / "_d3rlpy_step.py"
+        out = subprocess.run([str(args.d3rlpy_python), str(script), str(n)], capture_output=True, text=True, check=True)
+        rows.append(("d3rlpy DiscreteBCQ 256x256", float(out.stdout.strip().splitlines()[-1])))
+    mlp, vqc = rows[0][1], rows[2][1]
+    print(f"{platform.processor() or platform.machine()}, torch {th.__version__}, 1 thread, batch 32")
+    print("| agent | steps/s | ms/step | cost vs MlpPolicy | cost vs VQCPolicy 4/2 |\n|---|---|---|---|---|")
     for name, rate in rows:
-        print(f"{name:40s} {rate:9.0f} {1000 / rate:8.2f} {mlp / rate:11.2f}x")
+        print(f"| {name.strip()} | {rate:.0f} | {1000 / rate:.2f} | {mlp / rate:.2f}x | {vqc / rate:.2f}x |")
 
 
 if __name__ == "__main__":

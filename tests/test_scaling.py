@@ -2,7 +2,6 @@
 
 import math
 
-import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
@@ -12,43 +11,35 @@ from sb3_bcqq.quantum import make_scaling
 from sb3_bcqq.quantum.scaling import FittedScaling
 
 
-def test_the_fitted_scaling_never_maps_two_values_of_the_range_to_one_rotation():
-    env = gym.make("MountainCar-v0")
-    data = collect_transitions(env, 300, seed=0)
+def test_the_fitted_scaling_never_maps_two_values_to_one_rotation():
+    data = collect_transitions("MountainCar-v0", 300, seed=0)
     obs = data.observations[:300, 0]
-    scaling = make_scaling("fitted", 2, env.observation_space)
+    scaling = make_scaling("fitted", 2)
     scaling.fit(obs)
-    low, high = scaling.range_low.numpy(), scaling.range_high.numpy()
-    # the range: the data's, widened by half its span, within MountainCar's finite bounds
-    assert np.all(low >= env.observation_space.low - 1e-6) and np.all(high <= env.observation_space.high + 1e-6)
-    assert np.all(low <= obs.min(0)) and np.all(high >= obs.max(0))
-    grid = th.as_tensor(np.linspace(low, high, 10_001), dtype=th.float32)
-    angles = scaling(grid).double()
-    assert th.all(angles.diff(dim=0) > 0)  # strictly increasing in each feature: distinct values, distinct angles
-    span = angles.max(0).values - angles.min(0).values
-    assert th.all(span < 2 * math.pi - 0.1) and th.all(span > math.pi)  # a wide interval that cannot wrap
-    assert th.all(angles.abs() < math.pi)
-    # outside the range: clipped, never wrapped
-    th.testing.assert_close(
-        scaling(th.as_tensor(np.array([high + 10 * (high - low)]), dtype=th.float32))[0].double(), angles[-1]
-    )
+    low, high = obs.min(0), obs.max(0)
+    np.testing.assert_allclose(scaling.range_low.numpy(), low, rtol=1e-6)
+    np.testing.assert_allclose(scaling.range_high.numpy(), high, rtol=1e-6)
+    edges = scaling(th.as_tensor(np.stack([low, high]), dtype=th.float64)).numpy()
+    np.testing.assert_allclose(edges, [[-np.pi / 2] * 2, [np.pi / 2] * 2], atol=1e-6)  # the data range over [-pi/2, pi/2]
+    span = high - low
+    grid = th.as_tensor(np.linspace(low - 20 * span, high + 20 * span, 100_001), dtype=th.float64)  # far beyond the data
+    angles = scaling(grid)
+    assert th.all(angles.diff(dim=0) > 0)  # strictly increasing: distinct values, distinct angles
+    assert th.all(angles.abs() < math.pi)  # inside (-pi, pi): no two of them the same rotation
+    assert th.all(angles[0] < -0.95 * math.pi) and th.all(angles[-1] > 0.95 * math.pi)  # nothing clipped
 
 
-def test_the_fitted_scaling_uses_the_data_where_the_bounds_are_infinite():
-    data = collect_transitions("CartPole-v1", 200, seed=0)
-    obs = data.observations[:200, 0]
-    scaling = FittedScaling(4, gym.make("CartPole-v1").observation_space)
-    scaling.fit(obs)
-    span = obs.max(0) - obs.min(0)
-    np.testing.assert_allclose(scaling.range_low.numpy(), obs.min(0) - 0.5 * span, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(scaling.range_high.numpy(), obs.max(0) + 0.5 * span, rtol=1e-5, atol=1e-6)
+def test_the_fitted_scaling_settings():
     constant = FittedScaling(1)
     constant.fit(np.full((5, 1), 3.0))
-    assert constant.range_high.item() - constant.range_low.item() == pytest.approx(1.0)  # span 1, widened
+    assert (constant.range_low.item(), constant.range_high.item()) == (2.0, 4.0)  # a half-width of 1
     with pytest.raises(RuntimeError, match="never fitted"):
         FittedScaling(2)(th.zeros(1, 2))
     with pytest.raises(ValueError, match=r"angle must lie in \(0, pi\)"):
         FittedScaling(2, angle=math.pi)
+    wide = FittedScaling(1, angle=0.8 * math.pi)
+    wide.fit(np.array([[0.0], [2.0]]))
+    th.testing.assert_close(wide(th.tensor([[2.0]])), th.tensor([[0.8 * math.pi]]))
 
 
 def test_the_four_minmax_corners_of_mountaincar_give_four_q_value_pairs():

@@ -6,7 +6,6 @@ from collections.abc import Callable
 from typing import Any, cast
 
 import torch as th
-from gymnasium import spaces
 from stable_baselines3.common.torch_layers import create_mlp
 from torch import nn
 from torch.nn import functional as F
@@ -131,7 +130,6 @@ class VQCNetwork(nn.Module):
     :param input_map: ``None`` (the scaled features are the circuit's inputs; with more features than qubits the
         cyclic encoding spreads them over the layers) or ``"linear"`` (a trainable :class:`LinearInputMap` to
         ``n_qubits`` inputs; exact gradients only)
-    :param observation_space: the observation space (its finite bounds inform the ``"fitted"`` scaling)
     """
 
     def __init__(
@@ -141,7 +139,6 @@ class VQCNetwork(nn.Module):
         angle_scaling: str | AngleScaling = "fitted",
         vqc_kwargs: dict[str, Any] | None = None,
         input_map: str | None = None,
-        observation_space: spaces.Space | None = None,
     ):
         super().__init__()
         kwargs = dict(vqc_kwargs or {})
@@ -155,7 +152,7 @@ class VQCNetwork(nn.Module):
             )
         if "n_inputs" in kwargs:
             raise ValueError("n_inputs is set by the network (the features, or n_qubits with an input map); do not pass it")
-        self.scaling = make_scaling(angle_scaling, n_features, observation_space)
+        self.scaling = make_scaling(angle_scaling, n_features)
         self.input_map = None if input_map is None else LinearInputMap(n_features, n_qubits)
         n_inputs = n_features if input_map is None else n_qubits
         self.vqc = VQC(n_qubits=n_qubits, n_outputs=n_actions, n_inputs=n_inputs, **kwargs)
@@ -237,11 +234,10 @@ def make_network(
     angle_scaling: str | AngleScaling,
     vqc_kwargs: dict[str, Any] | None,
     input_map: str | None = None,
-    observation_space: spaces.Space | None = None,
 ) -> nn.Module:
     """The one factory for the Q-network and the generator."""
     if kind == "mlp":
         return MlpNetwork(n_features, n_actions, net_arch, activation_fn)
     if kind == "vqc":
-        return VQCNetwork(n_features, n_actions, angle_scaling, vqc_kwargs, input_map, observation_space)
+        return VQCNetwork(n_features, n_actions, angle_scaling, vqc_kwargs, input_map)
     raise ValueError(f"Unknown network kind {kind!r}; use one of {NETWORK_KINDS}")

@@ -42,9 +42,9 @@ class BCQQPolicy(BasePolicy):
     :param net_arch: hidden layers of the MLP networks (``[256, 256]``: 4-256-256-2 = 67,586 parameters on CartPole)
     :param activation_fn: activation of the MLP networks
     :param angle_scaling: observation -> angle scaling of the VQC networks: ``"fitted"`` (default: each feature's
-        range in the buffer spread over ``[-0.9 pi, 0.9 pi]``, never wrapping), ``"arctan"``, ``"cartpole"`` (the
-        paper's authors'), ``"minmax"`` (the paper's algorithm box, ``[-pi, pi]``), ``"identity"``, or an
-        :class:`~sb3_bcqq.quantum.scaling.AngleScaling`
+        range in the buffer spread over ``[-pi/2, pi/2]``, values beyond drawn toward ``+-pi``, never wrapping),
+        ``"arctan"``, ``"cartpole"`` (the paper's authors'), ``"minmax"`` (the paper's algorithm box, ``[-pi, pi]``),
+        ``"identity"``, or an :class:`~sb3_bcqq.quantum.scaling.AngleScaling`
     :param vqc_kwargs: arguments of the VQCs (``n_qubits``, ``n_layers``, ``encoding``, ``entanglement``,
         ``observables``, ``output_scaling``, ``shots``, ``gradient_method``, ``spsa_epsilon``, ``spsa_directions``)
     :param input_map: ``None`` or ``"linear"``: a trainable map from the scaled features to the circuit's inputs
@@ -119,7 +119,6 @@ class BCQQPolicy(BasePolicy):
             self.angle_scaling,
             self.vqc_kwargs,
             self.input_map,
-            self.observation_space,
         )
 
     def _build(self, lr_schedule: Schedule) -> None:

@@ -60,53 +60,34 @@ class CartPoleScaling(AngleScaling):
 
 
 class FittedScaling(AngleScaling):
-    """The default: each feature's range, fitted on the buffer, spread linearly over ``[-angle, angle]``
-    (``0.9 pi`` by default), an interval shorter than ``2 pi``, so that no two distinct values of the fitted range give
-    the same rotation (``Rx(-pi)`` and ``Rx(pi)`` differ only by a global phase).
+    """The default: each feature's data range, fitted on the buffer, spread over ``[-angle, angle]`` (``pi/2`` by
+    default), values beyond it drawn smoothly toward ``+-pi`` without reaching it:
+    ``2 arctan(tan(angle / 2) (x - mid) / half)`` with ``mid`` and ``half`` the centre and half-width of the range.
 
-    The range of a feature is the buffer's ``[min, max]`` widened by ``margin`` times its span on each side (states
-    not in the buffer still get distinct angles), cut to the observation space's bounds where those are finite; a
-    constant feature gets a span of 1. Values outside the range are clipped to it. The fitted range lives in the
-    module's buffers and is saved with the model.
+    The map is strictly increasing on all reals and its values lie in ``(-pi, pi)``, an interval shorter than ``2 pi``,
+    so no two distinct values of a feature give the same rotation (``Rx(-pi)`` and ``Rx(pi)`` differ only by a
+    global phase), inside the data range or outside it, where an agent acting offline meets states its data never
+    had (nothing is clipped). A constant feature gets a half-width of 1. The fitted range lives in the module's
+    buffers and is saved with the model.
 
     :param n_features: number of features
-    :param observation_space: the observation space, whose finite bounds cap the range (optional)
-    :param margin: widening of the data range on each side, as a fraction of its span
-    :param angle: the range is mapped onto ``[-angle, angle]`` (``0 < angle < pi``)
+    :param angle: the angle of the data range's ends (``0 < angle < pi``)
     """
 
-    bound_low: th.Tensor
-    bound_high: th.Tensor
     range_low: th.Tensor
     range_high: th.Tensor
     scale: th.Tensor
     offset: th.Tensor
     fitted: th.Tensor
 
-    def __init__(self, n_features: int, observation_space=None, margin: float = 0.5, angle: float = 0.9 * math.pi):
+    def __init__(self, n_features: int, angle: float = 0.5 * math.pi):
         super().__init__(n_features)
         if not 0.0 < angle < math.pi:
-            raise ValueError(
-                f"angle must lie in (0, pi): a range of 2 pi or more maps two values to one rotation, got {angle}"
-            )
-        if margin < 0:
-            raise ValueError(f"margin must be >= 0, got {margin}")
-        self.margin, self.angle = float(margin), float(angle)
-        low = np.full(n_features, -np.inf)
-        high = np.full(n_features, np.inf)
-        if observation_space is not None and getattr(observation_space, "low", None) is not None:
-            space_low = np.asarray(observation_space.low, dtype=np.float64).reshape(-1)
-            space_high = np.asarray(observation_space.high, dtype=np.float64).reshape(-1)
-            if space_low.size == n_features:
-                finite = (
-                    np.isfinite(space_low) & np.isfinite(space_high) & (np.abs(space_low) < 1e30) & (np.abs(space_high) < 1e30)
-                )
-                low[finite], high[finite] = space_low[finite], space_high[finite]
-        self.register_buffer("bound_low", th.as_tensor(low, dtype=th.float32))
-        self.register_buffer("bound_high", th.as_tensor(high, dtype=th.float32))
+            raise ValueError(f"angle must lie in (0, pi): the map's values must stay inside (-pi, pi), got {angle}")
+        self.angle = float(angle)
         self.register_buffer("range_low", th.zeros(n_features))
         self.register_buffer("range_high", th.ones(n_features))
-        self.register_buffer("scale", th.ones(n_features))  # angle = clip(obs * scale + offset, -angle, angle)
+        self.register_buffer("scale", th.ones(n_features))  # angle = 2 arctan(obs * scale + offset)
         self.register_buffer("offset", th.zeros(n_features))
         self.register_buffer("fitted", th.zeros(()))
 
@@ -119,23 +100,20 @@ class FittedScaling(AngleScaling):
         if obs.shape[0] == 0:
             raise ValueError("Cannot fit the angle scaling on an empty set of observations")
         lo, hi = obs.min(dim=0).values, obs.max(dim=0).values
-        span = hi - lo
-        span = th.where(span > 0, span, th.ones_like(span))
-        lo, hi = lo - self.margin * span, hi + self.margin * span
-        lo = th.maximum(lo, self.bound_low.double().clamp_min(-1e30))
-        hi = th.minimum(hi, self.bound_high.double().clamp_max(1e30))
-        hi = th.maximum(hi, lo + 1e-6)
-        self.range_low.copy_(lo)
-        self.range_high.copy_(hi)
-        scale = 2.0 * self.angle / (hi - lo)
+        half = 0.5 * (hi - lo)
+        half = th.where(half > 0, half, th.ones_like(half))
+        mid = 0.5 * (hi + lo)
+        self.range_low.copy_(mid - half)
+        self.range_high.copy_(mid + half)
+        scale = math.tan(0.5 * self.angle) / half
         self.scale.copy_(scale)
-        self.offset.copy_(-self.angle - lo * scale)
+        self.offset.copy_(-mid * scale)
         self.fitted.fill_(1.0)
 
     def forward(self, obs: th.Tensor) -> th.Tensor:
         if not self.is_fitted:
             raise RuntimeError("The angle scaling was never fitted: call .fit(observations) (BCQQ does it on its buffer)")
-        return th.addcmul(self.offset, obs, self.scale).clamp_(-self.angle, self.angle)
+        return 2.0 * th.atan(th.addcmul(self.offset, obs, self.scale))
 
 
 class MinMaxScaling(AngleScaling):
@@ -189,13 +167,10 @@ SCALINGS: dict[str, type[AngleScaling]] = {
 }
 
 
-def make_scaling(name: str | AngleScaling, n_features: int, observation_space=None) -> AngleScaling:
-    """Scaling by name (``fitted``, ``identity``, ``arctan``, ``cartpole``, ``minmax``) or an instance passed through;
-    ``observation_space`` informs ``fitted`` (its finite bounds)."""
+def make_scaling(name: str | AngleScaling, n_features: int) -> AngleScaling:
+    """Scaling by name (``fitted``, ``identity``, ``arctan``, ``cartpole``, ``minmax``) or an instance passed through."""
     if isinstance(name, AngleScaling):
         return name
     if name not in SCALINGS:
         raise ValueError(f"Unknown angle scaling {name!r}; use one of {sorted(SCALINGS)} or an AngleScaling instance")
-    if name == "fitted":
-        return FittedScaling(n_features, observation_space)
     return SCALINGS[name](n_features)
