@@ -374,3 +374,21 @@ def test_cached_weight_preparation_follows_every_weight_change(n_qubits):
     vqc.load_state_dict(other.state_dict())
     with th.no_grad():
         th.testing.assert_close(vqc(x), other(x))
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_torch_func_transforms_agree_with_autograd(path):
+    """Under ``torch.func`` (per-sample Jacobians, as the effective dimension uses) the kernel composes from plain ops;
+    its Jacobians equal the ones autograd gives through the kernel's own backward."""
+    circuit = build_circuit(7, 2, 3, "cyclic", "ring")
+    kernel = CircuitKernel(circuit, path)
+    w = th.rand(circuit.n_weights, dtype=th.float64) * 6
+    x = th.rand(3, circuit.n_features, dtype=th.float64)
+    jac = th.func.vmap(th.func.jacrev(lambda xi, wi: kernel.expectations(xi[None], wi)[0], argnums=1), (0, None))(x, w)
+    for b in range(3):
+        rows = []
+        for o in range(3):
+            wt = w.clone().requires_grad_()
+            kernel.expectations(x[b : b + 1], wt)[0, o].backward()
+            rows.append(wt.grad)
+        th.testing.assert_close(jac[b], th.stack(rows), rtol=0, atol=1e-10)

@@ -13,14 +13,16 @@ gate of the stage already acts on its qubit (or it is a second encoding on that 
   ``K = sum_t (prod_k cos or sin of x_k / 2) (E_t0 (x) E_t1 (x) ...)``: the weight-only Kronecker products ``T_t`` are
   built once per call, and the input-dependent products of ``cos`` and ``sin`` are again linear in trigonometric
   features of the inputs, so that every factor of every stage and input is one batched matrix product
-  ``features @ T``; the factors then act on the state viewed as a tensor, one batched matrix product each;
+  ``features @ T`` (on the real view of ``T``: the features are real); the factors then act on the state viewed as
+  a tensor, one batched matrix product each;
 * the two-qubit gates (``cz``, ``cx``, ``swap``: each maps a basis state to a signed basis state) combine into one
   signed permutation of the amplitudes: a sign vector (the CZ chain) and, if any gate moves amplitudes, a gather.
 
 The first stage acts on ``|0...0>``: the state after it is the outer product of its factors' first columns.
-Gradients come from autograd (at these sizes the arithmetic outweighs its per-op cost); the weights the readout cannot
-depend on get an exact zero gradient. Parameter sets ``(P, n_weights)`` run together like the batch, forward and
-backward, and under ``torch.func`` transforms the same ops compose.
+The evolution through the stages has a hand-written backward (:class:`_Evolution`: it keeps the stages' intermediate
+states and writes the factors' gradients into one stack per size class); the rest comes from autograd. The weights the
+readout cannot depend on get an exact zero gradient. Parameter sets ``(P, n_weights)`` run together like the batch,
+forward and backward; under ``torch.func`` transforms the evolution falls back to plain ops, which compose.
 """
 
 from __future__ import annotations
@@ -352,12 +354,14 @@ class StatevectorPath:
                     qubits=th.as_tensor(c["qubits"], device=device),
                     enc_map=real(c["enc_map"]),
                     enc_offset=real(c["enc_offset"]),
-                    to_products=real(c["to_products"]).to(cdtype),
+                    to_products=real(c["to_products"]),
                     layout=th.as_tensor(_choice_layout(c["size"]), device=device),
                 )
                 for c in program["size_classes"]
             ],
             perms=[None if p is None else th.as_tensor(p, device=device) for p in program["perms"]],
+            inverse_perms=[None if p is None else th.as_tensor(np.argsort(p), device=device) for p in program["perms"]],
+            factor_index=_factor_index(program, len(self.groups)),
             signs=[None if s is None else real(s).to(cdtype) for s in program["signs"]],
             signs_real=real(np.repeat(self.plan.observable_signs, 2, 0)),  # (2 D, n_obs): readout on the real view
             signs_obs=real(self.plan.observable_signs),
@@ -399,41 +403,34 @@ class StatevectorPath:
             # gather (a many-axis permute copies slowly)
             dd = 4**size
             table = table.index_select(-1, c["layout"]).view(p, s_count * count, 2**size, dd)
-            table = c["to_products"] @ table  # in the features' basis
-            tables.append(table.permute(1, 2, 0, 3).reshape(s_count * count, 2**size, p * dd))
+            # in the features' basis, on the real view (the map and the features are real: half the arithmetic)
+            table = c["to_products"] @ th.view_as_real(table).reshape(p, s_count * count, 2**size, 2 * dd)
+            tables.append(table.permute(1, 2, 0, 3).reshape(s_count * count, 2**size, p * 2 * dd))
         return tables
 
-    def _factors(self, program: dict, rt: dict, angles: th.Tensor, tables: list[th.Tensor]) -> list[list[th.Tensor]]:
-        """The Kronecker factors ``(B P, d_j, d_j)`` (rows ordered input-major) per stage and group, from the weight
-        side's tables and the input angles: one ``addmm`` + ``cos`` and one batched product per group size."""
-        s_count, batch = program["n_stages"], angles.shape[0]
-        per_stage: list[list] = [[None] * len(self.groups) for _ in range(s_count)]
+    def _factors(self, rt: dict, angles: th.Tensor, tables: list[th.Tensor]) -> list[th.Tensor]:
+        """The Kronecker factors of every stage and group, per group size class ``(S |J|, B P, d, d)`` (rows ordered
+        input-major), from the weight side's tables and the input angles: one ``addmm`` + ``cos`` and one batched
+        product per size class."""
+        batch, out = angles.shape[0], []
         for c, table in zip(rt["size_classes"], tables, strict=True):
-            count, n_feat = len(c["groups"]), 2 ** c["size"]
-            feats = th.cos(th.addmm(c["enc_offset"], angles, c["enc_map"])).to(rt["cdtype"])
-            feats = feats.view(batch, s_count * count, n_feat).transpose(0, 1)
-            factors = th.bmm(feats, table)  # (S |J|, B, P d d)
-            d = 2 ** c["size"]
-            for i, f in enumerate(factors.unbind(0)):
-                per_stage[i // count][c["groups"][i % count]] = f.reshape(-1, d, d)
-        return per_stage
+            entries, d = table.shape[0], 2 ** c["size"]
+            feats = th.cos(th.addmm(c["enc_offset"], angles, c["enc_map"]))
+            feats = feats.view(batch, entries, d).transpose(0, 1)
+            out.append(th.view_as_complex(th.bmm(feats, table).view(entries, -1, d * d, 2)).view(entries, -1, d, d))
+        return out
 
-    def _evolve(self, program: dict, rt: dict, per_stage: list[list[th.Tensor]]) -> th.Tensor:
+    @staticmethod
+    def _per_stage(rt: dict, factors: list[th.Tensor]) -> list[list[th.Tensor]]:
+        """The factors as a list per stage, in group order."""
+        pieces = [f.unbind(0) for f in factors]
+        return [[pieces[c][i] for c, i in stage] for stage in rt["factor_index"]]
+
+    def _evolve(self, rt: dict, factors: list[th.Tensor]) -> th.Tensor:
         """The final states ``(B P, D)`` (input-major rows) of the stages' factors, starting from ``|0...0>``."""
-        first = per_stage[0]
-        rows = first[0].shape[0]
-        psi = first[0][..., 0]
-        for f in first[1:]:  # the first stage on |0...0>: the outer product of the factors' first columns
-            psi = (psi.unsqueeze(-1) * f[..., 0].unsqueeze(-2)).reshape(rows, -1)
-        for s in range(program["n_stages"]):
-            if s > 0:
-                psi = apply_factors(psi, per_stage[s])
-            perm, sign = rt["perms"][s], rt["signs"][s]
-            if perm is not None:
-                psi = psi.index_select(-1, perm)
-            if sign is not None:
-                psi = psi * sign
-        return psi
+        if th._C._are_functorch_transforms_active():  # torch.func: plain ops compose
+            return _evolve_plain(self._per_stage(rt, factors), rt["perms"], rt["signs"])
+        return cast(th.Tensor, _Evolution.apply(rt, *factors))
 
     def _sets(self, weights: th.Tensor, single_set: bool) -> tuple[th.Tensor, tuple]:
         if single_set:
@@ -457,7 +454,7 @@ class StatevectorPath:
         if rt["active"] is not None and sets.requires_grad:
             sets = th.where(rt["active"], sets, sets.detach())  # idle weights: an exact zero gradient
         tables = prepared if prepared is not None else self._weight_side(self._program, rt, sets)
-        psi = self._evolve(self._program, rt, self._factors(self._program, rt, angles, tables))
+        psi = self._evolve(rt, self._factors(rt, angles, tables))
         batch, p = angles.shape[0], sets.shape[0]
         if p > 1:
             psi = psi.view(batch, p, self.dim).transpose(0, 1)
@@ -505,9 +502,134 @@ class StatevectorPath:
         out = []
         for program in self._segment_programs:
             rt = self._runtime(program, weights.dtype, weights.device)
-            per_stage = self._factors(program, rt, angles, self._weight_side(program, rt, sets))
+            per_stage = self._per_stage(rt, self._factors(rt, angles, self._weight_side(program, rt, sets)))
             out.append([StageOp(per_stage[s], rt["perms"][s], rt["signs"][s]) for s in range(program["n_stages"])])
         return out
+
+
+def _factor_index(program: dict, n_groups: int) -> list[list[tuple[int, int]]]:
+    """Per stage and group: the size class holding its factor and the factor's index in that class's stack."""
+    index: list[list[tuple[int, int]]] = [[(0, 0)] * n_groups for _ in range(program["n_stages"])]
+    for c, size_class in enumerate(program["size_classes"]):
+        count = len(size_class["groups"])
+        for s in range(program["n_stages"]):
+            for i, j in enumerate(size_class["groups"]):
+                index[s][j] = (c, s * count + i)
+    return index
+
+
+def _apply_group(x: th.Tensor, f: th.Tensor, j: int, last: bool, pre: int, post: int) -> th.Tensor:
+    """``x`` ``(N, D)`` with the factor ``f`` ``(N, d, d)`` applied to group ``j`` (``pre`` amplitudes before it,
+    ``post`` after it in the index order)."""
+    n, d = f.shape[0], f.shape[-1]
+    if j == 0:
+        return th.bmm(f, x.view(n, d, post)).view(n, -1)
+    if last:
+        return th.bmm(x.view(n, pre, d), f.mT).view(n, -1)
+    return (f.unsqueeze(1) @ x.view(n, pre, d, post)).view(n, -1)
+
+
+def _apply_group_backward(
+    g: th.Tensor, x: th.Tensor, f: th.Tensor, j: int, last: bool, pre: int, post: int, grad_f: th.Tensor
+) -> th.Tensor:
+    """The backward of :func:`_apply_group`: writes the factor's gradient into ``grad_f`` and returns the input's."""
+    n, d = f.shape[0], f.shape[-1]
+    if j == 0:
+        g3, x3 = g.view(n, d, post), x.view(n, d, post)
+        th.bmm(g3, x3.mH, out=grad_f)
+        return th.bmm(f.mH, g3).view(n, -1)
+    if last:
+        g3, x3 = g.view(n, pre, d), x.view(n, pre, d)
+        th.bmm(g3.mT, x3.conj(), out=grad_f)
+        return th.bmm(g3, f.conj()).view(n, -1)
+    g4, x4 = g.view(n, pre, d, post), x.view(n, pre, d, post)
+    th.sum(g4 @ x4.mH, dim=1, out=grad_f)
+    return (f.mH.unsqueeze(1) @ g4).view(n, -1)
+
+
+def _first_stage_state(columns: list[th.Tensor]) -> th.Tensor:
+    """The product state ``c_0 (x) c_1 (x) ...`` ``(N, D)`` of the columns ``(N, d_j)``."""
+    psi = columns[0]
+    for c in columns[1:]:
+        psi = (psi.unsqueeze(-1) * c.unsqueeze(-2)).reshape(psi.shape[0], -1)
+    return psi
+
+
+def _evolve_plain(per_stage: list[list[th.Tensor]], perms: list, signs: list) -> th.Tensor:
+    """The evolution of :class:`_Evolution` in plain differentiable ops (used under ``torch.func`` transforms)."""
+    psi = _first_stage_state([f[..., 0] for f in per_stage[0]])
+    for s, factors in enumerate(per_stage):
+        if s > 0:
+            psi = apply_factors(psi, factors)
+        if perms[s] is not None:
+            psi = psi.index_select(-1, perms[s])
+        if signs[s] is not None:
+            psi = psi * signs[s]
+    return psi
+
+
+class _Evolution(th.autograd.Function):
+    """The state after every stage from the stacked Kronecker factors, with a hand-written backward: the stages'
+    intermediate states are kept, the factors' gradients are written into one stack per size class (autograd would
+    stack them again and copy transposed views), and the first stage only ever needs its factors' first columns."""
+
+    @staticmethod
+    def forward(ctx, rt, *factors):
+        index = rt["factor_index"]
+        sizes = [f.shape[-1] for f in (factors[c][i] for c, i in index[0])]
+        dim, n = math.prod(sizes), factors[0].shape[1]
+        pres = [math.prod(sizes[:j]) for j in range(len(sizes))]
+        posts = [dim // (pres[j] * sizes[j]) for j in range(len(sizes))]
+        last = len(sizes) - 1
+        psi = _first_stage_state([factors[c][i][..., 0] for c, i in index[0]])
+        inputs = []
+        for s, stage in enumerate(index):
+            if s > 0:
+                kept = []
+                for j, (c, i) in enumerate(stage):
+                    kept.append(psi)
+                    psi = _apply_group(psi, factors[c][i], j, j == last and j > 0, pres[j], posts[j])
+                inputs.append(kept)
+            if rt["perms"][s] is not None:
+                psi = psi.index_select(-1, rt["perms"][s])
+            if rt["signs"][s] is not None:
+                psi = psi * rt["signs"][s]
+        ctx.rt, ctx.inputs, ctx.geometry = rt, inputs, (sizes, pres, posts, n)
+        ctx.save_for_backward(*factors)
+        return psi
+
+    @staticmethod
+    def backward(ctx, grad):
+        rt, inputs = ctx.rt, ctx.inputs
+        sizes, pres, posts, n = ctx.geometry
+        factors = ctx.saved_tensors
+        index = rt["factor_index"]
+        grads = [th.empty_like(f) for f in factors]
+        last = len(sizes) - 1
+        g = grad.contiguous()
+        for s in range(len(index) - 1, -1, -1):
+            if rt["signs"][s] is not None:
+                g = g * rt["signs"][s]
+            if rt["inverse_perms"][s] is not None:
+                g = g.index_select(-1, rt["inverse_perms"][s])
+            if s == 0:
+                break
+            for j in range(len(sizes) - 1, -1, -1):
+                c, i = index[s][j]
+                g = _apply_group_backward(
+                    g, inputs[s - 1][j], factors[c][i], j, j == last and j > 0, pres[j], posts[j], grads[c][i]
+                )
+        columns = [factors[c][i][..., 0] for c, i in index[0]]
+        for j, (c, i) in enumerate(index[0]):
+            gj = g.view(n, pres[j], sizes[j] * posts[j])
+            if pres[j] > 1:  # contract with the conjugate columns before and after group j
+                gj = th.bmm(_first_stage_state(columns[:j]).conj().unsqueeze(1), gj)
+            gj = gj.view(n, sizes[j], posts[j])
+            if posts[j] > 1:
+                gj = th.bmm(gj, _first_stage_state(columns[j + 1 :]).conj().unsqueeze(-1))
+            grads[c][i].zero_()
+            grads[c][i][..., 0] = gj.view(n, sizes[j])
+        return (None, *grads)
 
 
 def _choice_layout(size: int) -> np.ndarray:
