@@ -17,6 +17,8 @@ import json
 import os
 import pathlib
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 from sb3_bcqq.common.imports import require
@@ -40,6 +42,22 @@ class RunSummary:
     completed: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
     wall_s: float = 0.0
+
+
+@contextmanager
+def _without_tune_loggers() -> Iterator[None]:
+    """Tune's own CSV / JSON / TensorBoard result loggers off while it runs (each trial writes its rows and checkpoints
+    itself; Tune's copies cost time per result), the environment restored afterwards."""
+    key = "TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"
+    before = os.environ.get(key)
+    os.environ[key] = "1"
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = before
 
 
 def _tune_trial(config: dict) -> None:
@@ -144,7 +162,8 @@ def run_experiment(
                     verbose=verbose,
                 ),
             )
-            tuner.fit()
+            with _without_tune_loggers():
+                tuner.fit()
         finally:
             if started:
                 ray.shutdown()
@@ -153,7 +172,9 @@ def run_experiment(
             summary.completed.append(t.key)
         else:
             error = trial_dir(out, t) / "error.txt"
-            summary.failed[t.key] = _last_line(error.read_text()) if error.exists() else "did not finish"
+            summary.failed[t.key] = (
+                _last_line(error.read_text()) if error.exists() else "did not finish (interrupted: continue with --resume)"
+            )
     _record_failures(out, summary.failed)
     summary.wall_s = time.perf_counter() - start
     if report:
