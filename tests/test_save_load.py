@@ -114,8 +114,8 @@ def test_loading_another_algorithms_zip_names_it(tmp_path):
         BCQQ.load(tmp_path / "dqn.zip")
 
 
-def test_a_zip_of_the_earlier_module_layout_loads(cartpole_buffer, tmp_path):
-    """Zips written when the policies lived in ``sb3_bcqq.policies`` (and VQCPolicy's scaling defaulted to arctan)."""
+def test_a_zip_saved_by_version_0_1_loads(cartpole_buffer, tmp_path):
+    """Zips of sb3-bcqq 0.1: the policies lived in ``sb3_bcqq.policies`` and VQCPolicy's scaling defaulted to arctan."""
     model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=dict(angle_scaling="arctan"))
     model.learn(10)
     model.save(tmp_path / "new.zip")
@@ -125,7 +125,7 @@ def test_a_zip_of_the_earlier_module_layout_loads(cartpole_buffer, tmp_path):
             if item == "data":
                 data = json.loads(payload)
                 data["policy_class"]["__module__"] = "sb3_bcqq.policies"
-                data["policy_kwargs"] = {}  # the earlier default scaling was not stored
+                data["policy_kwargs"] = {}  # 0.1 did not store its default scaling
                 payload = json.dumps(data).encode()
             dst.writestr(item, payload)
     old = BCQQ.load(tmp_path / "old.zip")

@@ -509,8 +509,8 @@ class BCQQ(OffPolicyAlgorithm):
 
     @staticmethod
     def _legacy_objects(path: Any, module: str, custom: dict[str, Any]) -> dict[str, Any]:
-        """The policy class of a zip saved by the earlier module layout, and that layout's default angle scaling
-        (``"arctan"``) for its VQC policies, so that the rebuilt networks are the saved ones."""
+        """The policy class of a zip saved by sb3-bcqq 0.1 (policies in ``sb3_bcqq.policies``), and that version's
+        default angle scaling (``"arctan"``) for its VQC policies, so that the rebuilt networks are the saved ones."""
         import importlib
         import json
 
@@ -541,8 +541,8 @@ class BCQQ(OffPolicyAlgorithm):
         """Load a BCQQ model ``.zip`` (SB3's ``load``); ``replay_buffer`` hands the data back (checked against the
         model's spaces), so that ``learn(..., reset_num_timesteps=False)`` continues the training exactly.
 
-        A zip saved by another algorithm is refused with its name; one saved by the earlier module layout of this
-        package (``sb3_bcqq.policies``) is read with the current classes."""
+        A zip saved by another algorithm is refused with its name; one saved by sb3-bcqq 0.1 (policies in
+        ``sb3_bcqq.policies``) is read with the current classes."""
         found = algorithm_of(path)
         if found != "bcqq":
             raise ValueError(f"{path} holds a {found.upper()} model, not a BCQQ one; load it with that algorithm's load()")

@@ -26,7 +26,7 @@ ALGORITHMS: dict[str, tuple[str, str]] = {
     "trpo": ("sb3_contrib", "TRPO"),
     "bcqq": ("sb3_bcqq", "BCQQ"),
 }
-# policy modules of this package's earlier layout, and where their classes live now
+# the policy modules of sb3-bcqq 0.1, and where their classes live now
 LEGACY_POLICY_MODULES = {"sb3_bcqq.policies": "sb3_bcqq.bcqq.policies"}
 
 
