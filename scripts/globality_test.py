@@ -77,7 +77,7 @@ def main() -> None:
     lines = ["| agent | dataset size | runs | returns | reached the cap |", "|---|---|---|---|---|"]
     for (agent, n), values in sorted(groups.items()):
         lines.append(
-            f"| {agent} | {n:.0e} | {len(values)} | {', '.join(f'{v:.0f}' for v in values)} "
+            f"| {agent} | {n:g} | {len(values)} | {', '.join(f'{v:.0f}' for v in values)} "
             f"| {sum(v >= args.cap for v in values)}/{len(values)} |"
         )
     text = "\n".join(lines) + "\n"
@@ -91,7 +91,7 @@ def main() -> None:
     for i, key in enumerate(keys):
         values = groups[key]
         ax.scatter(np.full(len(values), i), values, color="tab:purple" if key[0].startswith("vqc") else "tab:gray", s=12)
-    ax.set_xticks(range(len(keys)), [f"{a} {n:.0e}" for a, n in keys], rotation=30, ha="right")
+    ax.set_xticks(range(len(keys)), [f"{a} {n:g}" for a, n in keys], rotation=30, ha="right")
     ax.set_yscale("log")
     ax.axhline(args.cap, ls="--", color="k", lw=0.8)
     ax.axhline(500, ls=":", color="k", lw=0.8)

@@ -46,7 +46,7 @@ def experiment(tmp_path_factory):
 
 def test_globality_test_reads_the_runs_of_an_experiment(experiment, tmp_path):
     text = run("globality_test.py", "--experiment", experiment, "--out", tmp_path, "--cap", 1000)
-    assert "| vqc | 4e+01 | 1 |" in text and "| mlp5 | 4e+01 | 1 |" in text and "reached the cap" in text
+    assert "| vqc | 40 | 1 |" in text and "| mlp5 | 40 | 1 |" in text and "reached the cap" in text
     assert len((tmp_path / "globality.csv").read_text().splitlines()) == 3
     again = run("globality_test.py", "--experiment", experiment, "--out", tmp_path, "--cap", 1000)
     assert "episode seed" not in again and len((tmp_path / "globality.csv").read_text().splitlines()) == 3  # resumed
