@@ -141,7 +141,12 @@ def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
     with open(tmp_path / "out" / "failures.csv", newline="") as fh:
         assert [r["trial"] for r in csv.DictReader(fh)] == ["bad__default__n25__d0__s0"]
     assert {r["agent"] for r in rows_of(tmp_path / "out")} == {"good"}
-    assert "Failed trials" in (tmp_path / "out" / "summary.md").read_text()
+    listed = (tmp_path / "out" / "summary.md").read_text().split("Trials not complete:")[1]
+    assert "bad__default__n25__d0__s0: " in listed and "no_such_option" in listed and "good__" not in listed
+    # a record left by an earlier, interrupted run does not outlive the trial's completion
+    with open(tmp_path / "out" / "failures.csv", "a", newline="") as fh:
+        csv.writer(fh).writerow(["good__default__n25__d0__s0", "did not finish (interrupted: continue with --resume)"])
+    assert "good__" not in write_report(tmp_path / "out", plots=False).split("Trials not complete:")[1]
 
 
 def test_spec_errors_name_the_file_and_the_key(tmp_path):
@@ -242,3 +247,21 @@ def test_joining_a_ray_cluster_by_address(tmp_path):
     finally:
         kill_session(head.pid)
         head.wait()
+
+
+def test_confidence_intervals_do_not_depend_on_numpy_global_state():
+    import numpy as np
+    from rliable import metrics
+
+    from sb3_bcqq.experiments.results import _interval
+
+    scores = dict(final=np.array([347.9, 281.0, 500.0, 220.3, 473.4, 104.3, 500.0]))
+    iqm = lambda x: np.array([metrics.aggregate_iqm(x)])  # noqa: E731
+    found = []
+    for global_seed in (1, 2):
+        np.random.seed(global_seed)
+        expected_next = np.random.RandomState(global_seed).random_sample(2)[1]
+        np.random.random_sample()
+        found.append(_interval(scores, iqm, reps=500)[1]["final"][:, 0])
+        assert np.random.random_sample() == expected_next  # the caller's stream goes on where it was
+    assert np.array_equal(found[0], found[1]) and found[0][0] < found[0][1]

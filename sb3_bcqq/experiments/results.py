@@ -57,11 +57,21 @@ def _runs(rows: list[dict]) -> dict[tuple, dict[tuple, list[tuple[int, float]]]]
 
 def _interval(scores: dict[str, np.ndarray], func, reps: int, seed: int = 0):
     rly = require("rliable.library", EXTRA)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FutureWarning)  # arch's note on RandomState, which rliable passes on
-        point, ci = rly.get_interval_estimates(
-            {k: v.reshape(-1, 1) for k, v in scores.items()}, func, reps=reps, random_state=np.random.RandomState(seed)
-        )
+    # rliable's StratifiedBootstrap draws its resamples from numpy's global generator whatever random_state says:
+    # seed that for the call and put the caller's state back, so that a report is the same in every process
+    state = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)  # arch's note on RandomState, which rliable passes on
+            point, ci = rly.get_interval_estimates(
+                {k: v.reshape(-1, 1) for k, v in scores.items()},
+                func,
+                reps=reps,
+                random_state=np.random.RandomState(seed),
+            )
+    finally:
+        np.random.set_state(state)
     return point, ci
 
 
@@ -198,6 +208,31 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
     return written
 
 
+def _unfinished(out: pathlib.Path, trials: list[Trial]) -> list[tuple[str, str]]:
+    """The trials without a result, each with its recorded error (``failures.csv``, ``error.txt``) or "did not finish".
+
+    A trial that completed on a later ``--resume`` is not listed, whatever an earlier run recorded.
+    """
+    recorded: dict[str, str] = {}
+    failures = out / "failures.csv"
+    if failures.exists():
+        with open(failures, newline="") as fh:
+            recorded = {r["trial"]: r["error"] for r in csv.DictReader(fh)}
+    listed = []
+    for t in trials:
+        if is_complete(out, t):
+            continue
+        error = trial_dir(out, t) / "error.txt"
+        if t.key in recorded:
+            reason = recorded[t.key]
+        elif error.exists():
+            reason = error.read_text().strip().splitlines()[-1] if error.read_text().strip() else "failed"
+        else:
+            reason = "did not finish (interrupted: continue with --resume)"
+        listed.append((t.key, reason))
+    return listed
+
+
 def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
     """Rebuild ``evaluations.csv``, ``summary.md`` (and ``summary.json``) and the plots from the trials in ``out``;
     returns the summary's text."""
@@ -222,13 +257,8 @@ def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
         f"(last quarter); IQM and mean over the runs (datasets x seeds) with 95% stratified-bootstrap intervals "
         f"({reps} resamples, rliable).\n\n"
     )
-    failures = out / "failures.csv"
-    failed = ""
-    if failures.exists():
-        with open(failures, newline="") as fh:
-            failed_rows = list(csv.DictReader(fh))
-        if failed_rows:
-            failed = "\nFailed trials:\n\n" + "".join(f"* {r['trial']}: {r['error']}\n" for r in failed_rows)
+    unfinished = _unfinished(out, trials)
+    failed = "\nTrials not complete:\n\n" + "".join(f"* {k}: {e}\n" for k, e in unfinished) if unfinished else ""
     text = header + note + table + failed
     (out / "summary.md").write_text(text)
     (out / "summary.json").write_text(json.dumps(records, indent=1) + "\n")

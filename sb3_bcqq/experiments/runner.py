@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
 import os
 import pathlib
 import time
@@ -47,13 +48,18 @@ class RunSummary:
 @contextmanager
 def _without_tune_loggers() -> Iterator[None]:
     """Tune's own CSV / JSON / TensorBoard result loggers off while it runs (each trial writes its rows and checkpoints
-    itself; Tune's copies cost time per result), the environment restored afterwards."""
+    itself; Tune's copies cost time per result), the environment restored afterwards. Tune's closing warning that it
+    found none of those copies is silenced with them; the run's own summary says what completed."""
     key = "TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"
     before = os.environ.get(key)
+    analysis = logging.getLogger("ray.tune.analysis.experiment_analysis")
+    level = analysis.level
     os.environ[key] = "1"
+    analysis.setLevel(logging.ERROR)
     try:
         yield
     finally:
+        analysis.setLevel(level)
         if before is None:
             os.environ.pop(key, None)
         else:
@@ -132,7 +138,8 @@ def run_experiment(
     out = pathlib.Path(out).resolve()
     prepare_folder(spec, out, resume)
     trials = spec.trials()
-    pending = [t for t in trials if not is_complete(out, t)]
+    # training seed first: a run stopped part-way has sampled every dataset with the first seeds
+    pending = sorted((t for t in trials if not is_complete(out, t)), key=lambda t: spec.seeds.index(t.seed))
     summary = RunSummary(out=out, trials=len(trials), already_done=len(trials) - len(pending))
     start = time.perf_counter()
     if pending:
