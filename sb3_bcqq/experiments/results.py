@@ -75,6 +75,13 @@ def _interval(scores: dict[str, np.ndarray], func, reps: int, seed: int = 0):
     return point, ci
 
 
+def _grid(record: dict) -> str:
+    """``datasets x seeds``, or the seed counts per dataset where they differ (a run stopped part-way)."""
+    if record["runs"] == record["datasets"] * record["seeds"]:
+        return f"{record['datasets']} x {record['seeds']}"
+    return f"{record['datasets']} datasets, 1-{record['seeds']} seeds each"
+
+
 def summary_table(rows: list[dict], trials: list[Trial], threshold: float, reps: int) -> tuple[str, list[dict]]:
     """``summary.md``'s table and its rows as dicts."""
     metrics = require("rliable.metrics", EXTRA)
@@ -115,7 +122,7 @@ def summary_table(rows: list[dict], trials: list[Trial], threshold: float, reps:
     ]
     for r in records:
         lines.append(
-            f"| {r['agent']} | {r['config']} | {r['dataset_size'] or 'all'} | {r['runs']} ({r['datasets']} x {r['seeds']}) "
+            f"| {r['agent']} | {r['config']} | {r['dataset_size'] or 'all'} | {r['runs']} ({_grid(r)}) "
             f"| {r['final_iqm']:.1f} [{r['final_iqm_ci'][0]:.1f}, {r['final_iqm_ci'][1]:.1f}] "
             f"| {r['final_mean']:.1f} [{r['final_mean_ci'][0]:.1f}, {r['final_mean_ci'][1]:.1f}] "
             f"| {r['solved']}/{r['runs']} ({r['solved'] / r['runs']:.0%}) "
@@ -149,6 +156,7 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        from matplotlib.lines import Line2D
     except ImportError:
         print("matplotlib is not installed (pip install 'sb3-bcqq[plots]'): no plots")
         return []
@@ -174,8 +182,8 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
             ax.fill_between(steps, ci[:, 0], ci[:, 1], alpha=0.2)
         ax.set_title(f"dataset size {size or 'all'}")
         ax.set_xlabel("gradient steps")
+        ax.legend(fontsize=7, loc="lower right")  # per panel: the run counts differ between sizes
     axes[0][0].set_ylabel("IQM of the mean return (95% CI)")
-    axes[0][-1].legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     path = out / "learning_curves.png"
     fig.savefig(path, dpi=110)
@@ -195,9 +203,13 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
                     label = agent if config == "default" else f"{agent} ({config})"
                     scores[label] = matrix[:, -1:].copy()
             profiles, cis = rly.create_performance_profile(scores, taus, reps=reps)
-            plot_utils.plot_performance_profiles(profiles, taus, performance_profile_cis=cis, ax=ax, xlabel="return (tau)")
+            colors = {label: f"C{i}" for i, label in enumerate(scores)}  # the learning curves' colours
+            plot_utils.plot_performance_profiles(
+                profiles, taus, performance_profile_cis=cis, colors=colors, ax=ax, xlabel="return (tau)"
+            )
             ax.set_title(f"dataset size {size or 'all'}: final returns")
-            ax.legend(list(scores), fontsize=7)
+            handles = [Line2D([0], [0], color=color, label=label) for label, color in colors.items()]
+            ax.legend(handles=handles, fontsize=7)  # the bands are artists too: name the lines only
     finally:
         np.random.set_state(state)
     fig.tight_layout()
