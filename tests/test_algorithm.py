@@ -42,7 +42,8 @@ def test_learn_never_touches_the_env_and_logs_the_train_values(cartpole_buffer):
     last = logs.dumps[-1][1]
     for key in ("train/q_loss", "train/generator_loss", "train/q_mean", "train/allowed_actions", "train/learning_rate"):
         assert np.isfinite(last[key]), key
-    assert 1.0 <= last["train/allowed_actions"] <= 2.0
+    assert 1.0 <= last["train/allowed_actions"] <= 2.0  # the allowed set holds the greedy action, at most both
+    assert last["train/learning_rate"] == 3e-4  # the default, as logged
     model.learn(20, reset_num_timesteps=False, log_interval=0)
     assert model.num_timesteps == 70 and logs.dumps[-1][0] == 70
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.experiments.spec import Trial
-from sb3_bcqq.experiments.trial import COLUMNS, is_complete, trial_dir
+from sb3_bcqq.experiments.trial import COLUMNS, is_complete, trial_dir, why_incomplete
 
 EXTRA = "pip install 'sb3-bcqq[experiments]'"
 
@@ -220,31 +220,6 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
     return written
 
 
-def _unfinished(out: pathlib.Path, trials: list[Trial]) -> list[tuple[str, str]]:
-    """The trials without a result, each with its recorded error (``failures.csv``, ``error.txt``) or "did not finish".
-
-    A trial that completed on a later ``--resume`` is not listed, whatever an earlier run recorded.
-    """
-    recorded: dict[str, str] = {}
-    failures = out / "failures.csv"
-    if failures.exists():
-        with open(failures, newline="") as fh:
-            recorded = {r["trial"]: r["error"] for r in csv.DictReader(fh)}
-    listed = []
-    for t in trials:
-        if is_complete(out, t):
-            continue
-        error = trial_dir(out, t) / "error.txt"
-        if t.key in recorded:
-            reason = recorded[t.key]
-        elif error.exists():
-            reason = error.read_text().strip().splitlines()[-1] if error.read_text().strip() else "failed"
-        else:
-            reason = "did not finish (interrupted: continue with --resume)"
-        listed.append((t.key, reason))
-    return listed
-
-
 def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
     """Rebuild ``evaluations.csv``, ``summary.md`` (and ``summary.json``) and the plots from the trials in ``out``;
     returns the summary's text."""
@@ -269,8 +244,9 @@ def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
         f"(last quarter); IQM and mean over the runs (datasets x seeds) with 95% stratified-bootstrap intervals "
         f"({reps} resamples, rliable).\n\n"
     )
-    unfinished = _unfinished(out, trials)
-    failed = "\nTrials not complete:\n\n" + "".join(f"* {k}: {e}\n" for k, e in unfinished) if unfinished else ""
+    # from the folder, not from failures.csv: a trial completed on a later --resume is not listed
+    unfinished = [f"* {t.key}: {why_incomplete(out, t)}\n" for t in trials if not is_complete(out, t)]
+    failed = "\nTrials not complete:\n\n" + "".join(unfinished) if unfinished else ""
     text = header + note + table + failed
     (out / "summary.md").write_text(text)
     (out / "summary.json").write_text(json.dumps(records, indent=1) + "\n")

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.experiments.spec import ExperimentSpec, Trial, load_spec
-from sb3_bcqq.experiments.trial import is_complete, run_trial, trial_dir
+from sb3_bcqq.experiments.trial import is_complete, run_trial, why_incomplete
 
 EXTRA = "pip install 'sb3-bcqq[experiments]' (Ray Tune, rliable, PyYAML)"
 
@@ -107,11 +107,6 @@ def _record_failures(out: pathlib.Path, failed: dict[str, str]) -> None:
             writer.writerow([key, error])
 
 
-def _last_line(text: str) -> str:
-    lines = [line for line in text.strip().splitlines() if line.strip()]
-    return lines[-1] if lines else text
-
-
 def run_experiment(
     spec_path: str | pathlib.Path,
     out: str | pathlib.Path,
@@ -178,10 +173,7 @@ def run_experiment(
         if is_complete(out, t):
             summary.completed.append(t.key)
         else:
-            error = trial_dir(out, t) / "error.txt"
-            summary.failed[t.key] = (
-                _last_line(error.read_text()) if error.exists() else "did not finish (interrupted: continue with --resume)"
-            )
+            summary.failed[t.key] = why_incomplete(out, t)
     _record_failures(out, summary.failed)
     summary.wall_s = time.perf_counter() - start
     if report:

@@ -58,6 +58,13 @@ def is_complete(out: pathlib.Path, trial: Trial) -> bool:
     return (trial_dir(out, trial) / "result.json").exists()
 
 
+def why_incomplete(out: pathlib.Path, trial: Trial) -> str:
+    """For a trial without a result: the last line of its error, or that it did not finish."""
+    error = trial_dir(out, trial) / "error.txt"
+    lines = [line for line in error.read_text().splitlines() if line.strip()] if error.exists() else []
+    return lines[-1] if lines else "did not finish (interrupted: continue with --resume)"
+
+
 class _Protocol(BaseCallback):
     """Evaluations every ``evaluation.every`` steps (and at the last step), early stopping, checkpoints."""
 
