@@ -14,6 +14,8 @@ import json
 import pathlib
 import warnings
 from collections import defaultdict
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
 
@@ -57,22 +59,24 @@ def _runs(rows: list[dict]) -> dict[tuple, dict[tuple, list[tuple[int, float]]]]
 
 def _interval(scores: dict[str, np.ndarray], func, reps: int, seed: int = 0):
     rly = require("rliable.library", EXTRA)
-    # rliable's StratifiedBootstrap draws its resamples from numpy's global generator whatever random_state says:
-    # seed that for the call and put the caller's state back, so that a report is the same in every process
+    with _numpy_global_seed(seed), warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)  # arch's note on RandomState, which rliable passes on
+        point, ci = rly.get_interval_estimates(
+            {k: v.reshape(-1, 1) for k, v in scores.items()}, func, reps=reps, random_state=np.random.RandomState(seed)
+        )
+    return point, ci
+
+
+@contextmanager
+def _numpy_global_seed(seed: int) -> Iterator[None]:
+    """rliable's bootstraps draw their resamples from numpy's global generator, whatever ``random_state`` says: seed
+    it for the call and put the caller's state back, so that a report is the same in every process."""
     state = np.random.get_state()
     np.random.seed(seed)
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FutureWarning)  # arch's note on RandomState, which rliable passes on
-            point, ci = rly.get_interval_estimates(
-                {k: v.reshape(-1, 1) for k, v in scores.items()},
-                func,
-                reps=reps,
-                random_state=np.random.RandomState(seed),
-            )
+        yield
     finally:
         np.random.set_state(state)
-    return point, ci
 
 
 def _grid(record: dict) -> str:
@@ -193,9 +197,7 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
     fig, axes = plt.subplots(1, len(sizes), figsize=(5 * len(sizes), 3.8), squeeze=False)
     top = max(float(r["mean_return"]) for r in rows)
     taus = np.linspace(0.0, max(top, 1.0), 101)
-    state = np.random.get_state()
-    np.random.seed(0)  # rliable's profile bootstrap draws from numpy's global generator
-    try:
+    with _numpy_global_seed(0):
         for ax, size in zip(axes[0], sizes, strict=True):
             scores = {}
             for (agent, config, s), (_, matrix) in curves.items():
@@ -210,8 +212,6 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
             ax.set_title(f"dataset size {size or 'all'}: final returns")
             handles = [Line2D([0], [0], color=color, label=label) for label, color in colors.items()]
             ax.legend(handles=handles, fontsize=7)  # the bands are artists too: name the lines only
-    finally:
-        np.random.set_state(state)
     fig.tight_layout()
     path = out / "performance_profiles.png"
     fig.savefig(path, dpi=110)
