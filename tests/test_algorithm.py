@@ -42,7 +42,11 @@ def test_learn_never_touches_the_env_and_logs_the_train_values(cartpole_buffer):
     last = logs.dumps[-1][1]
     for key in ("train/q_loss", "train/generator_loss", "train/q_mean", "train/allowed_actions", "train/learning_rate"):
         assert np.isfinite(last[key]), key
-    assert 1.0 <= last["train/allowed_actions"] <= 2.0  # the allowed set holds the greedy action, at most both
+    for threshold, size in ((0.0, 2.0), (1.0, 1.0)):  # every action allowed; only the generator's argmax
+        ends = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, seed=0, threshold=threshold)
+        ends_logs = capture_logs(ends)
+        ends.learn(10, log_interval=10)
+        assert ends_logs.dumps[-1][1]["train/allowed_actions"] == size
     assert last["train/learning_rate"] == 3e-4  # the default, as logged
     model.learn(20, reset_num_timesteps=False, log_interval=0)
     assert model.num_timesteps == 70 and logs.dumps[-1][0] == 70

@@ -138,17 +138,11 @@ def _outer(a: th.Tensor, b: th.Tensor) -> th.Tensor:
 def apply_factors(psi: th.Tensor, factors: list[th.Tensor]) -> th.Tensor:
     """``(F_0 (x) F_1 (x) ...) psi`` for states ``(N, D)`` and factors ``(N, d_j, d_j)`` (factor 0 on the most
     significant qubits), one batched product per factor."""
-    n, dim = psi.shape
-    if len(factors) == 1:
-        return th.bmm(factors[0], psi.unsqueeze(-1)).squeeze(-1)
-    sizes = [f.shape[-1] for f in factors]
-    first, last = factors[0], factors[-1]
-    x = th.bmm(first, psi.view(n, sizes[0], dim // sizes[0]))  # the first group: from the left
-    for j in range(1, len(factors) - 1):
+    sizes, dim, last = [f.shape[-1] for f in factors], psi.shape[1], len(factors) - 1
+    for j, f in enumerate(factors):
         pre = math.prod(sizes[:j])
-        x = (factors[j].unsqueeze(1) @ x.reshape(n, pre, sizes[j], -1)).reshape(n, sizes[0], -1)
-    x = th.bmm(x.reshape(n, dim // sizes[-1], sizes[-1]), last.mT)  # the last group: from the right
-    return x.reshape(n, dim)
+        psi = _apply_group(psi, f, j, j == last and j > 0, pre, dim // (pre * sizes[j]))
+    return psi
 
 
 def _kron(a: th.Tensor, b: th.Tensor) -> th.Tensor:
@@ -523,10 +517,10 @@ def _apply_group(x: th.Tensor, f: th.Tensor, j: int, last: bool, pre: int, post:
     ``post`` after it in the index order)."""
     n, d = f.shape[0], f.shape[-1]
     if j == 0:
-        return th.bmm(f, x.view(n, d, post)).view(n, -1)
+        return th.bmm(f, x.reshape(n, d, post)).view(n, -1)
     if last:
-        return th.bmm(x.view(n, pre, d), f.mT).view(n, -1)
-    return (f.unsqueeze(1) @ x.view(n, pre, d, post)).view(n, -1)
+        return th.bmm(x.reshape(n, pre, d), f.mT).view(n, -1)
+    return (f.unsqueeze(1) @ x.reshape(n, pre, d, post)).view(n, -1)
 
 
 def _apply_group_backward(
