@@ -265,3 +265,27 @@ def test_confidence_intervals_do_not_depend_on_numpy_global_state():
         found.append(_interval(scores, iqm, reps=500)[1]["final"][:, 0])
         assert np.random.random_sample() == expected_next  # the caller's stream goes on where it was
     assert np.array_equal(found[0], found[1]) and found[0][0] < found[0][1]
+
+
+def test_the_spread_between_datasets_and_seeds():
+    from sb3_bcqq.experiments.results import dataset_seed_table
+
+    def row(agent, dataset, seed, value, step=1000):
+        return dict(
+            agent=agent,
+            config="default",
+            dataset_size="25",
+            dataset_seed=str(dataset),
+            seed=str(seed),
+            step=str(step),
+            mean_return=str(value),
+        )
+
+    # dataset 0 solved by both seeds, dataset 1 by neither, dataset 2 (one seed) left out; an early row is not final
+    finals = {(0, 0): 500.0, (0, 1): 500.0, (1, 0): 100.0, (1, 1): 300.0, (2, 0): 480.0}
+    rows = [row("vqc", d, s, v) for (d, s), v in finals.items()] + [row("vqc", 1, 1, 500.0, step=500)]
+    # grand mean 350 over the four runs: SS_total 110,000, SS_between 2 (150^2 + 150^2) = 90,000
+    assert dataset_seed_table(rows, 475.0).splitlines()[2] == "| vqc | default | 25 | 2 (4 runs) | 1 | 0 | 1 | 0.82 |"
+    mixed = [*rows, row("vqc", 1, 2, 490.0)]
+    assert dataset_seed_table(mixed, 475.0).splitlines()[2].endswith("| 2 (5 runs) | 1 | 1 | 0 | 0.39 |")
+    assert dataset_seed_table([row("mlp", d, 0, 200.0) for d in range(3)], 475.0) == ""  # one seed per dataset

@@ -135,6 +135,40 @@ def summary_table(rows: list[dict], trials: list[Trial], threshold: float, reps:
     return "\n".join(lines) + "\n", records
 
 
+def dataset_seed_table(rows: list[dict], threshold: float) -> str:
+    """``summary.md``'s second table: where the spread of the final scores lies, for every agent configuration and
+    dataset size with more than one training seed on some dataset (empty if there is none). Over the datasets with
+    two or more seeds: how many are solved (final score at or above ``threshold``) by every seed, by some, by none,
+    and the datasets' share of the variance of the final scores, ``eta^2 = SS_between / SS_total`` (one-way: 1 when
+    the seeds of a dataset always agree, 0 when the datasets do not differ on average)."""
+    lines = []
+    for (agent, config, size), runs in sorted(_runs(rows).items(), key=lambda kv: (str(kv[0][2]).zfill(12), kv[0][:2])):
+        per_dataset: dict[int, list[float]] = defaultdict(list)
+        for (dataset, _), points in runs.items():
+            per_dataset[dataset].append(sorted(points)[-1][1])
+        groups = [np.array(v) for _, v in sorted(per_dataset.items()) if len(v) > 1]
+        if not groups:
+            continue
+        solved = [int((g >= threshold).sum()) for g in groups]
+        every = sum(k == len(g) for k, g in zip(solved, groups, strict=True))
+        none = sum(k == 0 for k in solved)
+        scores = np.concatenate(groups)
+        total = float(((scores - scores.mean()) ** 2).sum())
+        between = float(sum(len(g) * (g.mean() - scores.mean()) ** 2 for g in groups))
+        share = f"{between / total:.2f}" if total > 0 else "-"
+        lines.append(
+            f"| {agent} | {config} | {size or 'all'} | {len(groups)} ({len(scores)} runs) | {every} "
+            f"| {len(groups) - every - none} | {none} | {share} |"
+        )
+    if not lines:
+        return ""
+    head = (
+        "| agent | config | dataset size | datasets with 2+ seeds | solved by every seed | by some | by none "
+        "| datasets' share of the variance (eta^2) |\n|---|---|---|---|---|---|---|---|\n"
+    )
+    return head + "\n".join(lines) + "\n"
+
+
 def _curves(rows: list[dict]) -> dict[tuple, tuple[np.ndarray, np.ndarray]]:
     """(agent, config, size) -> (steps, scores (runs, steps)); a run that stopped early keeps its last value."""
     out = {}
@@ -247,7 +281,13 @@ def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
     # from the folder, not from failures.csv: a trial completed on a later --resume is not listed
     unfinished = [f"* {t.key}: {why_incomplete(out, t)}\n" for t in trials if not is_complete(out, t)]
     failed = "\nTrials not complete:\n\n" + "".join(unfinished) if unfinished else ""
-    text = header + note + table + failed
+    spread = dataset_seed_table(rows, threshold)
+    if spread:
+        spread = (
+            f"\nDatasets against training seeds (solved: final score >= {threshold:g}; eta^2: the share of the final "
+            f"scores' variance that lies between the datasets' means):\n\n{spread}"
+        )
+    text = header + note + table + spread + failed
     (out / "summary.md").write_text(text)
     (out / "summary.json").write_text(json.dumps(records, indent=1) + "\n")
     if plots:
