@@ -362,11 +362,19 @@ def cmd_experiment(args: argparse.Namespace) -> None:
         raise CliError("experiment run needs --out DIR (the folder of the run's checkpoints and results)")
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers must be >= 1, got {args.workers}")
+    agents = None if args.agents is None else [a for a in args.agents.split(",") if a]
     summary = run_experiment(
-        args.target, args.out, workers=args.workers, address=args.address, resume=args.resume, verbose=args.verbose
+        args.target,
+        args.out,
+        workers=args.workers,
+        address=args.address,
+        resume=args.resume,
+        verbose=args.verbose,
+        agents=agents,
     )
+    left = f", {summary.left} left for a later --resume (not in --agents)" if summary.left else ""
     print(
-        f"{len(summary.completed)} trials run, {summary.already_done} were done, {len(summary.failed)} failed "
+        f"{len(summary.completed)} trials run, {summary.already_done} were done, {len(summary.failed)} failed{left} "
         f"({summary.wall_s:.0f} s); results in {summary.out}"
     )
     for key, error in summary.failed.items():
@@ -445,6 +453,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=None, help="trials at a time on a local Ray (default: the CPU count)")
     p.add_argument("--address", default=None, help="join a Ray cluster (auto, HOST:PORT) instead of a local Ray")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument(
+        "--agents", default=None, help="run only these agents' trials, comma-separated (the rest stay for --resume)"
+    )
     p.add_argument("-v", "--verbose", type=int, default=1)
     p.set_defaults(func=cmd_experiment)
     return parser

@@ -147,6 +147,7 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
         (["evaluate", "--model", tmp_path / "none.zip"], "no model at"),
         (["train", "--data", tmp_path / "d.npz", "--steps", "x"], "invalid int value: 'x'"),
         (["experiment", "run", "no-such-spec", "--out", tmp_path / "x"], "No spec at no-such-spec"),
+        (["experiment", "run", "noisy-expert", "--out", tmp_path / "x", "--agents", "vqc,dqn"], "has no agent dqn"),
     ]
     for args, message in cases:
         _, err = run_cli(*args, ok=False)

@@ -59,8 +59,14 @@ def kill_session(sid):
 
 def test_a_grid_gives_exactly_the_expected_rows_and_a_summary(tmp_path):
     spec = write_spec(tmp_path / "tiny.yml")
-    summary = run_experiment(spec, tmp_path / "out", workers=2, verbose=0)
-    assert summary.trials == 4 and len(summary.completed) == 4 and not summary.failed
+    with pytest.raises(ExperimentError, match="has no agent dqn; its agents: mlp, vqc"):
+        run_experiment(spec, tmp_path / "out", agents=["mlp", "dqn"])
+    assert not (tmp_path / "out").exists()  # refused before anything is written
+    first = run_experiment(spec, tmp_path / "out", workers=2, verbose=0, agents=["mlp"])
+    assert sorted(first.completed) == ["mlp__default__n25__d0__s0", "mlp__default__n25__d1__s0"] and first.left == 2
+    assert "* vqc__default__n25__d1__s0: not run yet (continue with --resume)" in (tmp_path / "out" / "summary.md").read_text()
+    summary = run_experiment(spec, tmp_path / "out", workers=2, verbose=0, resume=True)
+    assert summary.already_done == 2 and len(summary.completed) == 2 and not summary.failed and summary.left == 0
     rows = rows_of(tmp_path / "out")
     keys = [(r["agent"], r["dataset_size"], r["dataset_seed"], r["seed"], r["step"]) for r in rows]
     expected = [(a, "25", str(d), "0", str(s)) for a in ("vqc", "mlp") for d in (0, 1) for s in (100, 200, 300, 400)]

@@ -43,6 +43,7 @@ class RunSummary:
     completed: list[str] = field(default_factory=list)
     failed: dict[str, str] = field(default_factory=dict)
     wall_s: float = 0.0
+    left: int = 0  # trials outside ``agents``, neither done nor run: a later run continues them
 
 
 @contextmanager
@@ -115,6 +116,7 @@ def run_experiment(
     resume: bool = False,
     verbose: int = 1,
     report: bool = True,
+    agents: list[str] | None = None,
 ) -> RunSummary:
     """Run every trial of a spec that ``out`` does not hold yet, on Ray Tune, then write the results.
 
@@ -126,16 +128,27 @@ def run_experiment(
         their checkpoints)
     :param verbose: Tune's verbosity (0 quiet, 1 status tables)
     :param report: write ``evaluations.csv``, ``summary.md`` and the plots at the end
+    :param agents: run only these agents' trials (default: all); the others stay pending for a later ``resume``, and
+        the report covers what is complete
     """
     ray = require("ray", EXTRA)
     tune = require("ray.tune", EXTRA)
     spec = load_spec(spec_path)
     out = pathlib.Path(out).resolve()
+    if agents is not None:
+        unknown = sorted(set(agents) - set(spec.agents))
+        if unknown or not agents:
+            raise ExperimentError(
+                f"{spec.source} has no agent {', '.join(unknown) or '(none given)'}; its agents: {', '.join(spec.agents)}"
+            )
     prepare_folder(spec, out, resume)
     trials = spec.trials()
     # training seed first: a run stopped part-way has sampled every dataset with the first seeds
-    pending = sorted((t for t in trials if not is_complete(out, t)), key=lambda t: spec.seeds.index(t.seed))
-    summary = RunSummary(out=out, trials=len(trials), already_done=len(trials) - len(pending))
+    incomplete = sorted((t for t in trials if not is_complete(out, t)), key=lambda t: spec.seeds.index(t.seed))
+    pending = [t for t in incomplete if agents is None or t.agent in agents]
+    summary = RunSummary(
+        out=out, trials=len(trials), already_done=len(trials) - len(incomplete), left=len(incomplete) - len(pending)
+    )
     start = time.perf_counter()
     if pending:
         started = not ray.is_initialized()

@@ -59,7 +59,9 @@ def is_complete(out: pathlib.Path, trial: Trial) -> bool:
 
 
 def why_incomplete(out: pathlib.Path, trial: Trial) -> str:
-    """For a trial without a result: the last line of its error, or that it did not finish."""
+    """For a trial without a result: the last line of its error, that it did not finish, or that it never started."""
+    if not trial_dir(out, trial).exists():
+        return "not run yet (continue with --resume)"
     error = trial_dir(out, trial) / "error.txt"
     lines = [line for line in error.read_text().splitlines() if line.strip()] if error.exists() else []
     return lines[-1] if lines else "did not finish (interrupted: continue with --resume)"
