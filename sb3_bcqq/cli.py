@@ -373,13 +373,14 @@ def cmd_experiment(args: argparse.Namespace) -> None:
         agents=agents,
     )
     left = f", {summary.left} left for a later --resume (not in --agents)" if summary.left else ""
+    stopped = f", {len(summary.unfinished)} stopped before their end (--resume continues them)" if summary.unfinished else ""
     print(
-        f"{len(summary.completed)} trials run, {summary.already_done} were done, {len(summary.failed)} failed{left} "
-        f"({summary.wall_s:.0f} s); results in {summary.out}"
+        f"{len(summary.completed)} trials run, {summary.already_done} were done, {len(summary.failed)} failed"
+        f"{stopped}{left} ({summary.wall_s:.0f} s); results in {summary.out}"
     )
     for key, error in summary.failed.items():
         print(f"failed: {key}: {error}", file=sys.stderr)
-    if summary.failed:
+    if summary.failed or summary.unfinished:
         raise SystemExit(1)
 
 

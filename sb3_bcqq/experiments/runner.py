@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.experiments.spec import ExperimentSpec, Trial, load_spec
-from sb3_bcqq.experiments.trial import is_complete, run_trial, why_incomplete
+from sb3_bcqq.experiments.trial import is_complete, run_trial, trial_error
 
 EXTRA = "pip install 'sb3-bcqq[experiments]' (Ray Tune, rliable, PyYAML)"
 
@@ -44,6 +44,7 @@ class RunSummary:
     failed: dict[str, str] = field(default_factory=dict)
     wall_s: float = 0.0
     left: int = 0  # trials outside ``agents``, neither done nor run: a later run continues them
+    unfinished: list[str] = field(default_factory=list)  # run but stopped without a result or an error (interrupted)
 
 
 @contextmanager
@@ -185,8 +186,10 @@ def run_experiment(
     for t in pending:
         if is_complete(out, t):
             summary.completed.append(t.key)
+        elif (error := trial_error(out, t)) is not None:
+            summary.failed[t.key] = error
         else:
-            summary.failed[t.key] = why_incomplete(out, t)
+            summary.unfinished.append(t.key)
     _record_failures(out, summary.failed)
     summary.wall_s = time.perf_counter() - start
     if report:

@@ -62,9 +62,14 @@ def why_incomplete(out: pathlib.Path, trial: Trial) -> str:
     """For a trial without a result: the last line of its error, that it did not finish, or that it never started."""
     if not trial_dir(out, trial).exists():
         return "not run yet (continue with --resume)"
+    return trial_error(out, trial) or "did not finish (interrupted: continue with --resume)"
+
+
+def trial_error(out: pathlib.Path, trial: Trial) -> str | None:
+    """The last line of the error a trial raised, or ``None`` if it raised none."""
     error = trial_dir(out, trial) / "error.txt"
     lines = [line for line in error.read_text().splitlines() if line.strip()] if error.exists() else []
-    return lines[-1] if lines else "did not finish (interrupted: continue with --resume)"
+    return lines[-1] if lines else None
 
 
 class _Protocol(BaseCallback):
