@@ -43,7 +43,7 @@ def bcq_target(
     terminal: pass ``terminated = 0`` for it. Call it under ``torch.no_grad()``."""
     mask = allowed_actions(next_logits, threshold)
     next_actions = constrained_argmax(next_q_online, mask)
-    next_q = next_q_target.gather(1, next_actions[:, None])[:, 0]
+    next_q = next_q_target.gather(1, next_actions.unsqueeze(1)).squeeze(1)
     return th.addcmul(rewards, 1.0 - terminated, next_q, value=gamma), mask
 
 
@@ -59,7 +59,7 @@ def q_loss_grad(q_taken: th.Tensor, target: th.Tensor, onehot: th.Tensor, kind: 
     """Gradient of :func:`q_loss` with respect to the Q-values ``(B, A)``; ``onehot`` marks the taken actions."""
     diff = q_taken - target
     scale = diff * (2.0 / diff.shape[0]) if kind == "mse" else diff.clamp(-1.0, 1.0) / diff.shape[0]
-    return onehot * scale[:, None]
+    return onehot * scale.unsqueeze(1)
 
 
 def generator_loss(logits: th.Tensor, actions: th.Tensor, l2: float = 0.0) -> th.Tensor:

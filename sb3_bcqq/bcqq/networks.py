@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any, cast
+from typing import Any, NamedTuple, cast
 
 import torch as th
 from stable_baselines3.common.torch_layers import create_mlp
@@ -22,10 +22,21 @@ INPUT_MAPS = (None, "linear")
 
 # The activations an MLP can be differentiated through by hand: the function, and d act(z)/dz applied to an upstream
 # gradient as a function of the output h = act(z) (the very kernels autograd uses, so the values are the same)
-_ANALYTIC_ACTIVATIONS = {
+_Activation = Callable[[th.Tensor], th.Tensor]
+_Derivative = Callable[[th.Tensor, th.Tensor], th.Tensor]
+_ANALYTIC_ACTIVATIONS: dict[type[nn.Module], tuple[_Activation, _Derivative]] = {
     nn.ReLU: (th.relu_, lambda g, h: th.ops.aten.threshold_backward(g, h, 0)),
     nn.Tanh: (th.tanh_, th.ops.aten.tanh_backward),
 }
+
+
+class _Layer(NamedTuple):
+    """One linear layer of an MLP, the activation after it (in place; ``None`` after the output layer) and that
+    activation's derivative (:data:`_ANALYTIC_ACTIVATIONS`)."""
+
+    linear: nn.Linear
+    activation: _Activation | None
+    derivative: _Derivative | None
 
 
 class MlpNetwork(nn.Module):
@@ -56,16 +67,32 @@ class MlpNetwork(nn.Module):
             and all(type(m) in _ANALYTIC_ACTIVATIONS for m in activations)
         )
 
+    def _layers(self) -> list[_Layer]:
+        """The layers of :attr:`net` for :meth:`forward_cached` and :meth:`backward_from`, listed once per ``net``
+        (again if ``net`` is replaced or changes length). Needs :attr:`has_analytic_backward`."""
+        cached, net = self.__dict__.get("_layer_list"), cast(nn.Sequential, self._modules["net"])
+        if cached is None or cached[0] is not net or cached[1] != len(net):
+            modules = list(net)
+            layers = [
+                _Layer(
+                    cast(nn.Linear, modules[i]),
+                    *(_ANALYTIC_ACTIVATIONS[type(modules[i + 1])] if i + 1 < len(modules) else (None, None)),
+                )
+                for i in range(0, len(modules), 2)
+            ]
+            cached = (net, len(net), layers)
+            self.__dict__["_layer_list"] = cached  # a plain attribute: not a submodule, not in the state dict
+        return cached[2]
+
     def forward_cached(self, obs: th.Tensor) -> tuple[th.Tensor, list[th.Tensor]]:
         """``forward`` without autograd (call it under ``th.no_grad()``), also returning the input of every linear
         layer for :meth:`backward_from`. Needs :attr:`has_analytic_backward`."""
         inputs, h = [], obs
-        for module in self.net:
-            if isinstance(module, nn.Linear):
-                inputs.append(h)
-                h = F.linear(h, module.weight, module.bias)
-            else:
-                h = _ANALYTIC_ACTIVATIONS[type(module)][0](h)  # in place, on the fresh linear output
+        for layer in self._layers():
+            inputs.append(h)
+            h = F.linear(h, layer.linear.weight, layer.linear.bias)
+            if layer.activation is not None:
+                h = layer.activation(h)  # in place, on the fresh linear output
         return h, inputs
 
     def backward_from(self, inputs: list[th.Tensor], grad_out: th.Tensor) -> None:
@@ -74,18 +101,18 @@ class MlpNetwork(nn.Module):
         values are autograd's, without its per-op overhead (most of an MLP training step at batch 32). ``inputs``
         come from :meth:`forward_cached`; only their first ``B`` rows are used, so the forward may have had more."""
         rows = grad_out.shape[0]
-        modules = list(self.net)
+        layers = self._layers()
         g = grad_out
-        for i in range(len(modules) - 1, -1, -2):  # linear layers at even positions, activations between them
-            linear = cast(nn.Linear, modules[i])
-            weight, bias, x = linear.weight, linear.bias, inputs[i // 2][:rows]
+        for i in range(len(layers) - 1, -1, -1):
+            linear = layers[i].linear
+            weight, bias, x = linear.weight, linear.bias, inputs[i].narrow(0, 0, rows)
             if weight.grad is None or bias.grad is None:
                 weight.grad, bias.grad = g.t() @ x, g.sum(dim=0)
             else:  # into the last step's gradient tensors: no fresh allocation
                 th.mm(g.t(), x, out=weight.grad)
                 th.sum(g, dim=0, out=bias.grad)
-            if i > 0:
-                derivative = cast(Callable[[th.Tensor, th.Tensor], th.Tensor], _ANALYTIC_ACTIVATIONS[type(modules[i - 1])][1])
+            derivative = layers[i - 1].derivative if i > 0 else None
+            if derivative is not None:
                 g = derivative(g @ weight, x)
 
 

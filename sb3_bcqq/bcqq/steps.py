@@ -20,7 +20,6 @@ from abc import ABC, abstractmethod
 from typing import NamedTuple, cast
 
 import torch as th
-import torch.nn.functional as F
 
 from sb3_bcqq.bcqq.losses import generator_loss, generator_loss_grad, q_loss, q_loss_grad
 from sb3_bcqq.bcqq.networks import MlpNetwork, VQCNetwork
@@ -93,6 +92,7 @@ class ManualMlpStep(GradientStep):
     def __init__(self, policy: BCQQPolicy, loss: str = "mse", generator_l2: float = 0.0):
         super().__init__(policy, loss, generator_l2)
         self._inputs: tuple[list[th.Tensor], list[th.Tensor]] | None = None
+        self._nets = cast(tuple[MlpNetwork, MlpNetwork, MlpNetwork], (policy.q_net, policy.generator, policy.q_net_target))
 
     @staticmethod
     def applies(policy: BCQQPolicy) -> bool:
@@ -101,24 +101,25 @@ class ManualMlpStep(GradientStep):
         return all(isinstance(net, MlpNetwork) and net.has_analytic_backward for net in nets)
 
     def evaluate(self, obs: th.Tensor, next_obs: th.Tensor) -> BCQValues:
-        policy = self.policy
-        q_net, generator, target = (cast(MlpNetwork, n) for n in (policy.q_net, policy.generator, policy.q_net_target))
+        q_net, generator, target = self._nets
         with th.no_grad():
-            both = policy.features(th.cat([obs, next_obs], dim=0))
+            both = self.policy.features(th.cat([obs, next_obs], dim=0))
             n = obs.shape[0]
             q_both, q_inputs = q_net.forward_cached(both)
             g_both, g_inputs = generator.forward_cached(both)
-            next_q_target = target.forward_cached(both[n:])[0]
+            next_q_target = target.forward_cached(both.narrow(0, n, n))[0]
         self._inputs = (q_inputs, g_inputs)
-        return BCQValues(q_both[:n], g_both[:n], q_both[n:], g_both[n:], next_q_target)
+        (q_values, next_q), (logits, next_logits) = q_both.split(n), g_both.split(n)
+        return BCQValues(q_values, logits, next_q, next_logits, next_q_target)
 
     def backward(self, values: BCQValues, actions: th.Tensor, target: th.Tensor) -> None:
         assert self._inputs is not None, "evaluate() comes first"
         q_inputs, g_inputs = self._inputs
         with th.no_grad():
-            q_taken = values.q_values.gather(1, actions[:, None])[:, 0]
-            onehot = F.one_hot(actions, values.q_values.shape[1]).to(values.q_values.dtype)
-            q_net, generator = cast(MlpNetwork, self.policy.q_net), cast(MlpNetwork, self.policy.generator)
+            index = actions.unsqueeze(1)
+            q_taken = values.q_values.gather(1, index).squeeze(1)
+            onehot = th.zeros_like(values.q_values).scatter_(1, index, 1.0)
+            q_net, generator, _ = self._nets
             q_net.backward_from(q_inputs, q_loss_grad(q_taken, target, onehot, self.loss))
             generator.backward_from(g_inputs, generator_loss_grad(values.logits, onehot, self.generator_l2))
         self._inputs = None

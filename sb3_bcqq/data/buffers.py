@@ -195,8 +195,9 @@ class PackedTransitions:
     def sample(self, batch_size: int, rng: np.random.Generator) -> TransitionBatch:
         """A mini-batch drawn uniformly with replacement (the row indices from ``rng``)."""
         index = th.from_numpy(rng.integers(0, len(self), size=batch_size)).to(self.packed.device)
-        batch, f, shape = self.packed[index], self.n_features, self.observation_shape
-        obs, next_obs = batch[:, :f], batch[:, f : 2 * f]
+        f, shape = self.n_features, self.observation_shape
+        obs, next_obs, reward, terminated = self.packed.index_select(0, index).split([f, f, 1, 1], dim=1)
         if len(shape) > 1:
             obs, next_obs = obs.unflatten(1, shape), next_obs.unflatten(1, shape)
-        return TransitionBatch(obs, self.actions[index], batch[:, 2 * f], next_obs, batch[:, 2 * f + 1])
+        actions = self.actions.index_select(0, index)
+        return TransitionBatch(obs, actions, reward.squeeze(1), next_obs, terminated.squeeze(1))
