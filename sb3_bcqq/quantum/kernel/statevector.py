@@ -570,24 +570,25 @@ class _Evolution(th.autograd.Function):
     @staticmethod
     def forward(ctx, rt, *factors):
         index = rt["factor_index"]
-        sizes = [f.shape[-1] for f in (factors[c][i] for c, i in index[0])]
+        pieces = [f.unbind(0) for f in factors]  # every (stage, group) factor as a view, in one call per size class
+        sizes = [pieces[c][i].shape[-1] for c, i in index[0]]
         dim, n = math.prod(sizes), factors[0].shape[1]
         pres = [math.prod(sizes[:j]) for j in range(len(sizes))]
         posts = [dim // (pres[j] * sizes[j]) for j in range(len(sizes))]
         last = len(sizes) - 1
-        psi = _first_stage_state([factors[c][i][..., 0] for c, i in index[0]])
+        psi = _first_stage_state([pieces[c][i][..., 0] for c, i in index[0]])
         inputs = []
         for s, stage in enumerate(index):
             if s > 0:
                 kept = []
                 for j, (c, i) in enumerate(stage):
                     kept.append(psi)
-                    psi = _apply_group(psi, factors[c][i], j, j == last and j > 0, pres[j], posts[j])
+                    psi = _apply_group(psi, pieces[c][i], j, j == last and j > 0, pres[j], posts[j])
                 inputs.append(kept)
             if rt["perms"][s] is not None:
                 psi = psi.index_select(-1, rt["perms"][s])
-            if rt["signs"][s] is not None:
-                psi = psi * rt["signs"][s]
+            if rt["signs"][s] is not None:  # in place on a state this stage made (the first stage's may be a view)
+                psi = psi.mul_(rt["signs"][s]) if s > 0 or rt["perms"][s] is not None else psi * rt["signs"][s]
         ctx.rt, ctx.inputs, ctx.geometry = rt, inputs, (sizes, pres, posts, n)
         ctx.save_for_backward(*factors)
         return psi
@@ -599,6 +600,7 @@ class _Evolution(th.autograd.Function):
         factors = ctx.saved_tensors
         index = rt["factor_index"]
         grads = [th.empty_like(f) for f in factors]
+        pieces, grad_pieces = [f.unbind(0) for f in factors], [g.unbind(0) for g in grads]
         last = len(sizes) - 1
         g = grad.contiguous()
         for s in range(len(index) - 1, -1, -1):
@@ -611,9 +613,9 @@ class _Evolution(th.autograd.Function):
             for j in range(len(sizes) - 1, -1, -1):
                 c, i = index[s][j]
                 g = _apply_group_backward(
-                    g, inputs[s - 1][j], factors[c][i], j, j == last and j > 0, pres[j], posts[j], grads[c][i]
+                    g, inputs[s - 1][j], pieces[c][i], j, j == last and j > 0, pres[j], posts[j], grad_pieces[c][i]
                 )
-        columns = [factors[c][i][..., 0] for c, i in index[0]]
+        columns = [pieces[c][i][..., 0] for c, i in index[0]]
         for j, (c, i) in enumerate(index[0]):
             gj = g.view(n, pres[j], sizes[j] * posts[j])
             if pres[j] > 1:  # contract with the conjugate columns before and after group j
@@ -621,8 +623,8 @@ class _Evolution(th.autograd.Function):
             gj = gj.view(n, sizes[j], posts[j])
             if posts[j] > 1:
                 gj = th.bmm(gj, _first_stage_state(columns[j + 1 :]).conj().unsqueeze(-1))
-            grads[c][i].zero_()
-            grads[c][i][..., 0] = gj.view(n, sizes[j])
+            grad_pieces[c][i].zero_()
+            grad_pieces[c][i][..., 0] = gj.view(n, sizes[j])
         return (None, *grads)
 
 
