@@ -422,7 +422,8 @@ class StatevectorPath:
 
     def _evolve(self, rt: dict, factors: list[th.Tensor]) -> th.Tensor:
         """The final states ``(B P, D)`` (input-major rows) of the stages' factors, starting from ``|0...0>``."""
-        if th._C._are_functorch_transforms_active():  # torch.func: plain ops compose
+        # torch.func: plain ops compose; without gradient: plain ops keep no intermediate state (less memory)
+        if th._C._are_functorch_transforms_active() or not th.is_grad_enabled():
             return _evolve_plain(self._per_stage(rt, factors), rt["perms"], rt["signs"])
         return cast(th.Tensor, _Evolution.apply(rt, *factors))
 
@@ -550,7 +551,8 @@ def _first_stage_state(columns: list[th.Tensor]) -> th.Tensor:
 
 
 def _evolve_plain(per_stage: list[list[th.Tensor]], perms: list, signs: list) -> th.Tensor:
-    """The evolution of :class:`_Evolution` in plain differentiable ops (used under ``torch.func`` transforms)."""
+    """The evolution of :class:`_Evolution` in plain differentiable ops (used under ``torch.func`` transforms and
+    without gradient)."""
     psi = _first_stage_state([f[..., 0] for f in per_stage[0]])
     for s, factors in enumerate(per_stage):
         if s > 0:
