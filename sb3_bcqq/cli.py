@@ -373,14 +373,18 @@ def cmd_experiment(args: argparse.Namespace) -> None:
         agents=agents,
     )
     left = f", {summary.left} left for a later --resume (not in --agents)" if summary.left else ""
-    stopped = f", {len(summary.unfinished)} stopped before their end (--resume continues them)" if summary.unfinished else ""
+    stopped = "".join(
+        f", {len(keys)} {what} (--resume continues them)"
+        for keys, what in ((summary.unfinished, "stopped before their end"), (summary.not_started, "not started"))
+        if keys
+    )
     print(
         f"{len(summary.completed)} trials run, {summary.already_done} were done, {len(summary.failed)} failed"
         f"{stopped}{left} ({summary.wall_s:.0f} s); results in {summary.out}"
     )
     for key, error in summary.failed.items():
         print(f"failed: {key}: {error}", file=sys.stderr)
-    if summary.failed or summary.unfinished:
+    if summary.failed or summary.unfinished or summary.not_started:
         raise SystemExit(1)
 
 

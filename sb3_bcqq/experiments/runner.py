@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.experiments.spec import ExperimentSpec, Trial, load_spec
-from sb3_bcqq.experiments.trial import is_complete, run_trial, trial_error
+from sb3_bcqq.experiments.trial import is_complete, run_trial, trial_dir, trial_error
 
 EXTRA = "pip install 'sb3-bcqq[experiments]' (Ray Tune, rliable, PyYAML)"
 
@@ -44,7 +44,8 @@ class RunSummary:
     failed: dict[str, str] = field(default_factory=dict)
     wall_s: float = 0.0
     left: int = 0  # trials outside ``agents``, neither done nor run: a later run continues them
-    unfinished: list[str] = field(default_factory=list)  # run but stopped without a result or an error (interrupted)
+    unfinished: list[str] = field(default_factory=list)  # started, then stopped without a result or an error
+    not_started: list[str] = field(default_factory=list)  # pending when the run was interrupted
 
 
 @contextmanager
@@ -188,8 +189,10 @@ def run_experiment(
             summary.completed.append(t.key)
         elif (error := trial_error(out, t)) is not None:
             summary.failed[t.key] = error
-        else:
+        elif trial_dir(out, t).exists():
             summary.unfinished.append(t.key)
+        else:
+            summary.not_started.append(t.key)
     _record_failures(out, summary.failed)
     summary.wall_s = time.perf_counter() - start
     if report:
