@@ -5,7 +5,9 @@
 One thread, batch 32, a CartPole-v1 random buffer of 10,000 transitions (MlpPolicy 256x256, VQCPolicy with each
 gradient method), and a VQCPolicy on LunarLander's shape (8 features, 4 actions: 8 qubits, the statevector path) on a
 random buffer of that shape. d3rlpy pins an old gymnasium, so it lives in a virtual environment of its own: pass its
-Python and the same run measures it (``scripts/_d3rlpy_step.py``). Every figure comes from one run: compare the ratios.
+Python and the same run measures it (``scripts/_d3rlpy_step.py``), in ``--rounds`` blocks that alternate with blocks
+of the MlpPolicy step, so that both see the same machine; the table gives the medians and the line below it the ratio
+of every round. Every figure comes from one run: compare the ratios.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import torch as th
 from sb3_bcqq import BCQQ, collect_transitions, from_arrays
 
 
-def steps_per_second(buffer, steps: int, policy: str, policy_kwargs: dict, lr: float, fast_paths: bool = True) -> float:
+def make_model(buffer, policy: str, policy_kwargs: dict, lr: float, fast_paths: bool = True) -> BCQQ:
     model = BCQQ(
         policy,
         None,
@@ -35,9 +37,44 @@ def steps_per_second(buffer, steps: int, policy: str, policy_kwargs: dict, lr: f
         fast_paths=fast_paths,
     )
     model.learn(200, log_interval=0)
+    return model
+
+
+def rate(model: BCQQ, steps: int) -> float:
     start = time.perf_counter()
     model.learn(steps, log_interval=0, reset_num_timesteps=False)
     return steps / (time.perf_counter() - start)
+
+
+def steps_per_second(buffer, steps: int, policy: str, policy_kwargs: dict, lr: float, fast_paths: bool = True) -> float:
+    return rate(make_model(buffer, policy, policy_kwargs, lr, fast_paths), steps)
+
+
+def interleaved_with_d3rlpy(python: Path, buffer, steps: int, rounds: int) -> tuple[list[float], list[float]]:
+    """Steps per second of the MlpPolicy step and of d3rlpy's DiscreteBCQ in ``rounds`` alternating blocks."""
+    script = Path(__file__).parent / "_d3rlpy_step.py"
+    peer = subprocess.Popen([str(python), str(script), "--serve"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    assert peer.stdin is not None and peer.stdout is not None
+
+    def answer(prefix: str) -> str:  # the next line of the peer that starts with prefix (d3rlpy logs to stdout too)
+        for line in peer.stdout:
+            if line.startswith(prefix):
+                return line[len(prefix) :].strip()
+        raise RuntimeError(f"{script} ended without printing {prefix!r} (exit status {peer.wait()})")
+
+    try:
+        answer("ready")
+        model = make_model(buffer, "MlpPolicy", {}, 1e-3)
+        ours, theirs = [], []
+        for _ in range(rounds):
+            ours.append(rate(model, steps))
+            peer.stdin.write(f"{steps}\n")
+            peer.stdin.flush()
+            theirs.append(float(answer("rate ")))
+        return ours, theirs
+    finally:
+        peer.stdin.close()
+        peer.wait()
 
 
 def lunar_lander_shaped(n: int = 10_000):
@@ -57,13 +94,20 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--d3rlpy-python", type=Path, default=None, help="the Python of a venv with d3rlpy installed")
+    parser.add_argument("--rounds", type=int, default=5, help="alternating blocks of the MlpPolicy and d3rlpy steps")
     args = parser.parse_args()
     th.set_num_threads(1)
     buffer = collect_transitions("CartPole-v1", 10_000, seed=0)
     lunar = lunar_lander_shaped()
     n = args.steps
+    paired = None
+    if args.d3rlpy_python is not None:
+        paired = interleaved_with_d3rlpy(args.d3rlpy_python, buffer, max(n // 3, 200), args.rounds)
     rows = [
-        ("MlpPolicy 256x256 (Adam)", steps_per_second(buffer, n, "MlpPolicy", {}, 1e-3)),
+        (
+            "MlpPolicy 256x256 (Adam)",
+            float(np.median(paired[0])) if paired else steps_per_second(buffer, n, "MlpPolicy", {}, 1e-3),
+        ),
         ("  the same, fast_paths=False", steps_per_second(buffer, n, "MlpPolicy", {}, 1e-3, fast_paths=False)),
         ("VQCPolicy backprop (Adam), CartPole 4/2", steps_per_second(buffer, n, "VQCPolicy", {}, 1e-2)),
         ("  the same, fast_paths=False", steps_per_second(buffer, n, "VQCPolicy", {}, 1e-2, fast_paths=False)),
@@ -85,15 +129,16 @@ def main() -> None:
         ),
         ("VQCPolicy backprop (Adam), LunarLander's 8/4", steps_per_second(lunar, max(n // 5, 200), "VQCPolicy", {}, 1e-3)),
     ]
-    if args.d3rlpy_python is not None:
-        script = Path(__file__).parent / "_d3rlpy_step.py"
-        out = subprocess.run([str(args.d3rlpy_python), str(script), str(n)], capture_output=True, text=True, check=True)
-        rows.append(("d3rlpy DiscreteBCQ 256x256", float(out.stdout.strip().splitlines()[-1])))
+    if paired is not None:
+        rows.append(("d3rlpy DiscreteBCQ 256x256", float(np.median(paired[1]))))
     mlp, vqc = rows[0][1], rows[2][1]
     print(f"{platform.processor() or platform.machine()}, torch {th.__version__}, 1 thread, batch 32")
     print("| agent | steps/s | ms/step | cost vs MlpPolicy | cost vs VQCPolicy 4/2 |\n|---|---|---|---|---|")
-    for name, rate in rows:
-        print(f"| {name.strip()} | {rate:.0f} | {1000 / rate:.2f} | {mlp / rate:.2f}x | {vqc / rate:.2f}x |")
+    for name, value in rows:
+        print(f"| {name.strip()} | {value:.0f} | {1000 / value:.2f} | {mlp / value:.2f}x | {vqc / value:.2f}x |")
+    if paired is not None:
+        ratios = ", ".join(f"{a / b:.2f}x" for a, b in zip(*paired, strict=True))
+        print(f"\nMlpPolicy / d3rlpy steps per second in each of {args.rounds} alternating blocks: {ratios}")
 
 
 if __name__ == "__main__":
