@@ -57,6 +57,16 @@ def _runs(rows: list[dict]) -> dict[tuple, dict[tuple, list[tuple[int, float]]]]
     return groups
 
 
+def _final(points: list[tuple[int, float]]) -> float:
+    """A run's final score: the mean return of its last evaluation."""
+    return max(points)[1]
+
+
+def _size_order(size) -> str:
+    """Dataset sizes in numeric order (they are strings in the rows)."""
+    return str(size).zfill(12)
+
+
 def _interval(scores: dict[str, np.ndarray], func, reps: int, seed: int = 0):
     rly = require("rliable.library", EXTRA)
     with _numpy_global_seed(seed), warnings.catch_warnings():
@@ -92,10 +102,10 @@ def summary_table(rows: list[dict], trials: list[Trial], threshold: float, reps:
     budget = {(t.agent, t.config): t.steps for t in trials}
     records = []
     for (agent, config, size), runs in _runs(rows).items():
-        final = np.array([sorted(points)[-1][1] for points in runs.values()])
+        final = np.array([_final(points) for points in runs.values()])
         steps = budget.get((agent, config), max(s for points in runs.values() for s, _ in points))
         quarter = np.array(
-            [np.mean([v for s, v in points if s > 0.75 * steps] or [sorted(points)[-1][1]]) for points in runs.values()]
+            [np.mean([v for s, v in points if s > 0.75 * steps] or [_final(points)]) for points in runs.values()]
         )
         scores = dict(final=final, quarter=quarter)
         iqm, iqm_ci = _interval(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps)
@@ -118,7 +128,7 @@ def summary_table(rows: list[dict], trials: list[Trial], threshold: float, reps:
                 steps=steps,
             )
         )
-    records.sort(key=lambda r: (str(r["dataset_size"]).zfill(12), r["agent"], r["config"]))
+    records.sort(key=lambda r: (_size_order(r["dataset_size"]), r["agent"], r["config"]))
     lines = [
         f"| agent | config | dataset size | runs (datasets x seeds) | final IQM [95% CI] | final mean [95% CI] "
         f"| runs >= {threshold:g} | last-quarter IQM [95% CI] |",
@@ -142,10 +152,10 @@ def dataset_seed_table(rows: list[dict], threshold: float) -> str:
     and the datasets' share of the variance of the final scores, ``eta^2 = SS_between / SS_total`` (one-way: 1 when
     the seeds of a dataset always agree, 0 when the datasets do not differ on average)."""
     lines = []
-    for (agent, config, size), runs in sorted(_runs(rows).items(), key=lambda kv: (str(kv[0][2]).zfill(12), kv[0][:2])):
+    for (agent, config, size), runs in sorted(_runs(rows).items(), key=lambda kv: (_size_order(kv[0][2]), kv[0][:2])):
         per_dataset: dict[int, list[float]] = defaultdict(list)
         for (dataset, _), points in runs.items():
-            per_dataset[dataset].append(sorted(points)[-1][1])
+            per_dataset[dataset].append(_final(points))
         groups = [np.array(v) for _, v in sorted(per_dataset.items()) if len(v) > 1]
         if not groups:
             continue
@@ -201,7 +211,7 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
     metrics = require("rliable.metrics", EXTRA)
     rly = require("rliable.library", EXTRA)
     curves = _curves(rows)
-    sizes = sorted({k[2] for k in curves}, key=lambda s: str(s).zfill(12))
+    sizes = sorted({k[2] for k in curves}, key=_size_order)
     written = []
     fig, axes = plt.subplots(1, len(sizes), figsize=(5 * len(sizes), 3.8), squeeze=False, sharey=True)
     for ax, size in zip(axes[0], sizes, strict=True):
