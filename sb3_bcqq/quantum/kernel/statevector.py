@@ -20,7 +20,8 @@ gate of the stage already acts on its qubit (or it is a second encoding on that 
 
 The first stage acts on ``|0...0>``: the state after it is the outer product of its factors' first columns.
 The evolution through the stages has a hand-written backward (:class:`_Evolution`: it keeps the stages' intermediate
-states and writes the factors' gradients into one stack per size class); the rest comes from autograd. The weights the
+states, runs on the conjugated state gradient, so that no product needs a conjugate, and writes the factors'
+gradients into one stack per size class); the rest comes from autograd. The weights the
 readout cannot depend on get an exact zero gradient. Parameter sets ``(P, n_weights)`` run together like the batch,
 forward and backward; under ``torch.func`` transforms the evolution falls back to plain ops, which compose.
 """
@@ -525,21 +526,23 @@ def _apply_group(x: th.Tensor, f: th.Tensor, j: int, last: bool, pre: int, post:
 
 
 def _apply_group_backward(
-    g: th.Tensor, x: th.Tensor, f: th.Tensor, j: int, last: bool, pre: int, post: int, grad_f: th.Tensor
+    h: th.Tensor, x: th.Tensor, f: th.Tensor, j: int, last: bool, pre: int, post: int, grad_f: th.Tensor
 ) -> th.Tensor:
-    """The backward of :func:`_apply_group`: writes the factor's gradient into ``grad_f`` and returns the input's."""
+    """The backward of :func:`_apply_group` on the conjugated output gradient ``h = conj(g)``: writes the conjugated
+    factor gradient ``conj(g x^H)`` into ``grad_f`` and returns the conjugated input gradient ``conj(f^H g) = f^T h``;
+    no conjugate is formed."""
     n, d = f.shape[0], f.shape[-1]
     if j == 0:
-        g3, x3 = g.view(n, d, post), x.view(n, d, post)
-        th.bmm(g3, x3.mH, out=grad_f)
-        return th.bmm(f.mH, g3).view(n, -1)
+        h3, x3 = h.view(n, d, post), x.view(n, d, post)
+        th.bmm(h3, x3.mT, out=grad_f)
+        return th.bmm(f.mT, h3).view(n, -1)
     if last:
-        g3, x3 = g.view(n, pre, d), x.view(n, pre, d)
-        th.bmm(g3.mT, x3.conj(), out=grad_f)
-        return th.bmm(g3, f.conj()).view(n, -1)
-    g4, x4 = g.view(n, pre, d, post), x.view(n, pre, d, post)
-    th.sum(g4 @ x4.mH, dim=1, out=grad_f)
-    return (f.mH.unsqueeze(1) @ g4).view(n, -1)
+        h3, x3 = h.view(n, pre, d), x.view(n, pre, d)
+        th.bmm(h3.mT, x3, out=grad_f)
+        return th.bmm(h3, f).view(n, -1)
+    h4, x4 = h.view(n, pre, d, post), x.view(n, pre, d, post)
+    th.sum(h4 @ x4.mT, dim=1, out=grad_f)
+    return (f.mT.unsqueeze(1) @ h4).view(n, -1)
 
 
 def _first_stage_state(columns: list[th.Tensor]) -> th.Tensor:
@@ -604,29 +607,31 @@ class _Evolution(th.autograd.Function):
         grads = [th.empty_like(f) for f in factors]
         pieces, grad_pieces = [f.unbind(0) for f in factors], [g.unbind(0) for g in grads]
         last = len(sizes) - 1
-        g = grad.contiguous()
+        h = th.conj_physical(grad)  # the recursion runs on conj(grad): no conjugate in its products
         for s in range(len(index) - 1, -1, -1):
             if rt["signs"][s] is not None:
-                g = g * rt["signs"][s]
+                h = h * rt["signs"][s]
             if rt["inverse_perms"][s] is not None:
-                g = g.index_select(-1, rt["inverse_perms"][s])
+                h = h.index_select(-1, rt["inverse_perms"][s])
             if s == 0:
                 break
             for j in range(len(sizes) - 1, -1, -1):
                 c, i = index[s][j]
-                g = _apply_group_backward(
-                    g, inputs[s - 1][j], pieces[c][i], j, j == last and j > 0, pres[j], posts[j], grad_pieces[c][i]
+                h = _apply_group_backward(
+                    h, inputs[s - 1][j], pieces[c][i], j, j == last and j > 0, pres[j], posts[j], grad_pieces[c][i]
                 )
         columns = [pieces[c][i][..., 0] for c, i in index[0]]
         for j, (c, i) in enumerate(index[0]):
-            gj = g.view(n, pres[j], sizes[j] * posts[j])
-            if pres[j] > 1:  # contract with the conjugate columns before and after group j
-                gj = th.bmm(_first_stage_state(columns[:j]).conj().unsqueeze(1), gj)
-            gj = gj.view(n, sizes[j], posts[j])
+            hj = h.view(n, pres[j], sizes[j] * posts[j])
+            if pres[j] > 1:  # contract with the columns before and after group j
+                hj = th.bmm(_first_stage_state(columns[:j]).unsqueeze(1), hj)
+            hj = hj.view(n, sizes[j], posts[j])
             if posts[j] > 1:
-                gj = th.bmm(gj, _first_stage_state(columns[j + 1 :]).conj().unsqueeze(-1))
+                hj = th.bmm(hj, _first_stage_state(columns[j + 1 :]).unsqueeze(-1))
             grad_pieces[c][i].zero_()
-            grad_pieces[c][i][..., 0] = gj.view(n, sizes[j])
+            grad_pieces[c][i][..., 0] = hj.view(n, sizes[j])
+        for g in grads:  # back from the conjugated gradients
+            g.conj_physical_()
         return (None, *grads)
 
 
