@@ -11,10 +11,11 @@ gate of the stage already acts on its qubit (or it is a second encoding on that 
   trigonometric features of the weights (one ``addmm`` + ``cos`` and a fitted map for all stages and qubits);
 * the qubits are cut into consecutive groups of at most 4, and each group's matrices into one Kronecker factor
   ``K = sum_t (prod_k cos or sin of x_k / 2) (E_t0 (x) E_t1 (x) ...)``: the weight-only Kronecker products ``T_t`` are
-  built once per call, and the input-dependent products of ``cos`` and ``sin`` are again linear in trigonometric
-  features of the inputs, so that every factor of every stage and input is one batched matrix product
-  ``features @ T`` (on the real view of ``T``: the features are real); the factors then act on the state viewed as
-  a tensor, one batched matrix product each;
+  built once per call (outer products, then one permutation into the factor layout), and the input-dependent
+  products of ``cos`` and ``sin`` are linear in trigonometric features of the inputs (one ``addmm`` + ``cos`` and a
+  fitted map), so that every factor of every stage and input is one batched matrix product ``products @ T`` (on the
+  real view of ``T``: the products are real); the factors then act on the state viewed as a tensor, one batched
+  matrix product each;
 * the two-qubit gates (``cz``, ``cx``, ``swap``: each maps a basis state to a signed basis state) combine into one
   signed permutation of the amplitudes: a sign vector (the CZ chain) and, if any gate moves amplitudes, a gather.
 
@@ -134,6 +135,38 @@ def _outer(a: th.Tensor, b: th.Tensor) -> th.Tensor:
     if th._C._are_functorch_transforms_active():  # torch.func: plain ops compose
         return (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)
     return _Outer.apply(a, b)
+
+
+class _PermuteRows(th.autograd.Function):
+    """``x[:, perm]`` of ``x`` ``(N, K)`` for a permutation ``perm`` of ``K``, as one gather of the flat tensor by
+    ``flat[r * K + k] = r * K + perm[k]`` (a gather along the last dimension is several times slower), with the
+    backward the gather by the inverse permutation's flat index (autograd's would scatter-add into zeros)."""
+
+    @staticmethod
+    def forward(ctx, x, flat, flat_inverse):
+        ctx.flat_inverse = flat_inverse
+        return x.reshape(-1).index_select(0, flat).view(x.shape)
+
+    @staticmethod
+    def backward(ctx, grad):
+        return grad.reshape(-1).index_select(0, ctx.flat_inverse).view(grad.shape), None, None
+
+
+_FLAT_CACHE_ENTRIES = 1 << 22  # flat indices kept per row count up to this many entries (int32: 16 MiB)
+
+
+def _permute_rows(x: th.Tensor, perm: th.Tensor, inverse: th.Tensor, flat_cache: dict) -> th.Tensor:
+    """``x[:, perm]`` (see :class:`_PermuteRows`); ``flat_cache`` keeps the flat indices per row count."""
+    if th._C._are_functorch_transforms_active() or x.numel() >= 2**31:  # torch.func: plain ops compose
+        return x.index_select(-1, perm)
+    rows, k = x.shape
+    flat = flat_cache.get(rows)
+    if flat is None:
+        offsets = th.arange(rows, device=perm.device, dtype=th.int32).unsqueeze(1) * k
+        flat = ((offsets + perm).reshape(-1), (offsets + inverse).reshape(-1))
+        if sum(len(f) for v in flat_cache.values() for f in v) + 2 * x.numel() <= _FLAT_CACHE_ENTRIES:
+            flat_cache[rows] = flat
+    return _PermuteRows.apply(x, *flat)
 
 
 def apply_factors(psi: th.Tensor, factors: list[th.Tensor]) -> th.Tensor:
@@ -346,11 +379,16 @@ class StatevectorPath:
                 dict(
                     size=c["size"],
                     groups=c["groups"],
-                    qubits=th.as_tensor(c["qubits"], device=device),
+                    # None: the class holds every qubit in order (one group size), no selection needed
+                    qubits=None
+                    if np.array_equal(c["qubits"], np.arange(self.n_qubits))
+                    else th.as_tensor(c["qubits"], device=device),
                     enc_map=real(c["enc_map"]),
                     enc_offset=real(c["enc_offset"]),
                     to_products=real(c["to_products"]),
-                    layout=th.as_tensor(_choice_layout(c["size"]), device=device),
+                    layout=th.as_tensor(_choice_layout(c["size"]), device=device, dtype=th.int32),
+                    layout_inverse=th.as_tensor(np.argsort(_choice_layout(c["size"])), device=device, dtype=th.int32),
+                    layout_flat={},  # per row count: the flat gather indices of the layout and of its inverse
                 )
                 for c in program["size_classes"]
             ],
@@ -372,8 +410,9 @@ class StatevectorPath:
     # ------------------------------------------------------------------ forward
     def _weight_side(self, program: dict, rt: dict, weights: th.Tensor) -> list[th.Tensor]:
         """The weight-only part of every factor, per group size class: ``(S |J|, 2**g, P d d)`` complex, the
-        Kronecker products ``T_t`` of the groups' ``E0, E1`` (choice ``t``) expressed in the input features' basis.
-        ``E0, E1`` of every (stage, qubit) come from one ``addmm`` + ``cos`` and a fitted map per gate pattern."""
+        Kronecker products ``T_t`` of the groups' ``E0, E1``, one row per choice ``t``, on the real view (``P``
+        sets side by side in the last dimension). ``E0, E1`` of every (stage, qubit) come from one ``addmm`` + ``cos``
+        and a fitted map per gate pattern."""
         p = weights.shape[0]
         s_count, n = program["n_stages"], self.n_qubits
         parts = []
@@ -390,29 +429,30 @@ class StatevectorPath:
         tables = []
         for c in rt["size_classes"]:
             size, count = c["size"], len(c["groups"])
-            grouped = e.index_select(2, c["qubits"]).view(p * s_count * count, size, 8)  # (choice, row, col) flat
+            grouped = e if c["qubits"] is None else e.index_select(2, c["qubits"])
+            grouped = grouped.reshape(p * s_count * count, size, 8)  # (choice, row, col) flat
             table = grouped[:, 0]
             for q in range(1, size):  # the outer product of the qubits' (choice, row, col) entries
                 table = _outer(table, grouped[:, q])
             # (c_0 i_0 j_0 c_1 i_1 j_1 ...) -> (c_0 c_1 ..., i_0 i_1 ..., j_0 j_1 ...): choices, rows, columns, by one
             # gather (a many-axis permute copies slowly)
             dd = 4**size
-            table = table.index_select(-1, c["layout"]).view(p, s_count * count, 2**size, dd)
-            # in the features' basis, on the real view (the map and the features are real: half the arithmetic)
-            table = c["to_products"] @ th.view_as_real(table).reshape(p, s_count * count, 2**size, 2 * dd)
+            table = _permute_rows(table, c["layout"], c["layout_inverse"], c["layout_flat"])
+            table = th.view_as_real(table).view(p, s_count * count, 2**size, 2 * dd)
+            # on the real view (the inputs' products of cos and sin are real: half the arithmetic of a complex product)
             tables.append(table.permute(1, 2, 0, 3).reshape(s_count * count, 2**size, p * 2 * dd))
         return tables
 
     def _factors(self, rt: dict, angles: th.Tensor, tables: list[th.Tensor]) -> list[th.Tensor]:
         """The Kronecker factors of every stage and group, per group size class ``(S |J|, B P, d, d)`` (rows ordered
-        input-major), from the weight side's tables and the input angles: one ``addmm`` + ``cos`` and one batched
-        product per size class."""
+        input-major), from the weight side's tables and the input angles: one ``addmm`` + ``cos``, the products of
+        ``cos`` and ``sin`` from one small product with the fitted map, and one batched product per size class."""
         batch, out = angles.shape[0], []
         for c, table in zip(rt["size_classes"], tables, strict=True):
             entries, d = table.shape[0], 2 ** c["size"]
             feats = th.cos(th.addmm(c["enc_offset"], angles, c["enc_map"]))
-            feats = feats.view(batch, entries, d).transpose(0, 1)
-            out.append(th.view_as_complex(th.bmm(feats, table).view(entries, -1, d * d, 2)).view(entries, -1, d, d))
+            products = (feats.view(batch * entries, d) @ c["to_products"]).view(batch, entries, d).transpose(0, 1)
+            out.append(th.view_as_complex(th.bmm(products, table).view(entries, -1, d * d, 2)).view(entries, -1, d, d))
         return out
 
     @staticmethod
@@ -646,7 +686,7 @@ def _monomial_map(size: int) -> np.ndarray:
     """``(2**size, 2**size)``: the trigonometric features of ``size`` angles (:func:`_feature_signs`) -> the products
     ``prod_k (cos or sin of t_k / 2)``, in the order of the Kronecker choices (choice bit 1 = ``sin``, qubit 0 most
     significant); exact (fitted by least squares on random angles, residual checked). Used from the right:
-    ``products = features @ map``; as ``map^T`` it re-expresses tables indexed by choice in the features' basis."""
+    ``products = features @ map``."""
     signs, offsets = _feature_signs(size)
     samples = np.random.default_rng(1).uniform(-2 * math.pi, 2 * math.pi, (4 * 2**size + 8, size))
     feats = np.cos(samples @ signs + offsets)
