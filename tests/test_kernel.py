@@ -303,6 +303,27 @@ def test_several_parameter_sets_equal_single_sets(path):
 
 
 @pytest.mark.parametrize("path", PATHS)
+def test_a_training_steps_two_evaluations_equal_separate_calls(path):
+    """``expectations_with_next``: the sets on ``s`` with their gradients, and those sets plus the extra ones on
+    ``s'`` without gradient, equal to separate calls (the statevector path shares the first sets' weight side)."""
+    circuit = build_circuit(8, 3, 4, "cyclic") if path == "statevector" else build_circuit(4, 3, 2, "cyclic")
+    kernel = CircuitKernel(circuit, path)
+    gen = th.Generator().manual_seed(5)
+    sets = (th.rand(2, circuit.n_weights, dtype=th.float64, generator=gen) * 6).requires_grad_()
+    extra = th.rand(1, circuit.n_weights, dtype=th.float64, generator=gen) * 6
+    x, x_next = (th.rand(n, circuit.n_features, dtype=th.float64, generator=gen) for n in (5, 3))
+    upstream = th.rand(2, 5, len(circuit.observables), dtype=th.float64, generator=gen)
+    values, next_values = kernel.expectations_with_next(x, sets, x_next, extra)
+    (grad,) = th.autograd.grad((values * upstream).sum(), sets)
+    separate = kernel.expectations(x, sets)
+    (expected_grad,) = th.autograd.grad((separate * upstream).sum(), sets)
+    th.testing.assert_close(values, separate, rtol=0, atol=1e-12)
+    th.testing.assert_close(grad, expected_grad, rtol=0, atol=1e-12)
+    th.testing.assert_close(next_values, kernel.expectations(x_next, th.cat([sets, extra])).detach(), rtol=0, atol=1e-12)
+    assert next_values.shape == (3, 3, len(circuit.observables)) and not next_values.requires_grad
+
+
+@pytest.mark.parametrize("path", PATHS)
 def test_single_set_weights_keep_their_shape(path):
     """One parameter set in any shape (a VQC's ``(L, n, 2)``): the same values and gradient as the flat weights, the
     gradient in the given shape; a wrong size is refused."""

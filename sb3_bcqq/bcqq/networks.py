@@ -16,6 +16,7 @@ from sb3_bcqq.quantum.estimators import SPSAPerturbation
 from sb3_bcqq.quantum.scaling import AngleScaling, make_scaling
 from sb3_bcqq.quantum.vqc import VQC
 from sb3_bcqq.quantum.vqc import joint_forward as vqc_joint_forward
+from sb3_bcqq.quantum.vqc import joint_forward_with_next as vqc_joint_forward_with_next
 
 NETWORK_KINDS = ("mlp", "vqc")
 INPUT_MAPS = (None, "linear")
@@ -250,6 +251,16 @@ def joint_forward(networks: list[VQCNetwork], obs: th.Tensor) -> list[th.Tensor]
     """``net(obs)`` of several VQC networks that :meth:`VQCNetwork.joins` in one kernel call (the first network's
     angles, every network's weights), each differentiable in its own weights."""
     return vqc_joint_forward([net.vqc for net in networks], networks[0].angles(obs))
+
+
+def joint_forward_with_next(
+    networks: list[VQCNetwork], obs: th.Tensor, next_obs: th.Tensor, n_differentiable: int
+) -> tuple[list[th.Tensor], list[th.Tensor]]:
+    """``net(obs)`` of the first ``n_differentiable`` networks (differentiable) and ``net(next_obs)`` of all (no
+    gradient), from two kernel calls that share the first networks' weight-only work
+    (:func:`sb3_bcqq.quantum.vqc.joint_forward_with_next`)."""
+    angles = networks[0].angles
+    return vqc_joint_forward_with_next([net.vqc for net in networks], angles(obs), angles(next_obs), n_differentiable)
 
 
 def make_network(

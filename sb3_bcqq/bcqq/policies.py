@@ -14,7 +14,7 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_bcqq.bcqq.losses import allowed_actions, constrained_argmax
-from sb3_bcqq.bcqq.networks import NETWORK_KINDS, VQCNetwork, joint_forward, make_network
+from sb3_bcqq.bcqq.networks import NETWORK_KINDS, VQCNetwork, joint_forward, joint_forward_with_next, make_network
 from sb3_bcqq.common.spaces import check_spaces
 
 
@@ -220,7 +220,8 @@ class BCQQPolicy(BasePolicy):
         """Q(s), G(s) (differentiable), Q(s'), G(s') and the target's Q(s') of a mini-batch. When the three networks
         are VQCs of one circuit with exact gradients and ``joint`` is on, they run as parameter sets of one kernel call:
         on the fused path one call on the ``2B`` rows (its cost is per call, not per set), on the statevector path
-        (whose cost is arithmetic) one call with gradient on ``s`` and one without on ``s'``.
+        (whose cost is arithmetic) one call with gradient on ``s`` and one without on ``s'``, sharing the weight-only
+        work of the Q-network and the generator.
 
         :param obs: observations ``(B, *obs_shape)``
         :param next_obs: next observations ``(B, *obs_shape)``
@@ -234,9 +235,7 @@ class BCQQPolicy(BasePolicy):
                 q_all, g_all, t_all = joint_forward(nets, th.cat([obs, next_obs]))
                 return BCQValues(q_all[:n], g_all[:n], q_all[n:].detach(), g_all[n:].detach(), t_all[n:].detach())
             # the statevector path's cost is arithmetic: the backward only over s, the rows of s' without gradient
-            q_values, logits = joint_forward(nets[:2], obs)
-            with th.no_grad():
-                next_q, next_logits, next_q_target = joint_forward(nets, next_obs)
+            (q_values, logits), (next_q, next_logits, next_q_target) = joint_forward_with_next(nets, obs, next_obs, 2)
             return BCQValues(q_values, logits, next_q, next_logits, next_q_target)
         q_values, next_q_values = self._with_next(self.q_net, obs, next_obs)
         logits, next_logits = self._with_next(self.generator, obs, next_obs)

@@ -226,11 +226,38 @@ def joint_forward(vqcs: list[VQC], angles: th.Tensor) -> list[th.Tensor]:
     """``vqc(angles)`` of several VQCs of one circuit in a single kernel call, differentiable in each one's weights
     (the kernel's cost is per call, not per parameter set: three networks cost about 1.5x one). Every VQC must be
     :attr:`~VQC.exact_backprop` with the same circuit; raises ``ValueError`` otherwise."""
+    _check_joint(vqcs)
+    raw = vqcs[0].kernel.expectations(angles, th.stack([vqc.weights.reshape(-1) for vqc in vqcs]))
+    return _scaled(vqcs, raw)
+
+
+def joint_forward_with_next(
+    vqcs: list[VQC], angles: th.Tensor, next_angles: th.Tensor, n_differentiable: int
+) -> tuple[list[th.Tensor], list[th.Tensor]]:
+    """A training step's values in two kernel calls: ``vqc(angles)`` of the first ``n_differentiable`` VQCs,
+    differentiable in their weights, and ``vqc(next_angles)`` of all, without gradient. The calls share the
+    weight-only work of the first VQCs where the kernel's path allows (the statevector path). Same requirements as
+    :func:`joint_forward`."""
+    _check_joint(vqcs)
+    if not 0 < n_differentiable < len(vqcs):
+        raise ValueError(f"n_differentiable must be between 1 and {len(vqcs) - 1}, got {n_differentiable}")
+    weights = th.stack([vqc.weights.reshape(-1) for vqc in vqcs[:n_differentiable]])
+    extra = th.stack([vqc.weights.detach().reshape(-1) for vqc in vqcs[n_differentiable:]])
+    raw, raw_next = vqcs[0].kernel.expectations_with_next(angles, weights, next_angles, extra)
+    values = _scaled(vqcs[:n_differentiable], raw)
+    with th.no_grad():
+        return values, _scaled(vqcs, raw_next)
+
+
+def _check_joint(vqcs: list[VQC]) -> None:
     first = vqcs[0]
     for vqc in vqcs:
         if vqc.circuit != first.circuit or not vqc.exact_backprop:
             raise ValueError("joint_forward needs VQCs of one circuit, all with exact backprop gradients")
-    raw = first.kernel.expectations(angles, th.stack([vqc.weights.reshape(-1) for vqc in vqcs]))
+
+
+def _scaled(vqcs: list[VQC], raw: th.Tensor) -> list[th.Tensor]:
+    """Each VQC's expectations ``raw[i]`` times its output weights."""
     return [
         values if vqc.output_weights is None else values * vqc.output_weights
         for vqc, values in zip(vqcs, raw.unbind(0), strict=True)

@@ -70,6 +70,20 @@ class CircuitKernel:
         """
         return self.path.expectations(angles, weights, single_set=single_set)
 
+    def expectations_with_next(
+        self, angles: th.Tensor, weights: th.Tensor, next_angles: th.Tensor, extra_weights: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """A training step's two evaluations: the sets ``weights`` ``(P, n_weights)`` on ``angles`` ``(B, n_features)``,
+        differentiable, ``(P, B, n_obs)``; and without gradient the same sets followed by ``extra_weights``
+        ``(E, n_weights)`` on ``next_angles`` ``(B', n_features)``, ``(P + E, B', n_obs)``. The statevector path shares
+        the weight-only work of ``weights`` between them; the fused path makes two calls."""
+        if isinstance(self.path, StatevectorPath):
+            return self.path.expectations_with_next(angles, weights, next_angles, extra_weights)
+        values = self.path.expectations(angles, weights)
+        with th.no_grad():
+            next_values = self.path.expectations(next_angles, th.cat([weights.detach(), extra_weights]))
+        return values, next_values
+
     def statevector(self, angles: th.Tensor, weights: th.Tensor) -> th.Tensor:
         """The final state ``(..., B, D)`` in the computational basis (no gradient)."""
         with th.no_grad():

@@ -496,6 +496,29 @@ class StatevectorPath:
             psi = psi.view(batch, p, self.dim).transpose(0, 1)
         return psi.reshape(*lead, batch, self.dim)
 
+    def expectations_with_next(
+        self, angles: th.Tensor, weights: th.Tensor, next_angles: th.Tensor, extra_weights: th.Tensor
+    ) -> tuple[th.Tensor, th.Tensor]:
+        """The expectations ``(P, B, n_obs)`` of the sets ``weights`` ``(P, n_weights)`` on ``angles``, differentiable,
+        and without gradient those ``(P + E, B', n_obs)`` of the same sets followed by ``extra_weights``
+        ``(E, n_weights)`` on ``next_angles``: two evaluations that share the weight side of ``weights`` (a
+        training step's values on ``s`` and ``s'``)."""
+        self._check_angles(angles)
+        self._check_angles(next_angles)
+        sets, _ = self._sets(weights, False)
+        extra, _ = self._sets(extra_weights, False)
+        rt = self._runtime(self._program, weights.dtype, weights.device)
+        masked = th.where(rt["active"], sets, sets.detach()) if rt["active"] is not None and sets.requires_grad else sets
+        tables = self._weight_side(self._program, rt, masked)
+        values = self.readout(self.statevector(angles, sets, prepared=tables))
+        with th.no_grad():
+            joined = [
+                th.cat([t.detach(), u], dim=-1)  # the sets side by side in the last dimension
+                for t, u in zip(tables, self._weight_side(self._program, rt, extra), strict=True)
+            ]
+            next_values = self.readout(self.statevector(next_angles, th.cat([sets.detach(), extra]), prepared=joined))
+        return values, next_values
+
     def readout(self, psi: th.Tensor) -> th.Tensor:
         """Expectation values ``(..., B, n_obs)`` of the observables in the states ``psi`` ``(..., B, D)``."""
         rt = self._runtime(self._program, psi.real.dtype, psi.device)
