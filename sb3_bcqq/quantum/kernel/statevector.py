@@ -481,15 +481,20 @@ class StatevectorPath:
         if angles.dim() != 2 or angles.shape[1] != self.n_features:
             raise ValueError(f"Expected input angles of shape (batch, {self.n_features}), got {tuple(angles.shape)}")
 
+    def _tables(self, rt: dict, sets: th.Tensor) -> list[th.Tensor]:
+        """The weight side of the sets ``(P, n_weights)``, the idle weights cut from the graph (an exact zero
+        gradient)."""
+        if rt["active"] is not None and sets.requires_grad:
+            sets = th.where(rt["active"], sets, sets.detach())
+        return self._weight_side(self._program, rt, sets)
+
     def statevector(self, angles: th.Tensor, weights: th.Tensor, single_set: bool = False, prepared=None) -> th.Tensor:
         """Final state ``(..., B, D)`` for input angles ``(B, n_features)`` and weights ``(..., n_weights)`` (with
         ``single_set``: one set in any shape, the result ``(B, D)``); ``prepared``: :meth:`prepare` of the weights."""
         self._check_angles(angles)
         sets, lead = self._sets(weights, single_set)
         rt = self._runtime(self._program, weights.dtype, weights.device)
-        if rt["active"] is not None and sets.requires_grad:
-            sets = th.where(rt["active"], sets, sets.detach())  # idle weights: an exact zero gradient
-        tables = prepared if prepared is not None else self._weight_side(self._program, rt, sets)
+        tables = prepared if prepared is not None else self._tables(rt, sets)
         psi = self._evolve(rt, self._factors(rt, angles, tables))
         batch, p = angles.shape[0], sets.shape[0]
         if p > 1:
@@ -508,8 +513,7 @@ class StatevectorPath:
         sets, _ = self._sets(weights, False)
         extra, _ = self._sets(extra_weights, False)
         rt = self._runtime(self._program, weights.dtype, weights.device)
-        masked = th.where(rt["active"], sets, sets.detach()) if rt["active"] is not None and sets.requires_grad else sets
-        tables = self._weight_side(self._program, rt, masked)
+        tables = self._tables(rt, sets)
         values = self.readout(self.statevector(angles, sets, prepared=tables))
         with th.no_grad():
             joined = [
