@@ -137,3 +137,20 @@ def test_the_spsa_perturbation_is_the_one_formula():
         SPSAPerturbation(d, 0.0)
     with pytest.raises(ValueError, match="at least one direction"):
         SPSAPerturbation.draw(w, 0.1, 0)
+
+
+def test_joint_forward_equals_separate_calls_and_refuses_other_circuits():
+    from sb3_bcqq.quantum.vqc import joint_forward
+
+    th.manual_seed(0)
+    a, b = VQC(n_qubits=4, n_layers=2), VQC(n_qubits=4, n_layers=2)  # equal circuits, distinct objects
+    x = th.randn(6, 4)
+    for _ in range(2):  # the second call finds the circuits known to be equal
+        joint = joint_forward([a, b], x)
+        assert th.allclose(joint[0], a(x), atol=1e-6) and th.allclose(joint[1], b(x), atol=1e-6)
+    other = VQC(n_qubits=4, n_layers=3)
+    with pytest.raises(ValueError, match="one circuit"):
+        joint_forward([a, other], x)
+    a.circuit = other.circuit  # a circuit swapped in later is compared again
+    with pytest.raises(ValueError, match="one circuit"):
+        joint_forward([a, b], x)

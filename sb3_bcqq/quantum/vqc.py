@@ -252,8 +252,22 @@ def joint_forward_with_next(
 def _check_joint(vqcs: list[VQC]) -> None:
     first = vqcs[0]
     for vqc in vqcs:
-        if vqc.circuit != first.circuit or not vqc.exact_backprop:
+        if not vqc.exact_backprop or not _same_circuit(first, vqc):
             raise ValueError("joint_forward needs VQCs of one circuit, all with exact backprop gradients")
+
+
+def _same_circuit(a: VQC, b: VQC) -> bool:
+    """``a.circuit == b.circuit``, remembered on ``a`` for the circuit objects found equal (circuits are frozen: a
+    training step's check then costs no gate-by-gate comparison)."""
+    if a.circuit is b.circuit:
+        return True
+    known = a.__dict__.setdefault("_equal_circuits", [])
+    if any(x is a.circuit and y is b.circuit for x, y in known):
+        return True
+    if a.circuit != b.circuit:
+        return False
+    known.append((a.circuit, b.circuit))
+    return True
 
 
 def _scaled(vqcs: list[VQC], raw: th.Tensor) -> list[th.Tensor]:
