@@ -6,10 +6,13 @@ at batch 32 and 1024, one thread: our kernel (the path it chooses, and both path
 
     python scripts/bench_simulator.py [--qubits 4 6 8 10 12] [--repeats 200] [--no-qiskit] [--no-lightning]
 
-Every figure comes from one run: compare the ratios. Each is the median of trials (5 for ours, 3 for PennyLane), each
-trial the mean over its repeats. Every peer runs the same circuit on the same weights and inputs as ours; the largest
-difference of its values from ours is printed. ``--profile`` adds, per size, the torch ops of one call of ours and the
-share of their time in matrix products (what limits it: dispatch, or arithmetic).
+Every figure comes from one run: compare the ratios. Ours and PennyLane default.qubit (the goal's ratio) are timed in
+alternating rounds (5 at the small sizes, 3 or 1 at the large), so that both see the same load on a shared machine:
+the table gives the median time of each and the median of the rounds' ratios. The other figures are medians of
+trials (5 for ours, 3 for the peers), each trial the mean over its repeats. Every peer runs the same circuit on the
+same weights and inputs as ours; the largest difference of its values from ours is printed. ``--profile`` adds, per
+size, the torch ops of one call of ours and the share of their time in matrix products (what limits it: dispatch, or
+arithmetic).
 """
 
 from __future__ import annotations
@@ -35,6 +38,19 @@ def timeit(fn, repeats: int, trials: int = 5, warmup: int | None = None) -> floa
             fn()
         means.append((time.perf_counter() - start) / repeats * 1e3)
     return statistics.median(means)
+
+
+def interleaved(ours_fn, ours_repeats: int, peer_fn, peer_repeats: int, rounds: int) -> tuple[float, float, float]:
+    """``(ours, peer, ratio)``: the medians of both times (ms) and of the per-round ratio peer / ours, over ``rounds``
+    rounds that each time ``ours_repeats`` calls of ours, then ``peer_repeats`` calls of the peer, so that both see the
+    same load on a shared machine. Each side's timing in a round follows warm-up calls of its own (a tenth of its
+    repeats, at least one), so that neither is timed on the caches and allocator state the other left behind."""
+    ours_times, peer_times = [], []
+    for _ in range(rounds):
+        ours_times.append(timeit(ours_fn, ours_repeats, trials=1, warmup=max(1, ours_repeats // 10)))
+        peer_times.append(timeit(peer_fn, peer_repeats, trials=1, warmup=max(1, peer_repeats // 10)))
+    ratios = [b / a for a, b in zip(ours_times, peer_times, strict=True)]
+    return statistics.median(ours_times), statistics.median(peer_times), statistics.median(ratios)
 
 
 def ours(vqc: VQC, x: th.Tensor):
@@ -156,13 +172,14 @@ def main() -> None:
         repeats = max(3, args.repeats // scale)
         for batch in args.batches:
             x = th.randn(batch, n)
-            t_ours = timeit(ours(vqc, x), max(3, repeats // (8 if batch > 32 else 1)))
+            our_repeats = max(3, repeats // (8 if batch > 32 else 1))
+            t_ours = timeit(ours(vqc, x), our_repeats)
             t_other = None if other is None else timeit(ours(other, x), max(3, repeats // (8 if batch > 32 else 1)))
             t_mlp = timeit(ours(mlp, th.randn(batch, 4)), 200) if n == args.qubits[0] else None
             with th.no_grad():
                 reference = vqc.double().expectations(x.double())
                 vqc.float()
-            peers = []
+            peers, ratio_value = [], None
             for name, method in (("default.qubit", "backprop"), ("lightning.qubit", "adjoint")):
                 if name == "lightning.qubit" and (args.no_lightning or (batch > 32 and n > 8)):
                     peers.append(None)
@@ -170,7 +187,12 @@ def main() -> None:
                 peer = pennylane_peer(vqc, x, name, method)
                 cost = 2 ** max(0, n - 6) * (batch / 32)
                 reps = 3 if name == "default.qubit" and cost <= 4 else 1
-                peers.append(None if peer is None else timeit(peer[0], reps, trials=3 if cost <= 16 else 1, warmup=1))
+                if peer is not None and name == "default.qubit":  # the goal's ratio: in alternating rounds
+                    rounds = 5 if cost <= 4 else 3 if cost <= 16 else 1
+                    t_ours, t_peer, ratio_value = interleaved(ours(vqc, x), our_repeats, peer[0], reps, rounds)
+                    peers.append(t_peer)
+                else:
+                    peers.append(None if peer is None else timeit(peer[0], reps, trials=3 if cost <= 16 else 1, warmup=1))
                 if peer is not None:
                     agreement.append(
                         (f"PennyLane {name}, {n} qubits, batch {batch}", float((peer[1] - reference).abs().max()))
@@ -185,7 +207,7 @@ def main() -> None:
             def fmt(t):
                 return "-" if t is None else f"{t:.3f}" if t < 10 else f"{t:,.1f}"
 
-            ratio = "-" if peers[0] is None else f"{peers[0] / t_ours:.0f}x"
+            ratio = "-" if ratio_value is None else f"{ratio_value:.0f}x"
             print(
                 f"{n:6d} {batch:6d} {path:>12s} {fmt(t_ours):>10s} {fmt(t_other):>11s} {fmt(t_mlp):>8s} {fmt(peers[0]):>11s} "
                 f"{fmt(peers[1]):>13s} {fmt(peers[2]):>10s} {ratio:>17s}",

@@ -4,10 +4,13 @@
 
 One thread, batch 32, a CartPole-v1 random buffer of 10,000 transitions (MlpPolicy 256x256, VQCPolicy with each
 gradient method), and a VQCPolicy on LunarLander's shape (8 features, 4 actions: 8 qubits, the statevector path) on a
-random buffer of that shape. d3rlpy pins an old gymnasium, so it lives in a virtual environment of its own: pass its
-Python and the same run measures it (``scripts/_d3rlpy_step.py``), in ``--rounds`` blocks that alternate with blocks
-of the MlpPolicy step, so that both see the same machine; the table gives the medians and the line below it the ratio
-of every round. Every figure comes from one run: compare the ratios.
+random buffer of that shape. The steps whose ratios are goals (MlpPolicy, VQCPolicy 4/2, SPSA, VQCPolicy 8/4) run in
+``--rounds`` rounds of alternating blocks, so that every ratio comes from blocks that saw the same load on a shared
+machine: the table gives their medians, the lines below it the ratios of every round. d3rlpy pins an old gymnasium, so
+it lives in a virtual environment of its own: pass its Python and the same run measures it
+(``scripts/_d3rlpy_step.py``) in blocks that alternate with blocks of an MlpPolicy step of its own, with the ratio of
+every pair printed (its table column compares it with the other MlpPolicy median). Every figure comes from one run:
+compare the ratios.
 """
 
 from __future__ import annotations
@@ -77,6 +80,16 @@ def interleaved_with_d3rlpy(python: Path, buffer, steps: int, rounds: int) -> tu
         peer.wait()
 
 
+def alternating(models: dict[str, tuple[BCQQ, int]], rounds: int) -> dict[str, list[float]]:
+    """Steps per second of every model (with its block length in steps) in ``rounds`` rounds of one block each, so
+    that the ratios between them come from blocks that saw the same load."""
+    rates: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(rounds):
+        for name, (model, steps) in models.items():
+            rates[name].append(rate(model, steps))
+    return rates
+
+
 def lunar_lander_shaped(n: int = 10_000):
     rng = np.random.default_rng(0)
     obs = rng.normal(size=(n, 8)).astype(np.float32)
@@ -94,7 +107,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=3000)
     parser.add_argument("--d3rlpy-python", type=Path, default=None, help="the Python of a venv with d3rlpy installed")
-    parser.add_argument("--rounds", type=int, default=5, help="alternating blocks of the MlpPolicy and d3rlpy steps")
+    parser.add_argument("--rounds", type=int, default=5, help="rounds of alternating blocks (and of the d3rlpy pairing)")
     args = parser.parse_args()
     th.set_num_threads(1)
     buffer = collect_transitions("CartPole-v1", 10_000, seed=0)
@@ -103,13 +116,22 @@ def main() -> None:
     paired = None
     if args.d3rlpy_python is not None:
         paired = interleaved_with_d3rlpy(args.d3rlpy_python, buffer, max(n // 3, 200), args.rounds)
+    spsa = dict(vqc_kwargs=dict(gradient_method="spsa"), optimizer_kwargs=dict(amsgrad=True))
+    # the steps whose ratios are goals, in alternating blocks
+    blocks = alternating(
+        {
+            "mlp": (make_model(buffer, "MlpPolicy", {}, 1e-3), max(n // 3, 200)),
+            "vqc": (make_model(buffer, "VQCPolicy", {}, 1e-2), max(n // 3, 200)),
+            "spsa": (make_model(buffer, "VQCPolicy", spsa, 1e-2), max(n // 10, 100)),
+            "lunar": (make_model(lunar, "VQCPolicy", {}, 1e-3), max(n // 15, 100)),
+        },
+        args.rounds,
+    )
+    median = {name: float(np.median(values)) for name, values in blocks.items()}
     rows = [
-        (
-            "MlpPolicy 256x256 (Adam)",
-            float(np.median(paired[0])) if paired else steps_per_second(buffer, n, "MlpPolicy", {}, 1e-3),
-        ),
+        ("MlpPolicy 256x256 (Adam)", median["mlp"]),
         ("  the same, fast_paths=False", steps_per_second(buffer, n, "MlpPolicy", {}, 1e-3, fast_paths=False)),
-        ("VQCPolicy backprop (Adam), CartPole 4/2", steps_per_second(buffer, n, "VQCPolicy", {}, 1e-2)),
+        ("VQCPolicy backprop (Adam), CartPole 4/2", median["vqc"]),
         ("  the same, fast_paths=False", steps_per_second(buffer, n, "VQCPolicy", {}, 1e-2, fast_paths=False)),
         (
             "VQCPolicy parameter-shift",
@@ -117,17 +139,8 @@ def main() -> None:
                 buffer, max(n // 10, 100), "VQCPolicy", dict(vqc_kwargs=dict(gradient_method="parameter-shift")), 1e-2
             ),
         ),
-        (
-            "VQCPolicy SPSA K=32 (AMSGrad)",
-            steps_per_second(
-                buffer,
-                max(n // 3, 100),
-                "VQCPolicy",
-                dict(vqc_kwargs=dict(gradient_method="spsa"), optimizer_kwargs=dict(amsgrad=True)),
-                1e-2,
-            ),
-        ),
-        ("VQCPolicy backprop (Adam), LunarLander's 8/4", steps_per_second(lunar, max(n // 5, 200), "VQCPolicy", {}, 1e-3)),
+        ("VQCPolicy SPSA K=32 (AMSGrad)", median["spsa"]),
+        ("VQCPolicy backprop (Adam), LunarLander's 8/4", median["lunar"]),
     ]
     if paired is not None:
         rows.append(("d3rlpy DiscreteBCQ 256x256", float(np.median(paired[1]))))
@@ -136,9 +149,17 @@ def main() -> None:
     print("| agent | steps/s | ms/step | cost vs MlpPolicy | cost vs VQCPolicy 4/2 |\n|---|---|---|---|---|")
     for name, value in rows:
         print(f"| {name.strip()} | {value:.0f} | {1000 / value:.2f} | {mlp / value:.2f}x | {vqc / value:.2f}x |")
+    print(f"\nStep cost ratios in each of {args.rounds} rounds of alternating blocks:")
+    for label, slow, fast in (
+        ("VQCPolicy 4/2 / MlpPolicy", "vqc", "mlp"),
+        ("SPSA / MlpPolicy", "spsa", "mlp"),
+        ("VQCPolicy 8/4 / 4/2", "lunar", "vqc"),
+    ):
+        ratios = ", ".join(f"{a / b:.2f}x" for a, b in zip(blocks[fast], blocks[slow], strict=True))
+        print(f"  {label}: {ratios} (median {float(np.median(np.divide(blocks[fast], blocks[slow]))):.2f}x)")
     if paired is not None:
         ratios = ", ".join(f"{a / b:.2f}x" for a, b in zip(*paired, strict=True))
-        print(f"\nMlpPolicy / d3rlpy steps per second in each of {args.rounds} alternating blocks: {ratios}")
+        print(f"  MlpPolicy / d3rlpy steps per second (blocks alternating with d3rlpy's): {ratios}")
 
 
 if __name__ == "__main__":
