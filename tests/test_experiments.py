@@ -190,8 +190,11 @@ def test_the_shipped_specs_load_and_expand():
     trials = noisy.trials()
     vqc = {(t.dataset["size"], t.dataset["seed"], t.seed) for t in trials if t.agent == "vqc"}
     assert len(vqc) == 3 * 10 * 3  # three sizes, 10 datasets, 3 seeds
-    tuning = {t.dataset["seed"] for t in load_spec("noisy-expert-tuning").trials()}
-    assert not tuning & {t.dataset["seed"] for t in trials}  # settings chosen on other datasets than reported on
+    reported = {t.dataset["seed"] for t in trials}
+    tuning_specs = [name for name in names if name.startswith("noisy-expert-tuning")]
+    assert len(tuning_specs) >= 3
+    for name in tuning_specs:  # settings chosen on other datasets than reported on
+        assert not {t.dataset["seed"] for t in load_spec(name).trials()} & reported, name
     table = load_spec("random-buffers").trials()
     assert {
         (t.dataset["size"], len({u.dataset["seed"] for u in table if u.dataset["size"] == t.dataset["size"]})) for t in table
