@@ -173,7 +173,6 @@ def main() -> None:
         for batch in args.batches:
             x = th.randn(batch, n)
             our_repeats = max(3, repeats // (8 if batch > 32 else 1))
-            t_ours = timeit(ours(vqc, x), our_repeats)
             t_other = None if other is None else timeit(ours(other, x), max(3, repeats // (8 if batch > 32 else 1)))
             t_mlp = timeit(ours(mlp, th.randn(batch, 4)), 200) if n == args.qubits[0] else None
             with th.no_grad():
@@ -197,6 +196,8 @@ def main() -> None:
                     agreement.append(
                         (f"PennyLane {name}, {n} qubits, batch {batch}", float((peer[1] - reference).abs().max()))
                     )
+            if ratio_value is None:  # no default.qubit to alternate with
+                t_ours = timeit(ours(vqc, x), our_repeats)
             peer = None if args.no_qiskit or batch != 32 or n != 4 else qiskit_peer(vqc, x)
             peers.append(None if peer is None else timeit(peer[0], 1, trials=1, warmup=1))
             if peer is not None:
