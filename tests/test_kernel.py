@@ -323,6 +323,26 @@ def test_a_training_steps_two_evaluations_equal_separate_calls(path):
     assert next_values.shape == (3, 3, len(circuit.observables)) and not next_values.requires_grad
 
 
+@pytest.mark.parametrize("circuit", [build_circuit(8, 3, 4, "cyclic"), build_circuit(1, 1, 1, "cyclic")])
+def test_no_gradient_results_are_not_changed_by_later_calls(circuit):
+    """The statevector path reuses the memory of a no-gradient call's factors: a state, probabilities or values it
+    returned stay as they were after later calls on other inputs and weights, and equal those of a call with gradient
+    (one stage and one qubit group included, where the first stage's state is a view of its factors)."""
+    kernel = CircuitKernel(circuit, "statevector")
+    gen = th.Generator().manual_seed(3)
+    w, x = th.rand(circuit.n_weights, dtype=th.float64, generator=gen) * 6, th.rand(4, circuit.n_features, dtype=th.float64)
+    psi, probs = kernel.statevector(x, w), kernel.probabilities(x, w)
+    with th.no_grad():
+        values = kernel.expectations(x, w)
+    kept = [t.clone() for t in (psi, probs, values)]
+    for _ in range(2):
+        kernel.statevector(th.rand(4, circuit.n_features, dtype=th.float64), th.rand(circuit.n_weights, dtype=th.float64))
+        kernel.probabilities(th.rand(4, circuit.n_features, dtype=th.float64), th.rand(circuit.n_weights, dtype=th.float64))
+    for now, before in zip((psi, probs, values), kept, strict=True):
+        assert th.equal(now, before)
+    th.testing.assert_close(values, kernel.expectations(x, w.clone().requires_grad_()).detach(), rtol=0, atol=1e-12)
+
+
 @pytest.mark.parametrize("path", PATHS)
 def test_single_set_weights_keep_their_shape(path):
     """One parameter set in any shape (a VQC's ``(L, n, 2)``): the same values and gradient as the flat weights, the

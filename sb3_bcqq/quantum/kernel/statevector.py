@@ -24,13 +24,16 @@ The evolution through the stages has a hand-written backward (:class:`_Evolution
 states, runs on the conjugated state gradient, so that no product needs a conjugate, and writes the factors'
 gradients into one stack per size class); the rest comes from autograd. The weights the
 readout cannot depend on get an exact zero gradient. Parameter sets ``(P, n_weights)`` run together like the batch,
-forward and backward; under ``torch.func`` transforms the evolution falls back to plain ops, which compose.
+forward and backward; under ``torch.func`` transforms the evolution falls back to plain ops, which compose. Without
+gradient the factors do not outlive the call, so their memory (the call's largest temporary) is reused from call to
+call, one buffer per thread.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+import threading
 from dataclasses import dataclass
 from typing import cast
 
@@ -229,6 +232,7 @@ class StatevectorPath:
         self._program = self._compile(compile_stages(circuit.gates, self.n_qubits))
         self._segment_programs: list | None = None  # per plan segment, for the density-matrix kernel (made on demand)
         self._runtimes: dict = {}
+        self._workspaces: dict = {}  # per thread and dtype: the reused output of a no-gradient call's factor products
 
     # ------------------------------------------------------------------ compilation (numpy, once)
     @staticmethod
@@ -443,17 +447,39 @@ class StatevectorPath:
             tables.append(table.permute(1, 2, 0, 3).reshape(s_count * count, 2**size, p * 2 * dd))
         return tables
 
-    def _factors(self, rt: dict, angles: th.Tensor, tables: list[th.Tensor]) -> list[th.Tensor]:
+    def _factors(self, rt: dict, angles: th.Tensor, tables: list[th.Tensor], reuse: bool = False) -> list[th.Tensor]:
         """The Kronecker factors of every stage and group, per group size class ``(S |J|, B P, d, d)`` (rows ordered
         input-major), from the weight side's tables and the input angles: one ``addmm`` + ``cos``, the products of
-        ``cos`` and ``sin`` from one small product with the fitted map, and one batched product per size class."""
-        batch, out = angles.shape[0], []
-        for c, table in zip(rt["size_classes"], tables, strict=True):
+        ``cos`` and ``sin`` from one small product with the fitted map, and one batched product per size class.
+        ``reuse`` (a no-gradient call whose factors do not outlive it): the products are written into this thread's
+        workspace (:meth:`_workspace`) instead of fresh memory."""
+        batch, out, offset = angles.shape[0], [], 0
+        shapes = [(table.shape[0], batch, table.shape[-1]) for table in tables]
+        space = self._workspace(sum(math.prod(s) for s in shapes), tables[0]) if reuse else None
+        for c, table, shape in zip(rt["size_classes"], tables, shapes, strict=True):
             entries, d = table.shape[0], 2 ** c["size"]
             feats = th.cos(th.addmm(c["enc_offset"], angles, c["enc_map"]))
             products = (feats.view(batch * entries, d) @ c["to_products"]).view(batch, entries, d).transpose(0, 1)
-            out.append(th.view_as_complex(th.bmm(products, table).view(entries, -1, d * d, 2)).view(entries, -1, d, d))
+            if space is None:
+                raw = th.bmm(products, table)
+            else:
+                raw = th.bmm(products, table, out=space[offset : offset + math.prod(shape)].view(shape))
+                offset += math.prod(shape)
+            out.append(th.view_as_complex(raw.view(entries, -1, d * d, 2)).view(entries, -1, d, d))
         return out
+
+    def _workspace(self, numel: int, like: th.Tensor) -> th.Tensor:
+        """This thread's reusable buffer of at least ``numel`` entries of ``like``'s dtype and device (grown when too
+        small). The factors of a training step's no-gradient call are its largest temporary (megabytes from 8 qubits
+        on); freshly allocated, glibc serves such a block from pages it faults in anew at every call, which made that
+        call's products several times slower than on memory in use."""
+        key = (threading.get_ident(), like.dtype, like.device)
+        space = self._workspaces.get(key)
+        if space is None or space.numel() < numel:
+            if len(self._workspaces) >= 16:  # threads come and go: keep a bounded number of buffers
+                self._workspaces.clear()
+            space = self._workspaces[key] = th.empty(numel, dtype=like.dtype, device=like.device)
+        return space
 
     @staticmethod
     def _per_stage(rt: dict, factors: list[th.Tensor]) -> list[list[th.Tensor]]:
@@ -495,7 +521,9 @@ class StatevectorPath:
         sets, lead = self._sets(weights, single_set)
         rt = self._runtime(self._program, weights.dtype, weights.device)
         tables = prepared if prepared is not None else self._tables(rt, sets)
-        psi = self._evolve(rt, self._factors(rt, angles, tables))
+        # without gradient (and outside torch.func) the factors live only inside this call: their memory is reused
+        reuse = not th.is_grad_enabled() and not th._C._are_functorch_transforms_active()
+        psi = self._evolve(rt, self._factors(rt, angles, tables, reuse=reuse))
         batch, p = angles.shape[0], sets.shape[0]
         if p > 1:
             psi = psi.view(batch, p, self.dim).transpose(0, 1)
@@ -624,6 +652,8 @@ def _evolve_plain(per_stage: list[list[th.Tensor]], perms: list, signs: list) ->
     """The evolution of :class:`_Evolution` in plain differentiable ops (used under ``torch.func`` transforms and
     without gradient)."""
     psi = _first_stage_state([f[..., 0] for f in per_stage[0]])
+    if len(per_stage[0]) == 1:  # a view of the factors, which may be reused after the call: the state gets its own
+        psi = psi.clone()
     for s, factors in enumerate(per_stage):
         if s > 0:
             psi = apply_factors(psi, factors)
