@@ -471,8 +471,7 @@ class StatevectorPath:
     def _workspace(self, numel: int, like: th.Tensor) -> th.Tensor:
         """This thread's reusable buffer of at least ``numel`` entries of ``like``'s dtype and device (grown when too
         small). The factors of a training step's no-gradient call are its largest temporary (megabytes from 8 qubits
-        on); freshly allocated, glibc serves such a block from pages it faults in anew at every call, which made that
-        call's products several times slower than on memory in use."""
+        on); allocated afresh at every call, glibc may serve such a block from pages it faults in anew each time."""
         key = (threading.get_ident(), like.dtype, like.device)
         space = self._workspaces.get(key)
         if space is None or space.numel() < numel:
