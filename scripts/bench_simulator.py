@@ -173,7 +173,7 @@ def main() -> None:
         for batch in args.batches:
             x = th.randn(batch, n)
             our_repeats = max(3, repeats // (8 if batch > 32 else 1))
-            t_other = None if other is None else timeit(ours(other, x), max(3, repeats // (8 if batch > 32 else 1)))
+            t_other = None if other is None else timeit(ours(other, x), our_repeats)
             t_mlp = timeit(ours(mlp, th.randn(batch, 4)), 200) if n == args.qubits[0] else None
             with th.no_grad():
                 reference = vqc.double().expectations(x.double())
