@@ -1,11 +1,13 @@
 """The experiment engine's overhead: the same trials on Ray Tune (``sb3-bcqq experiment run``) and in a plain
 ``multiprocessing`` pool, same number of workers, in one run.
 
-    python scripts/bench_engine.py [--trials 8] [--steps 5000] [--workers 2] [--out /tmp/bench_engine]
+    python scripts/bench_engine.py [--trials 8] [--steps 5000] [--workers 2] [--rounds 3] [--out /tmp/bench_engine]
 
 The trials: the quantum agent on noisy-expert CartPole data (50 transitions), evaluated every 1,000 steps on 10
-episodes; ``--trials`` of them (datasets x seeds). Both runs write every checkpoint and row, so they do the same work;
-the wall times include starting the workers (and Ray). Prints both times and their ratio.
+episodes; ``--trials`` of them (datasets x seeds). Both runs write every checkpoint and row, so they do the same work.
+Each side runs in a fresh interpreter, and its wall time includes importing Ray and starting it (or starting the
+pool's workers). Each round runs the pool, then Ray, so that a change in the machine's load moves both sides of a
+round alike; prints every round's times and ratio, and the median ratio.
 """
 
 from __future__ import annotations
@@ -13,11 +15,24 @@ from __future__ import annotations
 import argparse
 import pathlib
 import shutil
+import statistics
+import subprocess
+import sys
 import time
 
 import yaml
 
-from sb3_bcqq.experiments.runner import run_experiment, run_in_process_pool
+
+def _run_side(side: str, spec: pathlib.Path, out: pathlib.Path, workers: int) -> None:
+    """One side in this interpreter; prints its wall time (Ray not yet imported)."""
+    from sb3_bcqq.experiments.runner import run_experiment, run_in_process_pool
+
+    start = time.perf_counter()
+    if side == "ray":
+        run_experiment(spec, out, workers=workers, verbose=0, report=False)
+    else:
+        run_in_process_pool(spec, out, workers=workers)
+    print(f"wall_s={time.perf_counter() - start:.3f}", flush=True)
 
 
 def main() -> None:
@@ -25,8 +40,13 @@ def main() -> None:
     parser.add_argument("--trials", type=int, default=8)
     parser.add_argument("--steps", type=int, default=5000)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("/tmp/bench_engine"))
+    parser.add_argument("--side", choices=["pool", "ray"], help=argparse.SUPPRESS)  # one side, in a child process
     args = parser.parse_args()
+    if args.side is not None:
+        _run_side(args.side, args.out / "spec.yml", args.out / args.side, args.workers)
+        return
     seeds = list(range(args.trials // 2)) if args.trials % 2 == 0 else list(range(args.trials))
     datasets = [0, 1] if args.trials % 2 == 0 else [0]
     spec = dict(
@@ -40,29 +60,32 @@ def main() -> None:
     )
     shutil.rmtree(args.out, ignore_errors=True)
     args.out.mkdir(parents=True)
-    path = args.out / "spec.yml"
-    path.write_text(yaml.safe_dump(spec))
+    (args.out / "spec.yml").write_text(yaml.safe_dump(spec))
     # the datasets once, outside both timings (both runs read the same cache)
     from sb3_bcqq.experiments.datasets import load_dataset
 
     for d in datasets:
         load_dataset(dict(kind="noisy_expert", size=50, epsilon=0.1, seed=d), "CartPole-v1", args.out / "cache")
-    times = {}
-    for name in ("pool", "ray"):
-        out = args.out / name
-        out.mkdir()
-        shutil.copytree(args.out / "cache", out / "datasets")
-        start = time.perf_counter()
-        if name == "ray":
-            summary = run_experiment(path, out, workers=args.workers, verbose=0, report=False)
-        else:
-            summary = run_in_process_pool(path, out, workers=args.workers)
-        times[name] = time.perf_counter() - start
+    ratios = []
+    for r in range(args.rounds):
+        times = {}
+        for side in ("pool", "ray"):
+            out = args.out / side
+            shutil.rmtree(out, ignore_errors=True)
+            shutil.copytree(args.out / "cache", out / "datasets")
+            command = [sys.executable, __file__, "--side", side, "--out", str(args.out), "--workers", str(args.workers)]
+            result = subprocess.run(command, capture_output=True, text=True, check=False)
+            lines = [line for line in result.stdout.splitlines() if line.startswith("wall_s=")]
+            if result.returncode != 0 or not lines:
+                sys.exit(f"the {side} run failed:\n{result.stderr[-4000:]}")
+            times[side] = float(lines[-1].split("=")[1])
+        ratios.append(times["ray"] / times["pool"])
         print(
-            f"{name:5s}: {summary.trials} trials of {args.steps} steps on {args.workers} workers in {times[name]:.1f} s",
+            f"round {r + 1}: {len(seeds) * len(datasets)} trials of {args.steps} steps on {args.workers} workers: "
+            f"pool {times['pool']:.1f} s, Ray Tune {times['ray']:.1f} s, ratio {ratios[-1]:.3f}x",
             flush=True,
         )
-    print(f"Ray Tune / process pool: {times['ray'] / times['pool']:.3f}x")
+    print(f"Ray Tune / process pool, median of {args.rounds} rounds: {statistics.median(ratios):.3f}x")
 
 
 if __name__ == "__main__":

@@ -258,6 +258,31 @@ def test_joining_a_ray_cluster_by_address(tmp_path):
         head.wait()
 
 
+def test_a_local_ray_is_stopped_monitor_first_and_a_joined_cluster_is_left_alone():
+    from types import SimpleNamespace
+
+    import ray._private.node
+
+    from sb3_bcqq.experiments.runner import _shutdown
+
+    calls = []
+    node = SimpleNamespace(kill_monitor=lambda check_alive: calls.append(f"kill_monitor(check_alive={check_alive})"))
+    fake = SimpleNamespace(
+        _private=SimpleNamespace(worker=SimpleNamespace(_global_node=node)), shutdown=lambda: calls.append("shutdown")
+    )
+    _shutdown(fake, local=True)
+    assert calls == ["kill_monitor(check_alive=False)", "shutdown"]
+    calls.clear()
+    _shutdown(fake, local=False)  # a cluster joined by address keeps its monitor
+    assert calls == ["shutdown"]
+    calls.clear()
+    fake._private.worker._global_node = None  # a Ray without a local node still shuts down
+    _shutdown(fake, local=True)
+    assert calls == ["shutdown"]
+    # the installed Ray has the node method this relies on, and the module attribute that holds the node
+    assert callable(ray._private.node.Node.kill_monitor) and hasattr(ray._private.worker, "_global_node")
+
+
 def test_confidence_intervals_do_not_depend_on_numpy_global_state():
     import numpy as np
     from rliable import metrics

@@ -21,6 +21,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any
 
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.experiments.spec import ExperimentSpec, Trial, load_spec
@@ -110,6 +111,20 @@ def _record_failures(out: pathlib.Path, failed: dict[str, str]) -> None:
             writer.writerow([key, error])
 
 
+def _shutdown(ray: Any, local: bool) -> None:
+    """Stop the Ray this run started.
+
+    On a local Ray the autoscaler monitor is stopped first: ``ray.shutdown`` stops the GCS before it, and the monitor
+    then waits on the GCS until Ray kills it after a one-second grace. A local Ray has nothing to autoscale.
+    """
+    if local:
+        node = getattr(ray._private.worker, "_global_node", None)  # the local node's process table
+        kill_monitor = getattr(node, "kill_monitor", None)
+        if kill_monitor is not None:
+            kill_monitor(check_alive=False)
+    ray.shutdown()
+
+
 def run_experiment(
     spec_path: str | pathlib.Path,
     out: str | pathlib.Path,
@@ -183,7 +198,7 @@ def run_experiment(
                 tuner.fit()
         finally:
             if started:
-                ray.shutdown()
+                _shutdown(ray, local=address is None)
     for t in pending:
         if is_complete(out, t):
             summary.completed.append(t.key)
