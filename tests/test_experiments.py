@@ -279,6 +279,17 @@ def test_a_local_ray_is_stopped_monitor_first_and_a_joined_cluster_is_left_alone
     fake._private.worker._global_node = None  # a Ray without a local node still shuts down
     _shutdown(fake, local=True)
     assert calls == ["shutdown"]
+    calls.clear()
+
+    def refuse(check_alive):
+        raise RuntimeError("no such process")
+
+    fake._private.worker._global_node = SimpleNamespace(kill_monitor=refuse)  # so does one whose monitor cannot be stopped
+    _shutdown(fake, local=True)
+    assert calls == ["shutdown"]
+    del fake._private.worker  # and one without that module
+    _shutdown(fake, local=True)
+    assert calls == ["shutdown", "shutdown"]
     # the installed Ray has the node method this relies on, and the module attribute that holds the node
     assert callable(ray._private.node.Node.kill_monitor) and hasattr(ray._private.worker, "_global_node")
 

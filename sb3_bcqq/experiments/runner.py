@@ -117,11 +117,14 @@ def _shutdown(ray: Any, local: bool) -> None:
     On a local Ray the autoscaler monitor is stopped first: ``ray.shutdown`` stops the GCS before it, and the monitor
     then waits on the GCS until Ray kills it after a one-second grace. A local Ray has nothing to autoscale.
     """
-    if local:
-        node = getattr(ray._private.worker, "_global_node", None)  # the local node's process table
-        kill_monitor = getattr(node, "kill_monitor", None)
+    if local:  # through Ray's internal node object, where this Ray has one
+        worker = getattr(getattr(ray, "_private", None), "worker", None)
+        kill_monitor = getattr(getattr(worker, "_global_node", None), "kill_monitor", None)
         if kill_monitor is not None:
-            kill_monitor(check_alive=False)
+            try:
+                kill_monitor(check_alive=False)
+            except Exception as error:  # a shortcut only: ray.shutdown stops the monitor as well
+                logging.getLogger(__name__).debug("Ray's monitor was not stopped first: %s", error)
     ray.shutdown()
 
 
