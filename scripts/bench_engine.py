@@ -6,8 +6,8 @@
 The trials: the quantum agent on noisy-expert CartPole data (50 transitions), evaluated every 1,000 steps on 10
 episodes; ``--trials`` of them (datasets x seeds). Both runs write every checkpoint and row, so they do the same work.
 Each side runs in a fresh interpreter, and its wall time includes importing Ray and starting it (or starting the
-pool's workers). Each round runs the pool, then Ray, so that a change in the machine's load moves both sides of a
-round alike; prints every round's times and ratio, and the median ratio.
+pool's workers). The rounds alternate the order (pool then Ray, Ray then pool, ...), so that a drift in the machine's
+load moves both sides alike; prints every round's times and ratio, and the median ratio.
 """
 
 from __future__ import annotations
@@ -69,7 +69,7 @@ def main() -> None:
     ratios = []
     for r in range(args.rounds):
         times = {}
-        for side in ("pool", "ray"):
+        for side in ("pool", "ray") if r % 2 == 0 else ("ray", "pool"):  # ABBA: a drift in load moves both sides
             out = args.out / side
             shutil.rmtree(out, ignore_errors=True)
             shutil.copytree(args.out / "cache", out / "datasets")
