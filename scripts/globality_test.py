@@ -7,14 +7,17 @@ Reads every complete trial of an experiment run (``sb3-bcqq experiment run``): i
 early stop or at the end of its budget. Plays one episode per model and episode seed (``--episode-seeds``, default
 0), and writes ``globality.csv``, ``globality.md`` (per agent and dataset size: returns over the runs, how many
 reached the cap) and, with matplotlib, ``globality.png`` (return per run, log scale, the paper's figure). Results
-already in the CSV are skipped.
+already in the CSV are skipped, so an interrupted run continues where it stopped; ``--workers N`` plays N episodes
+at a time (one process and one torch thread each).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -35,13 +38,37 @@ def trained_models(experiment: Path) -> list[tuple[dict, Path]]:
     return out
 
 
+def play(job: tuple[dict, Path, int, float]) -> dict:
+    """One episode of one model with the time limit lifted: the CSV row."""
+    trial, path, seed, cap = job
+    th.set_num_threads(1)
+    model = BCQQ.load(path, device="cpu")
+    start = time.perf_counter()
+    total, steps, fell = run_until_failure(model, "CartPole-v1", seed=seed, max_return=cap)
+    return dict(
+        trial=trial["key"],
+        agent=trial["agent"],
+        dataset_size=trial["dataset"].get("size"),
+        dataset_seed=trial["dataset"]["seed"],
+        seed=trial["seed"],
+        episode_seed=seed,
+        episode_return=total,
+        steps=steps,
+        pole_fell=fell,
+        wall_s=round(time.perf_counter() - start, 2),
+    )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--experiment", type=Path, required=True, help="the folder of an experiment run")
     parser.add_argument("--out", type=Path, default=Path("results/globality"))
     parser.add_argument("--cap", type=float, default=100_000)
     parser.add_argument("--episode-seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--workers", type=int, default=1, help="episodes at a time, one process each")
     args = parser.parse_args()
+    if args.workers < 1:
+        parser.error(f"--workers takes a whole number of at least 1, got {args.workers}")
     th.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "globality.csv"
@@ -49,28 +76,27 @@ def main() -> None:
     models = trained_models(args.experiment)
     if not models:
         raise SystemExit(f"No complete trial in {args.experiment}: run `sb3-bcqq experiment run` first")
-    for trial, path in models:
-        for seed in args.episode_seeds:
-            if (trial["key"], seed) in done:
-                continue
-            model = BCQQ.load(path, device="cpu")
-            start = time.perf_counter()
-            total, steps, fell = run_until_failure(model, "CartPole-v1", seed=seed, max_return=args.cap)
-            row = dict(
-                trial=trial["key"],
-                agent=trial["agent"],
-                dataset_size=trial["dataset"].get("size"),
-                dataset_seed=trial["dataset"]["seed"],
-                seed=trial["seed"],
-                episode_seed=seed,
-                episode_return=total,
-                steps=steps,
-                pole_fell=fell,
-                wall_s=round(time.perf_counter() - start, 2),
-            )
+    jobs = [
+        (trial, path, seed, args.cap)
+        for trial, path in models
+        for seed in args.episode_seeds
+        if (trial["key"], seed) not in done
+    ]
+
+    def record(results: Iterable[dict]) -> None:
+        for row in results:  # each row written as it comes: an interrupted run loses none
             append_rows(csv_path, [row])
-            print(f"{trial['key']:45s} episode seed {seed}: return {total:9.0f} ({'fell' if fell else 'cap'})", flush=True)
-    rows = read_rows(csv_path)
+            outcome = "fell" if row["pole_fell"] else "cap"
+            episode = f"episode seed {row['episode_seed']}: return {row['episode_return']:9.0f} ({outcome})"
+            print(f"{row['trial']:45s} {episode}", flush=True)
+
+    if args.workers > 1:
+        with multiprocessing.get_context("spawn").Pool(args.workers) as pool:
+            record(pool.imap_unordered(play, jobs))
+    else:
+        record(map(play, jobs))
+    # in the order of the trials (the CSV's order depends on which worker finished first)
+    rows = sorted(read_rows(csv_path), key=lambda r: (r["trial"], int(r["episode_seed"])))
     groups: dict[tuple, list[float]] = {}
     for r in rows:
         groups.setdefault((r["agent"], int(r["dataset_size"] or 0)), []).append(float(r["episode_return"]))

@@ -1,5 +1,6 @@
 """The scripts that are not experiment grids, end to end on tiny budgets; they read models from experiment runs."""
 
+import csv
 import json
 import subprocess
 import sys
@@ -52,6 +53,18 @@ def test_globality_test_reads_the_runs_of_an_experiment(experiment, tmp_path):
     assert "episode seed" not in again and len((tmp_path / "globality.csv").read_text().splitlines()) == 3  # resumed
     (tmp_path / "empty" / "trials").mkdir(parents=True)
     assert "No complete trial" in run("globality_test.py", "--experiment", tmp_path / "empty", "--out", tmp_path, ok=False)
+    # two episodes at a time: the same rows (but their timing) and the same report as one at a time
+    run("globality_test.py", "--experiment", experiment, "--out", tmp_path / "two", "--cap", 1000, "--workers", 2)
+
+    def played(folder):
+        rows = csv.DictReader(open(folder / "globality.csv", newline=""))
+        return sorted(tuple(v for k, v in r.items() if k != "wall_s") for r in rows)
+
+    assert played(tmp_path / "two") == played(tmp_path) and len(played(tmp_path)) == 2
+    assert (tmp_path / "two" / "globality.md").read_text() == (tmp_path / "globality.md").read_text()
+    assert "--workers takes a whole number of at least 1, got 0" in run(
+        "globality_test.py", "--experiment", experiment, "--workers", 0, ok=False
+    )
 
 
 def test_diagnosis_of_trained_models(experiment, tmp_path):
