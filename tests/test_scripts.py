@@ -57,8 +57,8 @@ def test_globality_test_reads_the_runs_of_an_experiment(experiment, tmp_path):
     run("globality_test.py", "--experiment", experiment, "--out", tmp_path / "two", "--cap", 1000, "--workers", 2)
 
     def played(folder):
-        rows = csv.DictReader(open(folder / "globality.csv", newline=""))
-        return sorted(tuple(v for k, v in r.items() if k != "wall_s") for r in rows)
+        with open(folder / "globality.csv", newline="") as fh:
+            return sorted(tuple(v for k, v in r.items() if k != "wall_s") for r in csv.DictReader(fh))
 
     assert played(tmp_path / "two") == played(tmp_path) and len(played(tmp_path)) == 2
     assert (tmp_path / "two" / "globality.md").read_text() == (tmp_path / "globality.md").read_text()
