@@ -208,7 +208,7 @@ def main() -> None:
             def fmt(t):
                 return "-" if t is None else f"{t:.3f}" if t < 10 else f"{t:,.1f}"
 
-            ratio = "-" if ratio_value is None else f"{ratio_value:.0f}x"
+            ratio = "-" if ratio_value is None else f"{ratio_value:.1f}x"
             print(
                 f"{n:6d} {batch:6d} {path:>12s} {fmt(t_ours):>10s} {fmt(t_other):>11s} {fmt(t_mlp):>8s} {fmt(peers[0]):>11s} "
                 f"{fmt(peers[1]):>13s} {fmt(peers[2]):>10s} {ratio:>17s}",

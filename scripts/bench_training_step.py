@@ -159,7 +159,9 @@ def main() -> None:
         print(f"  {label}: {ratios} (median {float(np.median(np.divide(blocks[fast], blocks[slow]))):.2f}x)")
     if paired is not None:
         ratios = ", ".join(f"{a / b:.2f}x" for a, b in zip(*paired, strict=True))
-        print(f"  MlpPolicy / d3rlpy steps per second (blocks alternating with d3rlpy's): {ratios}")
+        median_ratio = float(np.median(np.divide(*paired)))
+        label = "MlpPolicy / d3rlpy steps per second (blocks alternating with d3rlpy's)"
+        print(f"  {label}: {ratios} (median {median_ratio:.2f}x)")
 
 
 if __name__ == "__main__":
