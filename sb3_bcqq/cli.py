@@ -9,7 +9,7 @@ import ast
 import pathlib
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, NoReturn
 
 import numpy as np
@@ -305,7 +305,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     from sb3_bcqq.data import noisy_expert_transitions
     from sb3_bcqq.evaluation import evaluate_seeded
 
-    d = DEMO
+    d = replace(DEMO, data_seed=args.data_seed)
     print(f"1/3 collecting {d.n} transitions of the CartPole expert (epsilon {d.epsilon}, data seed {d.data_seed})")
     buffer = noisy_expert_transitions(d.n, epsilon=d.epsilon, seed=d.data_seed)
     agents: dict[str, dict[str, Any]] = {
@@ -445,6 +445,7 @@ def build_parser() -> argparse.ArgumentParser:
         "demo", help="the main job in about 3 minutes: the VQC against a 4x4 MLP on 50 noisy-expert transitions"
     )
     p.add_argument("--steps", type=int, default=20_000, help="gradient steps per agent")
+    p.add_argument("--data-seed", type=int, default=DEMO.data_seed, help="which noisy-expert dataset (README: 0)")
     p.add_argument("--out", default="bcqq_demo.zip")
     p.add_argument("--progress", action="store_true")
     p.set_defaults(func=cmd_demo)

@@ -171,6 +171,16 @@ def test_the_demo_runs_end_to_end(tmp_path, capsys):
     assert "reset seeds 10000..10009" in out and (tmp_path / "demo.zip").exists()
 
 
+def test_the_demo_takes_another_dataset(tmp_path, capsys):
+    main(["demo", "--steps", "30", "--data-seed", "3", "--out", str(tmp_path / "d3.zip")])
+    assert "(epsilon 0.1, data seed 3)" in capsys.readouterr().out
+    main(["demo", "--steps", "30", "--out", str(tmp_path / "d0.zip")])
+    assert "(epsilon 0.1, data seed 0)" in capsys.readouterr().out
+    # the same initialisation (training seed 0), trained on two datasets: the circuit weights differ
+    w3, w0 = (BCQQ.load(tmp_path / f"d{i}.zip").policy.q_net.vqc.weights.detach() for i in (3, 0))
+    assert w3.shape == w0.shape and not (w3 == w0).all()
+
+
 @pytest.mark.parametrize("args", [["--help"], ["train", "--help"], ["experiment", "--help"]])
 def test_help(args):
     with pytest.raises(SystemExit) as exit_info:
