@@ -305,6 +305,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
     from sb3_bcqq.data import noisy_expert_transitions
     from sb3_bcqq.evaluation import evaluate_seeded
 
+    if args.data_seed < 0:
+        raise CliError(f"--data-seed must be >= 0, got {args.data_seed}")
     d = replace(DEMO, data_seed=args.data_seed)
     print(f"1/3 collecting {d.n} transitions of the CartPole expert (epsilon {d.epsilon}, data seed {d.data_seed})")
     buffer = noisy_expert_transitions(d.n, epsilon=d.epsilon, seed=d.data_seed)

@@ -143,6 +143,8 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
         (["train", "--data", tmp_path / "d.npz", "--hyperparams", "nonsense"], "KEY:VALUE pairs"),
         (["train", "--data", tmp_path / "d.npz", "--hyperparams", "colour:1"], "unexpected keyword argument 'colour'"),
         (["collect", "--n", "0"], "--n must be >= 1"),
+        (["collect", "--n", "5", "--seed", "-1"], "seed must be a non-negative integer"),
+        (["demo", "--data-seed", "-1"], "--data-seed must be >= 0, got -1"),
         (["collect", "--policy", "missing.zip"], "no file 'missing.zip'"),
         (["evaluate", "--model", tmp_path / "none.zip"], "no model at"),
         (["train", "--data", tmp_path / "d.npz", "--steps", "x"], "invalid int value: 'x'"),

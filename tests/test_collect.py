@@ -49,6 +49,9 @@ def test_collect_rejects_bad_input():
         collect_transitions("CartPole-v1", 5, epsilon=2.0)
     with pytest.raises(ValueError, match="policy must be"):
         collect_transitions(gym.make("CartPole-v1"), 5, policy=42)
+    for seed in (-1, 1.5, True):
+        with pytest.raises(ValueError, match=f"seed must be a non-negative integer \\(or None\\), got {seed!r}"):
+            collect_transitions("CartPole-v1", 5, seed=seed)
 
 
 def test_side_by_side_evaluation_equals_one_after_another(cartpole_buffer):

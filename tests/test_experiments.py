@@ -168,6 +168,9 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(search=dict(grid=dict(learning_rate=[]))), "'search.grid.learning_rate' must be a non-empty list"),
         (dict(datasets=dict(kind="file", path="missing.npz")), "'datasets.path' names"),
         (dict(seeds="zero"), "'seeds' must be an integer or a list of integers"),
+        (dict(seeds=[0, -1]), r"'seeds' must be an integer or a list of integers, each >= 0, got \[0, -1\]"),
+        (dict(datasets=dict(kind="random", size=[0], seeds=[0])), "'datasets.size' must be an integer .* each >= 1"),
+        (dict(datasets=dict(kind="random", size=[25], seeds=[-3])), "'datasets.seeds' must be .* each >= 0"),
     ]
     for changes, message in cases:
         path = write_spec(tmp_path / "spec.yml", **changes)

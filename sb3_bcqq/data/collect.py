@@ -38,6 +38,8 @@ def collect_transitions(
         raise ValueError(f"n must be >= 1 transitions, got {n}")
     if not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must lie in [0, 1], got {epsilon}")
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+        raise ValueError(f"seed must be a non-negative integer (or None), got {seed!r}")
     own_env = isinstance(env, str)
     environment: gym.Env = gym.make(env) if isinstance(env, str) else env
     try:

@@ -194,10 +194,10 @@ def _fail(source: str, key: str, message: str) -> SpecError:
     return SpecError(f"{source}: '{key}' {message}")
 
 
-def _int_list(source: str, key: str, value: Any) -> list[int]:
+def _int_list(source: str, key: str, value: Any, minimum: int = 0) -> list[int]:
     values = value if isinstance(value, list) else [value]
-    if not values or not all(isinstance(v, int) and not isinstance(v, bool) for v in values):
-        raise _fail(source, key, f"must be an integer or a list of integers, got {value!r}")
+    if not values or not all(isinstance(v, int) and not isinstance(v, bool) and v >= minimum for v in values):
+        raise _fail(source, key, f"must be an integer or a list of integers, each >= {minimum}, got {value!r}")
     return values
 
 
@@ -231,7 +231,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     if set(datasets) - allowed:
         raise _fail(source, f"datasets.{sorted(set(datasets) - allowed)[0]}", f"is not a dataset key ({sorted(allowed)})")
     if "size" in datasets:
-        _int_list(source, "datasets.size", datasets["size"])
+        _int_list(source, "datasets.size", datasets["size"], minimum=1)
     elif kind in ("random", "noisy_expert"):
         raise _fail(source, "datasets.size", f"is required for kind {kind!r}")
     datasets = dict(datasets)
