@@ -147,6 +147,8 @@ def test_bad_settings_are_refused_with_their_name(cartpole_buffer):
         (dict(target_update_interval=0), "target_update_interval"),
         (dict(loss="l1"), "loss must be one of"),
         (dict(target_action_state="previous"), "target_action_state"),
+        (dict(seed=-1), r"seed must be an integer in \[0, 2\*\*32\) or None, got -1"),
+        (dict(seed=1.5), "seed must be an integer"),
     ]
     for kwargs, message in cases:
         with pytest.raises(ValueError, match=message):

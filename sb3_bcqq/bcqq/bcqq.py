@@ -156,7 +156,7 @@ class BCQQ(OffPolicyAlgorithm):
         _init_setup_model: bool = True,
     ):
         self._check_settings(
-            learning_rate, batch_size, gamma, threshold, tau, target_update_interval, loss, target_action_state
+            learning_rate, batch_size, gamma, threshold, tau, target_update_interval, loss, target_action_state, seed
         )
         check_replay_buffer(replay_buffer)
         if isinstance(env, str):
@@ -225,6 +225,7 @@ class BCQQ(OffPolicyAlgorithm):
         target_update_interval: int,
         loss: str,
         target_action_state: str,
+        seed: int | None = None,
     ) -> None:
         """Refuse settings outside their range, naming the setting."""
         rate = learning_rate(1.0) if callable(learning_rate) else learning_rate
@@ -244,6 +245,8 @@ class BCQQ(OffPolicyAlgorithm):
             raise ValueError(f"loss must be one of {Q_LOSSES}, got {loss!r}")
         if target_action_state not in TARGET_ACTION_STATES:
             raise ValueError(f"target_action_state must be one of {TARGET_ACTION_STATES}, got {target_action_state!r}")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32):
+            raise ValueError(f"seed must be an integer in [0, 2**32) or None, got {seed!r}")
 
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
