@@ -26,6 +26,7 @@ from sb3_bcqq.bcqq.policies import BCQQPolicy, BCQValues, MlpPolicy, VQCPolicy
 from sb3_bcqq.bcqq.steps import GradientStep, StepResult, make_gradient_step
 from sb3_bcqq.common.models import LEGACY_POLICY_MODULES, algorithm_of, policy_module, saved_data
 from sb3_bcqq.common.optim import FusedAdamStep
+from sb3_bcqq.common.seeds import is_seed
 from sb3_bcqq.common.spaces import check_spaces
 from sb3_bcqq.data.buffers import (
     PackedTransitions,
@@ -245,7 +246,7 @@ class BCQQ(OffPolicyAlgorithm):
             raise ValueError(f"loss must be one of {Q_LOSSES}, got {loss!r}")
         if target_action_state not in TARGET_ACTION_STATES:
             raise ValueError(f"target_action_state must be one of {TARGET_ACTION_STATES}, got {target_action_state!r}")
-        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**32):
+        if seed is not None and not is_seed(seed, below=2**32):
             raise ValueError(f"seed must be an integer in [0, 2**32) or None, got {seed!r}")
 
     def _setup_model(self) -> None:

@@ -10,6 +10,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.actions import action_function
+from sb3_bcqq.common.seeds import is_seed
 from sb3_bcqq.common.spaces import check_spaces
 from sb3_bcqq.data.buffers import arrays_to_buffer, record_env_id
 
@@ -38,7 +39,7 @@ def collect_transitions(
         raise ValueError(f"n must be >= 1 transitions, got {n}")
     if not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must lie in [0, 1], got {epsilon}")
-    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0):
+    if seed is not None and not is_seed(seed):
         raise ValueError(f"seed must be a non-negative integer (or None), got {seed!r}")
     own_env = isinstance(env, str)
     environment: gym.Env = gym.make(env) if isinstance(env, str) else env
