@@ -102,6 +102,34 @@ def test_gate_lists_only_the_statevector_path_takes():
         CircuitKernel(circuit, "fused")
 
 
+def _grouped_circuit(last_pairs: tuple[Gate, ...], observables: tuple[tuple[int, ...], ...], n: int = 8) -> Circuit:
+    """``n`` qubits (groups of 4 on the statevector path): an encoding layer with a CZ chain, then a last layer of
+    trainable rotations followed by ``last_pairs``."""
+    gates = [Gate("rx", (k,), feature=k) for k in range(n)] + [Gate("ry", (k,), weight=k) for k in range(n)]
+    gates += [Gate("cz", (k, k + 1)) for k in range(n - 1)]
+    gates += [Gate("ry", (k,), weight=n + k) for k in range(n)] + [Gate("rz", (k,), weight=2 * n + k) for k in range(n)]
+    return Circuit(n, tuple(gates) + last_pairs, observables, n_weights=3 * n, n_features=n)
+
+
+def test_the_last_layer_is_left_out_only_where_it_cannot_change_the_readout():
+    """A last-layer factor on qubits the readout does not see is skipped; a CX that carries qubit 5 onto the measured
+    qubit 1 makes qubits 4-7 part of the readout again, and nothing is skipped. Both agree with the reference."""
+    unseen = _grouped_circuit((Gate("cz", (3, 4)),), ((0, 1), (2,)))
+    carried = _grouped_circuit((Gate("cx", (5, 1)),), ((1,),))
+    assert CircuitKernel(unseen, "statevector").path._program["readout_skip"] == (1,)
+    assert CircuitKernel(carried, "statevector").path._program["readout_skip"] == ()
+    for circuit in (unseen, carried):
+        _check_against_reference(circuit, "statevector", seed=4)
+        _check_against_reference(circuit, "statevector", seed=5, sets=2)
+    # 12 qubits, three groups: after swap(0, 4) then swap(4, 8), Z0 reads what qubit 4 held before them
+    moved = CircuitKernel(_grouped_circuit((Gate("swap", (0, 4)), Gate("swap", (4, 8))), ((0,),), n=12), "statevector")
+    assert moved.path._program["readout_skip"] == (0, 2)
+    gen = th.Generator().manual_seed(0)
+    angles, weights = th.rand(3, 12, generator=gen, dtype=th.float64), th.rand(36, generator=gen, dtype=th.float64)
+    full = th.view_as_real(moved.statevector(angles, weights)).square().sum(-1) @ th.tensor(moved.plan.observable_signs)
+    th.testing.assert_close(moved.expectations(angles, weights.requires_grad_()), full, rtol=0, atol=1e-12)
+
+
 def _beyond_paper_circuit(n: int) -> Circuit:
     """Two layered blocks unlike the paper's: three rotations per qubit, different rotations on different qubits,
     weights out of order, one used twice and one unused, a variational block before the first encoding."""

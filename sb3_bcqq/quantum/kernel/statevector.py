@@ -19,14 +19,18 @@ gate of the stage already acts on its qubit (or it is a second encoding on that 
 * the two-qubit gates (``cz``, ``cx``, ``swap``: each maps a basis state to a signed basis state) combine into one
   signed permutation of the amplitudes: a sign vector (the CZ chain) and, if any gate moves amplitudes, a gather.
 
-The first stage acts on ``|0...0>``: the state after it is the outer product of its factors' first columns.
-The evolution through the stages has a hand-written backward (:class:`_Evolution`: it keeps the stages' intermediate
-states, runs on the conjugated state gradient, so that no product needs a conjugate, and writes the factors'
-gradients into one stack per size class); the rest comes from autograd. The weights the
-readout cannot depend on get an exact zero gradient. Parameter sets ``(P, n_weights)`` run together like the batch,
-forward and backward; under ``torch.func`` transforms the evolution falls back to plain ops, which compose. Without
-gradient the factors do not outlive the call, so their memory (the call's largest temporary) is reused from call to
-call, one buffer per thread.
+The first stage acts on ``|0...0>``: the state after it is the outer product of its factors' first columns. For the
+readout, the last stage's factors on qubits the observables cannot see (after its two-qubit gates, folded into them)
+and its signs are left out: neither changes an expectation.
+
+With gradient, a call is one autograd node with a hand-written backward (:class:`_Circuit`): the forward keeps the
+weight side's partial products, the inputs' products of ``cos`` and ``sin``, the factors and the state before every
+factor; the backward runs on conjugated gradients throughout (readout, evolution, factors, weight side), so that no
+product needs a conjugate, and keeps its large temporaries in buffers the path reuses. The weights the readout cannot
+depend on get an exact zero gradient. Parameter sets ``(P, n_weights)`` run together like the batch, forward and
+backward. Without gradient and under ``torch.func`` transforms the same computation runs as plain differentiable
+ops, which compose; without gradient the factors do not outlive the call, so their memory (the call's largest
+temporary) is reused from call to call, one buffer per thread.
 """
 
 from __future__ import annotations
@@ -135,7 +139,7 @@ class _Outer(th.autograd.Function):
 
 
 def _outer(a: th.Tensor, b: th.Tensor) -> th.Tensor:
-    if th._C._are_functorch_transforms_active():  # torch.func: plain ops compose
+    if not th.is_grad_enabled() or th._C._are_functorch_transforms_active():  # torch.func: plain ops compose
         return (a.unsqueeze(-1) * b.unsqueeze(-2)).flatten(-2)
     return _Outer.apply(a, b)
 
@@ -158,25 +162,36 @@ class _PermuteRows(th.autograd.Function):
 _FLAT_CACHE_ENTRIES = 1 << 22  # flat indices kept per row count up to this many entries (int32: 16 MiB)
 
 
+def _flat_indices(rows: int, perm: th.Tensor, inverse: th.Tensor, flat_cache: dict) -> tuple[th.Tensor, th.Tensor]:
+    """The flat gather indices of ``x[:, perm]`` and ``x[:, inverse]`` for ``x`` ``(rows, len(perm))``, kept in
+    ``flat_cache`` per row count (up to a bounded number of entries)."""
+    flat = flat_cache.get(rows)
+    if flat is None:
+        k = len(perm)
+        offsets = th.arange(rows, device=perm.device, dtype=th.int32).unsqueeze(1) * k
+        flat = ((offsets + perm).reshape(-1), (offsets + inverse).reshape(-1))
+        if sum(len(f) for v in flat_cache.values() for f in v) + 2 * rows * k <= _FLAT_CACHE_ENTRIES:
+            flat_cache[rows] = flat
+    return flat
+
+
 def _permute_rows(x: th.Tensor, perm: th.Tensor, inverse: th.Tensor, flat_cache: dict) -> th.Tensor:
     """``x[:, perm]`` (see :class:`_PermuteRows`); ``flat_cache`` keeps the flat indices per row count."""
     if th._C._are_functorch_transforms_active() or x.numel() >= 2**31:  # torch.func: plain ops compose
         return x.index_select(-1, perm)
-    rows, k = x.shape
-    flat = flat_cache.get(rows)
-    if flat is None:
-        offsets = th.arange(rows, device=perm.device, dtype=th.int32).unsqueeze(1) * k
-        flat = ((offsets + perm).reshape(-1), (offsets + inverse).reshape(-1))
-        if sum(len(f) for v in flat_cache.values() for f in v) + 2 * x.numel() <= _FLAT_CACHE_ENTRIES:
-            flat_cache[rows] = flat
+    flat = _flat_indices(x.shape[0], perm, inverse, flat_cache)
+    if not th.is_grad_enabled():
+        return x.reshape(-1).index_select(0, flat[0]).view(x.shape)
     return _PermuteRows.apply(x, *flat)
 
 
-def apply_factors(psi: th.Tensor, factors: list[th.Tensor]) -> th.Tensor:
+def apply_factors(psi: th.Tensor, factors: list[th.Tensor], skip: tuple[int, ...] = ()) -> th.Tensor:
     """``(F_0 (x) F_1 (x) ...) psi`` for states ``(N, D)`` and factors ``(N, d_j, d_j)`` (factor 0 on the most
-    significant qubits), one batched product per factor."""
+    significant qubits), one batched product per factor; the factors ``skip`` are left out (the identity)."""
     sizes, dim, last = [f.shape[-1] for f in factors], psi.shape[1], len(factors) - 1
     for j, f in enumerate(factors):
+        if j in skip:
+            continue
         pre = math.prod(sizes[:j])
         psi = _apply_group(psi, f, j, j == last and j > 0, pre, dim // (pre * sizes[j]))
     return psi
@@ -353,7 +368,19 @@ class StatevectorPath:
             size_classes=size_classes,
             perms=list(perms),
             signs=list(signs_),
+            readout_skip=self._readout_skip(perms[-1]) if s_count > 1 else (),
         )
+
+    def _readout_skip(self, last_perm: np.ndarray | None) -> tuple[int, ...]:
+        """The qubit groups whose factor in the last stage cannot change the readout: the observables are diagonal, so
+        after the last stage's signed permutation (folded into them) they depend on some qubits only, and a unitary
+        on the others leaves every expectation as it is (its backward light cone misses the readout)."""
+        signs = self.plan.observable_signs
+        folded = signs if last_perm is None else signs[np.argsort(last_perm)]  # readout of in[perm] as one of in
+        index, n = np.arange(self.dim), self.n_qubits
+        needed = [bool(np.any(folded != folded[index ^ (1 << (n - 1 - k))])) for k in range(n)]
+        starts = np.cumsum([0, *self.groups])
+        return tuple(j for j in range(len(self.groups)) if not any(needed[starts[j] : starts[j + 1]]))
 
     def _runtime(self, program: dict, dtype: th.dtype, device: th.device) -> dict:
         """The program's constants as tensors of ``dtype`` (and its complex counterpart) on ``device``, made once."""
@@ -372,13 +399,18 @@ class StatevectorPath:
                 dict(
                     n_feat=c["n_feat"],
                     n_rot=c["n_rot"],
+                    members=len(c["where"]),
                     feat_map=real(c["feat_map"]),
+                    feat_map_t=real(c["feat_map"].T),
                     feat_offset=real(c["feat_offset"]),
                     fit=real(c["fit"]),
+                    # d cos(a) = -sin(a), and the conjugation of the gradients: the imaginary parts change sign
+                    fit_back=real(-c["fit"].T * np.tile([1.0, -1.0], 8)[:, None]),
                 )
                 for c in program["classes"]
             ],
             inverse=th.as_tensor(program["inverse"], device=device),
+            order=th.as_tensor(np.argsort(program["inverse"]), device=device),
             size_classes=[
                 dict(
                     size=c["size"],
@@ -399,14 +431,17 @@ class StatevectorPath:
             perms=[None if p is None else th.as_tensor(p, device=device) for p in program["perms"]],
             inverse_perms=[None if p is None else th.as_tensor(np.argsort(p), device=device) for p in program["perms"]],
             factor_index=_factor_index(program, len(self.groups)),
+            readout_skip=program["readout_skip"],
             signs=[None if s is None else real(s).to(cdtype) for s in program["signs"]],
             signs_real=real(np.repeat(self.plan.observable_signs, 2, 0)),  # (2 D, n_obs): readout on the real view
             signs_obs=real(self.plan.observable_signs),
+            signs_back=real(2 * self.plan.observable_signs.T),  # (n_obs, D): the readout's backward
             active=(
                 th.as_tensor(np.isin(np.arange(self.n_weights), self.idle_weights, invert=True), device=device)
                 if self.idle_weights
                 else None
             ),
+            active_real=real(np.isin(np.arange(self.n_weights), self.idle_weights, invert=True)),
         )
         self._runtimes[key] = rt
         return rt
@@ -417,27 +452,37 @@ class StatevectorPath:
         Kronecker products ``T_t`` of the groups' ``E0, E1``, one row per choice ``t``, on the real view (``P``
         sets side by side in the last dimension). ``E0, E1`` of every (stage, qubit) come from one ``addmm`` + ``cos``
         and a fitted map per gate pattern."""
+        return self._weight_side_forward(program, rt, weights)[0]
+
+    def _weight_side_forward(self, program: dict, rt: dict, weights: th.Tensor) -> tuple[list[th.Tensor], dict]:
+        """:meth:`_weight_side`, and what :meth:`_weight_side_backward` needs: the angle arguments of every gate
+        pattern's features, and per size class the groups' ``E0, E1`` entries and their partial outer products."""
         p = weights.shape[0]
         s_count, n = program["n_stages"], self.n_qubits
-        parts = []
+        parts: list[th.Tensor] = []
+        arguments: list[th.Tensor | None] = []
         for c in rt["classes"]:
             if c["n_rot"]:
-                feats = th.cos(th.addmm(c["feat_offset"], weights, c["feat_map"]))
-                parts.append((feats.view(-1, c["n_feat"]) @ c["fit"]).view(p, -1, 16))
+                argument = th.addmm(c["feat_offset"], weights, c["feat_map"])
+                arguments.append(argument)
+                parts.append((th.cos(argument).view(-1, c["n_feat"]) @ c["fit"]).view(p, -1, 16))
             else:
+                arguments.append(None)
                 parts.append(c["fit"].view(1, 1, 16).expand(p, len(c["feat_offset"]), 16))
         side = parts[0] if len(parts) == 1 else th.cat(parts, dim=1)
         if not program["single_class"]:
             side = side.index_select(1, rt["inverse"])
         e = th.view_as_complex(side.reshape(p, s_count, n, 2, 2, 2, 2))  # (P, S, n, choice, row, col)
-        tables = []
+        tables, kept = [], []
         for c in rt["size_classes"]:
             size, count = c["size"], len(c["groups"])
             grouped = e if c["qubits"] is None else e.index_select(2, c["qubits"])
             grouped = grouped.reshape(p * s_count * count, size, 8)  # (choice, row, col) flat
-            table = grouped[:, 0]
+            table, partials = grouped[:, 0], []
             for q in range(1, size):  # the outer product of the qubits' (choice, row, col) entries
+                partials.append(table)
                 table = _outer(table, grouped[:, q])
+            kept.append((grouped, partials))
             # (c_0 i_0 j_0 c_1 i_1 j_1 ...) -> (c_0 c_1 ..., i_0 i_1 ..., j_0 j_1 ...): choices, rows, columns, by one
             # gather (a many-axis permute copies slowly)
             dd = 4**size
@@ -445,21 +490,80 @@ class StatevectorPath:
             table = th.view_as_real(table).view(p, s_count * count, 2**size, 2 * dd)
             # on the real view (the inputs' products of cos and sin are real: half the arithmetic of a complex product)
             tables.append(table.permute(1, 2, 0, 3).reshape(s_count * count, 2**size, p * 2 * dd))
-        return tables
+        return tables, dict(arguments=arguments, kept=kept)
 
-    def _factors(self, rt: dict, angles: th.Tensor, tables: list[th.Tensor], reuse: bool = False) -> list[th.Tensor]:
+    def _weight_side_backward(
+        self, program: dict, rt: dict, saved: dict, conj_grads: list[th.Tensor], p: int, space: th.Tensor | None = None
+    ) -> th.Tensor:
+        """The gradient ``(P, n_weights)`` of the weights from the *conjugated* gradients of the weight side's tables
+        (in their real view): the outer products' backward as batched matrix-vector products from the last qubit of a
+        group to the first (on conjugated gradients no product needs a conjugate), then the fitted maps and ``cos``
+        by hand (the conjugation folded into the map). The idle weights get an exact zero. ``space``: a complex buffer
+        of at least the tables' size for the gradients in the outer products' order (fresh memory if ``None``)."""
+        s_count, n = program["n_stages"], self.n_qubits
+        cdtype = rt["cdtype"]
+        grad_e = None  # conjugated gradients of every (stage, qubit)'s E0, E1 entries
+        for c, grad, (grouped, partials) in zip(rt["size_classes"], conj_grads, saved["kept"], strict=True):
+            size, count = c["size"], len(c["groups"])
+            rows, dd = p * s_count * count, 4**size
+            g = grad.view(s_count * count, 2**size, p, 2 * dd)
+            if p > 1:
+                g = g.permute(2, 0, 1, 3).contiguous()
+            g = th.view_as_complex(g.view(rows, 2**size * dd, 2))  # the layout's order
+            flat = _flat_indices(rows, c["layout"], c["layout_inverse"], c["layout_flat"])[1]
+            if space is None:
+                h = g.reshape(-1).index_select(0, flat)
+            else:
+                h = th.index_select(g.reshape(-1), 0, flat, out=space[: g.numel()])
+            per_qubit = th.empty(size, rows, 8, dtype=cdtype, device=g.device)
+            for q in range(size - 1, 0, -1):  # table = partial (x) e_q: conj grads partial^T h of e_q, h e_q of partial
+                hv = h.view(rows, -1, 8)
+                th.bmm(partials[q - 1].unsqueeze(1), hv, out=per_qubit[q].unsqueeze(1))
+                h = th.bmm(hv, grouped[:, q].unsqueeze(-1))
+            per_qubit[0] = h.view(rows, 8)
+            per_qubit = per_qubit.transpose(0, 1).reshape(p, s_count, count * size, 8)
+            if c["qubits"] is None:
+                grad_e = per_qubit
+            else:
+                if grad_e is None:
+                    grad_e = th.empty(p, s_count, n, 8, dtype=cdtype, device=g.device)
+                grad_e.index_copy_(2, c["qubits"], per_qubit)
+        assert grad_e is not None
+        grad_side = th.view_as_real(grad_e).reshape(p, s_count * n, 16)
+        if not program["single_class"]:
+            grad_side = grad_side.index_select(1, rt["order"])
+        grad_w, offset = None, 0
+        for c, argument in zip(rt["classes"], saved["arguments"], strict=True):
+            part, offset = grad_side[:, offset : offset + c["members"]], offset + c["members"]
+            if argument is None:
+                continue
+            grad_feats = (part.reshape(-1, 16) @ c["fit_back"]).view(p, -1).mul_(th.sin(argument))
+            grad_w = grad_feats @ c["feat_map_t"] if grad_w is None else grad_w.addmm_(grad_feats, c["feat_map_t"])
+        if grad_w is None:
+            grad_w = th.zeros(p, self.n_weights, dtype=grad_side.dtype, device=grad_side.device)
+        if rt["active"] is not None:
+            grad_w.mul_(rt["active_real"])
+        return grad_w
+
+    def _factors(
+        self, rt: dict, angles: th.Tensor, tables: list[th.Tensor], reuse: bool = False, keep: list | None = None
+    ) -> list[th.Tensor]:
         """The Kronecker factors of every stage and group, per group size class ``(S |J|, B P, d, d)`` (rows ordered
         input-major), from the weight side's tables and the input angles: one ``addmm`` + ``cos``, the products of
         ``cos`` and ``sin`` from one small product with the fitted map, and one batched product per size class.
         ``reuse`` (a no-gradient call whose factors do not outlive it): the products are written into this thread's
-        workspace (:meth:`_workspace`) instead of fresh memory."""
+        workspace (:meth:`_workspace`) instead of fresh memory. ``keep``: a list that gets, per size class, the
+        ``cos`` arguments and the products (for a hand-written backward)."""
         batch, out, offset = angles.shape[0], [], 0
         shapes = [(table.shape[0], batch, table.shape[-1]) for table in tables]
-        space = self._workspace(sum(math.prod(s) for s in shapes), tables[0]) if reuse else None
+        space = self._workspace("factors", sum(math.prod(s) for s in shapes), tables[0]) if reuse else None
         for c, table, shape in zip(rt["size_classes"], tables, shapes, strict=True):
             entries, d = table.shape[0], 2 ** c["size"]
-            feats = th.cos(th.addmm(c["enc_offset"], angles, c["enc_map"]))
-            products = (feats.view(batch * entries, d) @ c["to_products"]).view(batch, entries, d).transpose(0, 1)
+            arguments = th.addmm(c["enc_offset"], angles, c["enc_map"])
+            products = (th.cos(arguments).view(batch * entries, d) @ c["to_products"]).view(batch, entries, d)
+            products = products.transpose(0, 1)
+            if keep is not None:
+                keep.append((arguments, products))
             if space is None:
                 raw = th.bmm(products, table)
             else:
@@ -468,14 +572,15 @@ class StatevectorPath:
             out.append(th.view_as_complex(raw.view(entries, -1, d * d, 2)).view(entries, -1, d, d))
         return out
 
-    def _workspace(self, numel: int, like: th.Tensor) -> th.Tensor:
-        """This thread's reusable buffer of at least ``numel`` entries of ``like``'s dtype and device (grown when too
-        small). The factors of a training step's no-gradient call are its largest temporary (megabytes from 8 qubits
-        on); allocated afresh at every call, glibc may serve such a block from pages it faults in anew each time."""
-        key = (threading.get_ident(), like.dtype, like.device)
+    def _workspace(self, name: str, numel: int, like: th.Tensor) -> th.Tensor:
+        """This thread's reusable buffer ``name`` of at least ``numel`` entries of ``like``'s dtype and device (grown
+        when too small), for a temporary that does not outlive the computation it serves (a no-gradient call's
+        factors, the backward's gradients of the factors and tables). Such temporaries are megabytes from 8 qubits
+        on; allocated afresh each time, glibc may serve them from pages it faults in anew."""
+        key = (name, threading.get_ident(), like.dtype, like.device)
         space = self._workspaces.get(key)
         if space is None or space.numel() < numel:
-            if len(self._workspaces) >= 16:  # threads come and go: keep a bounded number of buffers
+            if len(self._workspaces) >= 64:  # threads come and go: keep a bounded number of buffers
                 self._workspaces.clear()
             space = self._workspaces[key] = th.empty(numel, dtype=like.dtype, device=like.device)
         return space
@@ -486,12 +591,10 @@ class StatevectorPath:
         pieces = [f.unbind(0) for f in factors]
         return [[pieces[c][i] for c, i in stage] for stage in rt["factor_index"]]
 
-    def _evolve(self, rt: dict, factors: list[th.Tensor]) -> th.Tensor:
-        """The final states ``(B P, D)`` (input-major rows) of the stages' factors, starting from ``|0...0>``."""
-        # torch.func: plain ops compose; without gradient: plain ops keep no intermediate state (less memory)
-        if th._C._are_functorch_transforms_active() or not th.is_grad_enabled():
-            return _evolve_plain(self._per_stage(rt, factors), rt["perms"], rt["signs"])
-        return cast(th.Tensor, _Evolution.apply(rt, *factors))
+    def _evolve(self, rt: dict, factors: list[th.Tensor], readout: bool = False) -> th.Tensor:
+        """The final states ``(B P, D)`` (input-major rows) of the stages' factors, starting from ``|0...0>``; with
+        ``readout`` as the readout sees them (:func:`_evolve_keeping`)."""
+        return _evolve_plain(self._per_stage(rt, factors), rt["perms"], rt["signs"], rt["readout_skip"] if readout else None)
 
     def _sets(self, weights: th.Tensor, single_set: bool) -> tuple[th.Tensor, tuple]:
         if single_set:
@@ -516,13 +619,17 @@ class StatevectorPath:
     def statevector(self, angles: th.Tensor, weights: th.Tensor, single_set: bool = False, prepared=None) -> th.Tensor:
         """Final state ``(..., B, D)`` for input angles ``(B, n_features)`` and weights ``(..., n_weights)`` (with
         ``single_set``: one set in any shape, the result ``(B, D)``); ``prepared``: :meth:`prepare` of the weights."""
+        return self._states(angles, weights, single_set, prepared, readout=False)
+
+    def _states(self, angles: th.Tensor, weights: th.Tensor, single_set: bool, prepared, readout: bool) -> th.Tensor:
+        """:meth:`statevector`; with ``readout`` the states as the readout sees them (:func:`_evolve_keeping`)."""
         self._check_angles(angles)
         sets, lead = self._sets(weights, single_set)
         rt = self._runtime(self._program, weights.dtype, weights.device)
         tables = prepared if prepared is not None else self._tables(rt, sets)
         # without gradient (and outside torch.func) the factors live only inside this call: their memory is reused
         reuse = not th.is_grad_enabled() and not th._C._are_functorch_transforms_active()
-        psi = self._evolve(rt, self._factors(rt, angles, tables, reuse=reuse))
+        psi = self._evolve(rt, self._factors(rt, angles, tables, reuse=reuse), readout)
         batch, p = angles.shape[0], sets.shape[0]
         if p > 1:
             psi = psi.view(batch, p, self.dim).transpose(0, 1)
@@ -540,14 +647,19 @@ class StatevectorPath:
         sets, _ = self._sets(weights, False)
         extra, _ = self._sets(extra_weights, False)
         rt = self._runtime(self._program, weights.dtype, weights.device)
-        tables = self._tables(rt, sets)
-        values = self.readout(self.statevector(angles, sets, prepared=tables))
+        if _hand_written(angles, sets):
+            shared: dict = {}  # the forward leaves its tables here
+            values = self._circuit(angles, sets, shared)
+            tables = shared["tables"]
+        else:
+            tables = self._tables(rt, sets)
+            values = self.readout(self._states(angles, sets, False, tables, readout=True))
         with th.no_grad():
             joined = [
                 th.cat([t.detach(), u], dim=-1)  # the sets side by side in the last dimension
                 for t, u in zip(tables, self._weight_side(self._program, rt, extra), strict=True)
             ]
-            next_values = self.readout(self.statevector(next_angles, th.cat([sets.detach(), extra]), prepared=joined))
+            next_values = self.readout(self._states(next_angles, th.cat([sets.detach(), extra]), False, joined, True))
         return values, next_values
 
     def readout(self, psi: th.Tensor) -> th.Tensor:
@@ -557,7 +669,19 @@ class StatevectorPath:
 
     def expectations(self, angles: th.Tensor, weights: th.Tensor, single_set: bool = False) -> th.Tensor:
         """Exact expectation values ``(..., B, n_obs)`` (``(B, n_obs)`` with ``single_set``), differentiable."""
-        return self.readout(self.statevector(angles, weights, single_set=single_set))
+        if not _hand_written(angles, weights):
+            return self.readout(self._states(angles, weights, single_set, None, readout=True))
+        self._check_angles(angles)
+        sets, lead = self._sets(weights, single_set)
+        values = self._circuit(angles, sets)
+        return values.reshape(*lead, angles.shape[0], values.shape[-1])
+
+    def _circuit(self, angles: th.Tensor, sets: th.Tensor, shared: dict | None = None) -> th.Tensor:
+        """The expectations ``(P, B, n_obs)`` of the sets ``(P, n_weights)`` through :class:`_Circuit`."""
+        rt = self._runtime(self._program, sets.dtype, sets.device)
+        values = cast(th.Tensor, _Circuit.apply(self, rt, angles, sets, shared))  # (B P, n_obs), input-major
+        batch, p = angles.shape[0], sets.shape[0]
+        return values.view(batch, p, -1).transpose(0, 1) if p > 1 else values.unsqueeze(0)
 
     def prepare(self, weights: th.Tensor) -> list[th.Tensor]:
         """The weight side of a no-gradient evaluation (``E0, E1`` of every stage), to reuse while the weights stay."""
@@ -647,88 +771,190 @@ def _first_stage_state(columns: list[th.Tensor]) -> th.Tensor:
     return psi
 
 
-def _evolve_plain(per_stage: list[list[th.Tensor]], perms: list, signs: list) -> th.Tensor:
-    """The evolution of :class:`_Evolution` in plain differentiable ops (used under ``torch.func`` transforms and
-    without gradient)."""
+def _evolve_plain(
+    per_stage: list[list[th.Tensor]], perms: list, signs: list, readout_skip: tuple[int, ...] | None = None
+) -> th.Tensor:
+    """The evolution of :func:`_evolve_keeping` in plain differentiable ops (without gradient and under
+    ``torch.func`` transforms); ``readout_skip`` (``None``: the true state) as there."""
     psi = _first_stage_state([f[..., 0] for f in per_stage[0]])
     if len(per_stage[0]) == 1:  # a view of the factors, which may be reused after the call: the state gets its own
         psi = psi.clone()
+    final = len(per_stage) - 1
     for s, factors in enumerate(per_stage):
         if s > 0:
-            psi = apply_factors(psi, factors)
+            psi = apply_factors(psi, factors, readout_skip if s == final and readout_skip else ())
         if perms[s] is not None:
             psi = psi.index_select(-1, perms[s])
-        if signs[s] is not None:
+        if signs[s] is not None and not (s == final > 0 and readout_skip is not None):
             psi = psi * signs[s]
     return psi
 
 
-class _Evolution(th.autograd.Function):
-    """The state after every stage from the stacked Kronecker factors, with a hand-written backward: the stages'
-    intermediate states are kept, the factors' gradients are written into one stack per size class (autograd would
-    stack them again and copy transposed views), and the first stage only ever needs its factors' first columns."""
+def _geometry(rt: dict, pieces: list) -> tuple[list[int], list[int], list[int]]:
+    """The group sizes and, per group, the amplitudes before and after it in the index order."""
+    sizes = [pieces[c][i].shape[-1] for c, i in rt["factor_index"][0]]
+    dim = math.prod(sizes)
+    pres = [math.prod(sizes[:j]) for j in range(len(sizes))]
+    return sizes, pres, [dim // (pres[j] * sizes[j]) for j in range(len(sizes))]
+
+
+def _evolve_keeping(rt: dict, factors: list[th.Tensor]) -> tuple[th.Tensor, list[list]]:
+    """The final states ``(N, D)`` of the stacked Kronecker factors *as the readout sees them* (the factors of
+    ``rt["readout_skip"]`` in the last stage and its signs left out: neither changes an expectation), and the state
+    before every (stage, group) factor (for :func:`_evolve_backward`; ``None`` for a factor left out)."""
+    index, skip = rt["factor_index"], rt["readout_skip"]
+    pieces = [f.unbind(0) for f in factors]  # every (stage, group) factor as a view, in one call per size class
+    sizes, pres, posts = _geometry(rt, pieces)
+    last, final = len(sizes) - 1, len(index) - 1
+    psi = _first_stage_state([pieces[c][i][..., 0] for c, i in index[0]])
+    inputs: list[list] = []
+    for s, stage in enumerate(index):
+        if s > 0:
+            kept: list = []
+            for j, (c, i) in enumerate(stage):
+                if s == final and j in skip:
+                    kept.append(None)
+                    continue
+                kept.append(psi)
+                psi = _apply_group(psi, pieces[c][i], j, j == last and j > 0, pres[j], posts[j])
+            inputs.append(kept)
+        if rt["perms"][s] is not None:
+            psi = psi.index_select(-1, rt["perms"][s])
+        if rt["signs"][s] is not None and s < final:  # in place on a state this stage made (the first's may be a view)
+            psi = psi.mul_(rt["signs"][s]) if s > 0 or rt["perms"][s] is not None else psi * rt["signs"][s]
+    return psi, inputs
+
+
+def _evolve_backward(
+    rt: dict, inputs: list[list[th.Tensor]], factors: list[th.Tensor], h: th.Tensor, spaces: list[th.Tensor]
+) -> list:
+    """The backward of :func:`_evolve_keeping` on the conjugated gradient ``h = conj(g)`` of the final states (``h``
+    is overwritten): the *conjugated* gradients of the factors, one stack per size class like ``factors``, written
+    into ``spaces`` (one buffer per size class, at least the factors' size). The
+    stages are walked back with the inverse permutations; ``f^T h`` is the conjugated gradient of a factor's input and
+    ``h x^T`` that of the factor, so no product needs a conjugate; the first stage only needs its factors' first
+    columns."""
+    index = rt["factor_index"]
+    grads = [space[: f.numel()].view(f.shape) for f, space in zip(factors, spaces, strict=True)]
+    pieces, grad_pieces = [f.unbind(0) for f in factors], [g.unbind(0) for g in grads]
+    sizes, pres, posts = _geometry(rt, pieces)
+    n, last = factors[0].shape[1], len(sizes) - 1
+    for s in range(len(index) - 1, -1, -1):
+        if rt["signs"][s] is not None and s < len(index) - 1:
+            h = h.mul_(rt["signs"][s])
+        if rt["inverse_perms"][s] is not None:
+            h = h.index_select(-1, rt["inverse_perms"][s])
+        if s == 0:
+            break
+        for j in range(len(sizes) - 1, -1, -1):
+            c, i = index[s][j]
+            if inputs[s - 1][j] is None:  # left out of the forward: it cannot change the readout
+                grad_pieces[c][i].zero_()
+                continue
+            h = _apply_group_backward(
+                h, inputs[s - 1][j], pieces[c][i], j, j == last and j > 0, pres[j], posts[j], grad_pieces[c][i]
+            )
+    columns = [pieces[c][i][..., 0] for c, i in index[0]]
+    for j, (c, i) in enumerate(index[0]):
+        hj = h.view(n, pres[j], sizes[j] * posts[j])
+        if pres[j] > 1:  # contract with the columns before and after group j
+            hj = th.bmm(_first_stage_state(columns[:j]).unsqueeze(1), hj)
+        hj = hj.view(n, sizes[j], posts[j])
+        if posts[j] > 1:
+            hj = th.bmm(hj, _first_stage_state(columns[j + 1 :]).unsqueeze(-1))
+        grad_pieces[c][i].zero_()
+        grad_pieces[c][i][..., 0] = hj.view(n, sizes[j])
+    return grads
+
+
+def _hand_written(angles: th.Tensor, weights: th.Tensor) -> bool:
+    """Whether a call goes through :class:`_Circuit`: a gradient is wanted, outside ``torch.func`` transforms."""
+    return (
+        th.is_grad_enabled()
+        and (weights.requires_grad or angles.requires_grad)
+        and not th._C._are_functorch_transforms_active()
+    )
+
+
+class _Circuit(th.autograd.Function):
+    """The statevector path's expectations ``(B P, n_obs)`` (input-major rows) from input angles and parameter sets,
+    as one autograd node with a hand-written backward. The forward runs the path's plain ops and keeps what the
+    backward needs (the weight side's partial products, the inputs' products of ``cos`` and ``sin``, the factors,
+    the state before every factor); the backward runs on conjugated gradients throughout (readout, evolution,
+    factors, weight side), so that no conjugate is formed, and gives the angles' gradient only when asked.
+    ``shared``: a dict (or ``None``) that gets the weight side's tables, for a no-gradient evaluation to reuse."""
 
     @staticmethod
-    def forward(ctx, rt, *factors):
-        index = rt["factor_index"]
-        pieces = [f.unbind(0) for f in factors]  # every (stage, group) factor as a view, in one call per size class
-        sizes = [pieces[c][i].shape[-1] for c, i in index[0]]
-        dim, n = math.prod(sizes), factors[0].shape[1]
-        pres = [math.prod(sizes[:j]) for j in range(len(sizes))]
-        posts = [dim // (pres[j] * sizes[j]) for j in range(len(sizes))]
-        last = len(sizes) - 1
-        psi = _first_stage_state([pieces[c][i][..., 0] for c, i in index[0]])
-        inputs = []
-        for s, stage in enumerate(index):
-            if s > 0:
-                kept = []
-                for j, (c, i) in enumerate(stage):
-                    kept.append(psi)
-                    psi = _apply_group(psi, pieces[c][i], j, j == last and j > 0, pres[j], posts[j])
-                inputs.append(kept)
-            if rt["perms"][s] is not None:
-                psi = psi.index_select(-1, rt["perms"][s])
-            if rt["signs"][s] is not None:  # in place on a state this stage made (the first stage's may be a view)
-                psi = psi.mul_(rt["signs"][s]) if s > 0 or rt["perms"][s] is not None else psi * rt["signs"][s]
-        ctx.rt, ctx.inputs, ctx.geometry = rt, inputs, (sizes, pres, posts, n)
-        ctx.save_for_backward(*factors)
-        return psi
+    def forward(ctx, path, rt, angles, sets, shared):
+        tables, saved = path._weight_side_forward(path._program, rt, sets)
+        if shared is not None:
+            shared["tables"] = tables
+        kept: list = []
+        factors = path._factors(rt, angles, tables, keep=kept)
+        psi, inputs = _evolve_keeping(rt, factors)
+        ctx.path, ctx.rt, ctx.p = path, rt, sets.shape[0]
+        ctx.table_sizes = [t.numel() // 2 for t in tables]  # complex entries
+        # saved as the node's tensors (freed after the backward unless the graph is retained), flat in an order that
+        # the plan's shapes determine: the weight side's arguments, per size class the groups' entries and partial
+        # products, per size class the inputs' arguments and products, the tables (when the angles need a gradient),
+        # the factors, the final state, the state before every factor
+        leaves = list(saved["arguments"])
+        for grouped, partials in saved["kept"]:
+            leaves += [grouped, *partials]
+        for pair in kept:
+            leaves += pair
+        leaves += tables if ctx.needs_input_grad[2] else [None] * len(tables)
+        leaves += [*factors, psi]
+        for stage in inputs:
+            leaves += stage
+        ctx.save_for_backward(*leaves)
+        return th.view_as_real(psi).flatten(-2).square() @ rt["signs_real"]
 
     @staticmethod
     def backward(ctx, grad):
-        rt, inputs = ctx.rt, ctx.inputs
-        sizes, pres, posts, n = ctx.geometry
-        factors = ctx.saved_tensors
-        index = rt["factor_index"]
-        grads = [th.empty_like(f) for f in factors]
-        pieces, grad_pieces = [f.unbind(0) for f in factors], [g.unbind(0) for g in grads]
-        last = len(sizes) - 1
-        h = th.conj_physical(grad)  # the recursion runs on conj(grad): no conjugate in its products
-        for s in range(len(index) - 1, -1, -1):
-            if rt["signs"][s] is not None:
-                h = h * rt["signs"][s]
-            if rt["inverse_perms"][s] is not None:
-                h = h.index_select(-1, rt["inverse_perms"][s])
-            if s == 0:
-                break
-            for j in range(len(sizes) - 1, -1, -1):
-                c, i = index[s][j]
-                h = _apply_group_backward(
-                    h, inputs[s - 1][j], pieces[c][i], j, j == last and j > 0, pres[j], posts[j], grad_pieces[c][i]
+        path, rt, p = ctx.path, ctx.rt, ctx.p
+        leaves = iter(ctx.saved_tensors)
+        take = lambda k: [next(leaves) for _ in range(k)]  # noqa: E731
+        size_classes = rt["size_classes"]
+        saved = dict(
+            arguments=take(len(rt["classes"])),
+            kept=[(next(leaves), take(c["size"] - 1)) for c in size_classes],
+        )
+        kept = [tuple(take(2)) for _ in size_classes]
+        tables, factors, psi = take(len(size_classes)), take(len(size_classes)), next(leaves)
+        inputs = [take(len(stage)) for stage in rt["factor_index"][1:]]
+        # d/d psi of sum_k g_k <psi|O_k|psi> is 2 psi (g O): its conjugate is conj(psi) (2 g O)
+        h = th.conj_physical(psi)
+        th.view_as_real(h).mul_((grad @ rt["signs_back"]).unsqueeze(-1))
+        # the backward's large temporaries live in the path's per-thread buffers (none of them is returned)
+        # the backward's large temporaries (the factors' and the tables' gradients, the latter in two orders) live in
+        # one of the path's per-thread buffers: none of them is returned
+        sizes, table_sizes = [f.numel() for f in factors], ctx.table_sizes
+        space = path._workspace("backward", sum(sizes) + 2 * sum(table_sizes), factors[0]).split(
+            [*sizes, *table_sizes, sum(table_sizes)]
+        )
+        conj_grads = _evolve_backward(rt, inputs, factors, h, space[: len(sizes)])
+        grad_angles = grad_sets = None
+        if ctx.needs_input_grad[3]:
+            # factor = products @ table on the real view: the conjugated gradient of the table from that of the factor
+            table_grads = [
+                th.bmm(
+                    products.mT,
+                    th.view_as_real(g).view(g.shape[0], products.shape[1], -1),
+                    out=th.view_as_real(out).view(g.shape[0], products.shape[2], -1),
                 )
-        columns = [pieces[c][i][..., 0] for c, i in index[0]]
-        for j, (c, i) in enumerate(index[0]):
-            hj = h.view(n, pres[j], sizes[j] * posts[j])
-            if pres[j] > 1:  # contract with the columns before and after group j
-                hj = th.bmm(_first_stage_state(columns[:j]).unsqueeze(1), hj)
-            hj = hj.view(n, sizes[j], posts[j])
-            if posts[j] > 1:
-                hj = th.bmm(hj, _first_stage_state(columns[j + 1 :]).unsqueeze(-1))
-            grad_pieces[c][i].zero_()
-            grad_pieces[c][i][..., 0] = hj.view(n, sizes[j])
-        for g in grads:  # back from the conjugated gradients
-            g.conj_physical_()
-        return (None, *grads)
+                for (_, products), g, out in zip(kept, conj_grads, space[len(sizes) : -1], strict=True)
+            ]
+            grad_sets = path._weight_side_backward(path._program, rt, saved, table_grads, p, space[-1])
+        if ctx.needs_input_grad[2]:
+            for c, (arguments, products), g, table in zip(rt["size_classes"], kept, conj_grads, tables, strict=True):
+                entries, d = table.shape[0], table.shape[1]
+                g_real = th.view_as_real(g.conj_physical()).view(entries, products.shape[1], -1)
+                grad_products = th.bmm(g_real, table.mT).transpose(0, 1).reshape(-1, d)
+                grad_feats = (grad_products @ c["to_products"].mT).view(arguments.shape).mul_(th.sin(arguments))
+                term = grad_feats @ c["enc_map"].mT
+                grad_angles = term.neg_() if grad_angles is None else grad_angles.sub_(term)
+        return None, None, grad_angles, grad_sets, None
 
 
 def _choice_layout(size: int) -> np.ndarray:
