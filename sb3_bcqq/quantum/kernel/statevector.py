@@ -649,7 +649,7 @@ class StatevectorPath:
         rt = self._runtime(self._program, weights.dtype, weights.device)
         if _hand_written(angles, sets):
             shared: dict = {}  # the forward leaves its tables here
-            values = self._circuit(angles, sets, shared)
+            values = self._circuit(angles, sets, False, shared)
             tables = shared["tables"]
         else:
             tables = self._tables(rt, sets)
@@ -671,17 +671,14 @@ class StatevectorPath:
         """Exact expectation values ``(..., B, n_obs)`` (``(B, n_obs)`` with ``single_set``), differentiable."""
         if not _hand_written(angles, weights):
             return self.readout(self._states(angles, weights, single_set, None, readout=True))
-        self._check_angles(angles)
-        sets, lead = self._sets(weights, single_set)
-        values = self._circuit(angles, sets)
-        return values.reshape(*lead, angles.shape[0], values.shape[-1])
+        return self._circuit(angles, weights, single_set)
 
-    def _circuit(self, angles: th.Tensor, sets: th.Tensor, shared: dict | None = None) -> th.Tensor:
-        """The expectations ``(P, B, n_obs)`` of the sets ``(P, n_weights)`` through :class:`_Circuit`."""
-        rt = self._runtime(self._program, sets.dtype, sets.device)
-        values = cast(th.Tensor, _Circuit.apply(self, rt, angles, sets, shared))  # (B P, n_obs), input-major
-        batch, p = angles.shape[0], sets.shape[0]
-        return values.view(batch, p, -1).transpose(0, 1) if p > 1 else values.unsqueeze(0)
+    def _circuit(self, angles: th.Tensor, weights: th.Tensor, single_set: bool, shared: dict | None = None) -> th.Tensor:
+        """:meth:`expectations` through :class:`_Circuit` (the weights in their own shape: no view nodes around it)."""
+        self._check_angles(angles)
+        _, lead = self._sets(weights, single_set)
+        rt = self._runtime(self._program, weights.dtype, weights.device)
+        return cast(th.Tensor, _Circuit.apply(self, rt, angles, weights, (*lead, angles.shape[0]), shared))
 
     def prepare(self, weights: th.Tensor) -> list[th.Tensor]:
         """The weight side of a no-gradient evaluation (``E0, E1`` of every stage), to reuse while the weights stay."""
@@ -885,14 +882,15 @@ class _Circuit(th.autograd.Function):
     ``shared``: a dict (or ``None``) that gets the weight side's tables, for a no-gradient evaluation to reuse."""
 
     @staticmethod
-    def forward(ctx, path, rt, angles, sets, shared):
+    def forward(ctx, path, rt, angles, weights, shape, shared):
+        sets = weights.reshape(-1, path.n_weights)
         tables, saved = path._weight_side_forward(path._program, rt, sets)
         if shared is not None:
             shared["tables"] = tables
         kept: list = []
         factors = path._factors(rt, angles, tables, keep=kept)
         psi, inputs = _evolve_keeping(rt, factors)
-        ctx.path, ctx.rt, ctx.p = path, rt, sets.shape[0]
+        ctx.path, ctx.rt, ctx.p, ctx.weights_shape = path, rt, sets.shape[0], weights.shape
         ctx.table_sizes = [t.numel() // 2 for t in tables]  # complex entries
         # saved as the node's tensors (freed after the backward unless the graph is retained), flat in an order that
         # the plan's shapes determine: the weight side's arguments, per size class the groups' entries and partial
@@ -908,7 +906,10 @@ class _Circuit(th.autograd.Function):
         for stage in inputs:
             leaves += stage
         ctx.save_for_backward(*leaves)
-        return th.view_as_real(psi).flatten(-2).square() @ rt["signs_real"]
+        values = th.view_as_real(psi).flatten(-2).square() @ rt["signs_real"]  # (B P, n_obs), input-major
+        if ctx.p > 1:
+            values = values.view(angles.shape[0], ctx.p, -1).transpose(0, 1).contiguous()
+        return values.view(*shape, -1)
 
     @staticmethod
     def backward(ctx, grad):
@@ -923,10 +924,13 @@ class _Circuit(th.autograd.Function):
         kept = [tuple(take(2)) for _ in size_classes]
         tables, factors, psi = take(len(size_classes)), take(len(size_classes)), next(leaves)
         inputs = [take(len(stage)) for stage in rt["factor_index"][1:]]
+        n_obs = grad.shape[-1]
+        if p > 1:  # (P, B, n_obs) -> (B P, n_obs), input-major like the states
+            grad = grad.reshape(p, -1, n_obs).transpose(0, 1)
+        grad = grad.reshape(-1, n_obs)
         # d/d psi of sum_k g_k <psi|O_k|psi> is 2 psi (g O): its conjugate is conj(psi) (2 g O)
         h = th.conj_physical(psi)
         th.view_as_real(h).mul_((grad @ rt["signs_back"]).unsqueeze(-1))
-        # the backward's large temporaries live in the path's per-thread buffers (none of them is returned)
         # the backward's large temporaries (the factors' and the tables' gradients, the latter in two orders) live in
         # one of the path's per-thread buffers: none of them is returned
         sizes, table_sizes = [f.numel() for f in factors], ctx.table_sizes
@@ -946,6 +950,7 @@ class _Circuit(th.autograd.Function):
                 for (_, products), g, out in zip(kept, conj_grads, space[len(sizes) : -1], strict=True)
             ]
             grad_sets = path._weight_side_backward(path._program, rt, saved, table_grads, p, space[-1])
+            grad_sets = grad_sets.view(ctx.weights_shape)
         if ctx.needs_input_grad[2]:
             for c, (arguments, products), g, table in zip(rt["size_classes"], kept, conj_grads, tables, strict=True):
                 entries, d = table.shape[0], table.shape[1]
@@ -954,7 +959,7 @@ class _Circuit(th.autograd.Function):
                 grad_feats = (grad_products @ c["to_products"].mT).view(arguments.shape).mul_(th.sin(arguments))
                 term = grad_feats @ c["enc_map"].mT
                 grad_angles = term.neg_() if grad_angles is None else grad_angles.sub_(term)
-        return None, None, grad_angles, grad_sets, None
+        return None, None, grad_angles, grad_sets, None, None
 
 
 def _choice_layout(size: int) -> np.ndarray:
