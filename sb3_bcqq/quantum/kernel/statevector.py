@@ -929,8 +929,7 @@ class _Circuit(th.autograd.Function):
             grad = grad.reshape(p, -1, n_obs).transpose(0, 1)
         grad = grad.reshape(-1, n_obs)
         # d/d psi of sum_k g_k <psi|O_k|psi> is 2 psi (g O): its conjugate is conj(psi) (2 g O)
-        h = th.conj_physical(psi)
-        th.view_as_real(h).mul_((grad @ rt["signs_back"]).unsqueeze(-1))
+        h = th.conj_physical(psi).mul_(grad @ rt["signs_back"])
         # the backward's large temporaries (the factors' and the tables' gradients, the latter in two orders) live in
         # one of the path's per-thread buffers: none of them is returned
         sizes, table_sizes = [f.numel() for f in factors], ctx.table_sizes
