@@ -478,10 +478,17 @@ class StatevectorPath:
             size, count = c["size"], len(c["groups"])
             grouped = e if c["qubits"] is None else e.index_select(2, c["qubits"])
             grouped = grouped.reshape(p * s_count * count, size, 8)  # (choice, row, col) flat
-            table, partials = grouped[:, 0], []
-            for q in range(1, size):  # the outer product of the qubits' (choice, row, col) entries
-                partials.append(table)
-                table = _outer(table, grouped[:, q])
+            # the outer product of the qubits' (choice, row, col) entries: for 4 qubits as that of the pairs (0, 1)
+            # and (2, 3), made in one product; else qubit by qubit
+            if size == 4:
+                halves = grouped.view(-1, 2, 2, 8)
+                pairs = (halves[:, :, 0].unsqueeze(-1) * halves[:, :, 1].unsqueeze(-2)).view(-1, 2, 64)
+                table, partials = _outer(pairs[:, 0], pairs[:, 1]), [pairs]
+            else:
+                table, partials = grouped[:, 0], []
+                for q in range(1, size):
+                    partials.append(table)
+                    table = _outer(table, grouped[:, q])
             kept.append((grouped, partials))
             # (c_0 i_0 j_0 c_1 i_1 j_1 ...) -> (c_0 c_1 ..., i_0 i_1 ..., j_0 j_1 ...): choices, rows, columns, by one
             # gather (a many-axis permute copies slowly)
@@ -515,13 +522,26 @@ class StatevectorPath:
                 h = g.reshape(-1).index_select(0, flat)
             else:
                 h = th.index_select(g.reshape(-1), 0, flat, out=space[: g.numel()])
-            per_qubit = th.empty(size, rows, 8, dtype=cdtype, device=g.device)
-            for q in range(size - 1, 0, -1):  # table = partial (x) e_q: conj grads partial^T h of e_q, h e_q of partial
-                hv = h.view(rows, -1, 8)
-                th.bmm(partials[q - 1].unsqueeze(1), hv, out=per_qubit[q].unsqueeze(1))
-                h = th.bmm(hv, grouped[:, q].unsqueeze(-1))
-            per_qubit[0] = h.view(rows, 8)
-            per_qubit = per_qubit.transpose(0, 1).reshape(p, s_count, count * size, 8)
+            # table = a (x) b: the conjugated gradients are a^T h of b and h b of a (no conjugate needed)
+            if size == 4:  # a, b: the pairs (0, 1), (2, 3); then each pair's members
+                hv, pairs = h.view(rows, 64, 64), partials[0]
+                pair_grads = th.empty(rows, 2, 64, dtype=cdtype, device=g.device)
+                th.bmm(hv, pairs[:, 1].unsqueeze(-1), out=pair_grads[:, 0].unsqueeze(-1))
+                th.bmm(pairs[:, 0].unsqueeze(1), hv, out=pair_grads[:, 1].unsqueeze(1))
+                pair_grads = pair_grads.view(2 * rows, 8, 8)
+                members = grouped.view(2 * rows, 2, 8)
+                per_member = th.empty(2, 2 * rows, 8, dtype=cdtype, device=g.device)
+                th.bmm(pair_grads, members[:, 1].unsqueeze(-1), out=per_member[0].unsqueeze(-1))
+                th.bmm(members[:, 0].unsqueeze(1), pair_grads, out=per_member[1].unsqueeze(1))
+                per_qubit = per_member.transpose(0, 1).reshape(p, s_count, count * size, 8)
+            else:  # a: the qubits before q, b: qubit q, from the last qubit to the first
+                per_qubit = th.empty(size, rows, 8, dtype=cdtype, device=g.device)
+                for q in range(size - 1, 0, -1):
+                    hv = h.view(rows, -1, 8)
+                    th.bmm(partials[q - 1].unsqueeze(1), hv, out=per_qubit[q].unsqueeze(1))
+                    h = th.bmm(hv, grouped[:, q].unsqueeze(-1))
+                per_qubit[0] = h.view(rows, 8)
+                per_qubit = per_qubit.transpose(0, 1).reshape(p, s_count, count * size, 8)
             if c["qubits"] is None:
                 grad_e = per_qubit
             else:
@@ -919,7 +939,7 @@ class _Circuit(th.autograd.Function):
         size_classes = rt["size_classes"]
         saved = dict(
             arguments=take(len(rt["classes"])),
-            kept=[(next(leaves), take(c["size"] - 1)) for c in size_classes],
+            kept=[(next(leaves), take(1 if c["size"] == 4 else c["size"] - 1)) for c in size_classes],
         )
         kept = [tuple(take(2)) for _ in size_classes]
         tables, factors, psi = take(len(size_classes)), take(len(size_classes)), next(leaves)
