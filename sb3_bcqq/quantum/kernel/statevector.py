@@ -11,11 +11,11 @@ gate of the stage already acts on its qubit (or it is a second encoding on that 
   trigonometric features of the weights (one ``addmm`` + ``cos`` and a fitted map for all stages and qubits);
 * the qubits are cut into consecutive groups of at most 4, and each group's matrices into one Kronecker factor
   ``K = sum_t (prod_k cos or sin of x_k / 2) (E_t0 (x) E_t1 (x) ...)``: the weight-only Kronecker products ``T_t`` are
-  built once per call (outer products, then one permutation into the factor layout), and the input-dependent
-  products of ``cos`` and ``sin`` are linear in trigonometric features of the inputs (one ``addmm`` + ``cos`` and a
-  fitted map), so that every factor of every stage and input is one batched matrix product ``products @ T`` (on the
-  real view of ``T``: the products are real); the factors then act on the state viewed as a tensor, one batched
-  matrix product each;
+  built once per call (outer products, for 4 qubits that of two pairs; then one permutation into the factor layout),
+  and the input-dependent products of ``cos`` and ``sin`` are linear in trigonometric features of the inputs (one
+  ``addmm`` + ``cos`` and a fitted map), so that every factor of every stage and input is one batched matrix product
+  ``products @ T`` (on the real view of ``T``: the products are real); the factors then act on the state viewed as a
+  tensor, one batched matrix product each;
 * the two-qubit gates (``cz``, ``cx``, ``swap``: each maps a basis state to a signed basis state) combine into one
   signed permutation of the amplitudes: a sign vector (the CZ chain) and, if any gate moves amplitudes, a gather.
 
