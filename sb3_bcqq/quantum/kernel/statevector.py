@@ -371,6 +371,18 @@ class StatevectorPath:
             readout_skip=self._readout_skip(perms[-1]) if s_count > 1 else (),
         )
 
+    @staticmethod
+    def _main_entries(program: dict, size_class: dict) -> tuple[int, int]:
+        """``(lo, hi)``: the entries of a size class's stack (stage-major) whose full factor the readout needs: not
+        the first stage's (only their first columns), nor the last stage's skipped groups at the end of the class."""
+        count, s_count = len(size_class["groups"]), program["n_stages"]
+        trailing = 0
+        for j in reversed(size_class["groups"]):
+            if j not in program["readout_skip"]:
+                break
+            trailing += 1
+        return count, max(count, s_count * count - trailing)
+
     def _readout_skip(self, last_perm: np.ndarray | None) -> tuple[int, ...]:
         """The qubit groups whose factor in the last stage cannot change the readout: the observables are diagonal, so
         after the last stage's signed permutation (folded into them) they depend on some qubits only, and a unitary
@@ -425,9 +437,11 @@ class StatevectorPath:
                     layout=th.as_tensor(_choice_layout(c["size"]), device=device, dtype=th.int32),
                     layout_inverse=th.as_tensor(np.argsort(_choice_layout(c["size"])), device=device, dtype=th.int32),
                     layout_flat={},  # per row count: the flat gather indices of the layout and of its inverse
+                    main=self._main_entries(program, c),
                 )
                 for c in program["size_classes"]
             ],
+            geometry=_geometry([2**g for g in self.groups]),
             perms=[None if p is None else th.as_tensor(p, device=device) for p in program["perms"]],
             inverse_perms=[None if p is None else th.as_tensor(np.argsort(p), device=device) for p in program["perms"]],
             factor_index=_factor_index(program, len(self.groups)),
@@ -591,6 +605,27 @@ class StatevectorPath:
                 offset += math.prod(shape)
             out.append(th.view_as_complex(raw.view(entries, -1, d * d, 2)).view(entries, -1, d, d))
         return out
+
+    def _readout_factors(
+        self, rt: dict, angles: th.Tensor, tables: list[th.Tensor], keep: list
+    ) -> tuple[list[th.Tensor], list[th.Tensor]]:
+        """:meth:`_factors` for the readout: per size class the full factors of its main entries
+        (:meth:`_main_entries`) ``(hi - lo, B P, d, d)`` and only the first columns of the first stage's
+        ``(lo, B P, d)``; ``keep`` gets the ``cos`` arguments and the products."""
+        batch, mains, columns = angles.shape[0], [], []
+        for c, table in zip(rt["size_classes"], tables, strict=True):
+            entries, d = table.shape[0], 2 ** c["size"]
+            lo, hi = c["main"]
+            arguments = th.addmm(c["enc_offset"], angles, c["enc_map"])
+            products = (th.cos(arguments).view(batch * entries, d) @ c["to_products"]).view(batch, entries, d)
+            products = products.transpose(0, 1)
+            keep.append((arguments, products))
+            rows = batch * (table.shape[-1] // (2 * d * d))  # B P
+            raw = th.bmm(products[lo:hi], table[lo:hi])
+            mains.append(th.view_as_complex(raw.view(hi - lo, rows, d, d, 2)))
+            raw = th.bmm(products[:lo], _first_columns(table[:lo], d))
+            columns.append(th.view_as_complex(raw.view(lo, rows, d, 2)))
+        return mains, columns
 
     def _workspace(self, name: str, numel: int, like: th.Tensor) -> th.Tensor:
         """This thread's reusable buffer ``name`` of at least ``numel`` entries of ``like``'s dtype and device (grown
@@ -807,23 +842,30 @@ def _evolve_plain(
     return psi
 
 
-def _geometry(rt: dict, pieces: list) -> tuple[list[int], list[int], list[int]]:
-    """The group sizes and, per group, the amplitudes before and after it in the index order."""
-    sizes = [pieces[c][i].shape[-1] for c, i in rt["factor_index"][0]]
-    dim = math.prod(sizes)
-    pres = [math.prod(sizes[:j]) for j in range(len(sizes))]
-    return sizes, pres, [dim // (pres[j] * sizes[j]) for j in range(len(sizes))]
+def _geometry(dims: list[int]) -> tuple[list[int], list[int], list[int]]:
+    """The group dimensions and, per group, the amplitudes before and after it in the index order."""
+    dim = math.prod(dims)
+    pres = [math.prod(dims[:j]) for j in range(len(dims))]
+    return dims, pres, [dim // (pres[j] * dims[j]) for j in range(len(dims))]
 
 
-def _evolve_keeping(rt: dict, factors: list[th.Tensor]) -> tuple[th.Tensor, list[list]]:
-    """The final states ``(N, D)`` of the stacked Kronecker factors *as the readout sees them* (the factors of
-    ``rt["readout_skip"]`` in the last stage and its signs left out: neither changes an expectation), and the state
-    before every (stage, group) factor (for :func:`_evolve_backward`; ``None`` for a factor left out)."""
+def _first_columns(table: th.Tensor, d: int) -> th.Tensor:
+    """The entries of a table ``(E, d, P 2 d d)`` (real view) that make the factors' first columns: ``(E, d, P 2 d)``."""
+    entries, choices = table.shape[:2]
+    return table.view(entries, choices, -1, d, d, 2).select(-2, 0).reshape(entries, choices, -1)
+
+
+def _evolve_keeping(rt: dict, mains: list[th.Tensor], columns: list[th.Tensor]) -> tuple[th.Tensor, list[list]]:
+    """The final states ``(N, D)`` *as the readout sees them* (the factors of ``rt["readout_skip"]`` in the last stage
+    and its signs left out: neither changes an expectation) from the main factors and the first stage's columns
+    (:meth:`StatevectorPath._readout_factors`), and the state before every (stage, group) factor (for
+    :func:`_evolve_backward`; ``None`` for a factor left out)."""
     index, skip = rt["factor_index"], rt["readout_skip"]
-    pieces = [f.unbind(0) for f in factors]  # every (stage, group) factor as a view, in one call per size class
-    sizes, pres, posts = _geometry(rt, pieces)
+    offsets = [c["main"][0] for c in rt["size_classes"]]
+    pieces = [f.unbind(0) for f in mains]  # every factor as a view, in one call per size class
+    sizes, pres, posts = rt["geometry"]
     last, final = len(sizes) - 1, len(index) - 1
-    psi = _first_stage_state([pieces[c][i][..., 0] for c, i in index[0]])
+    psi = _first_stage_state([columns[c][i] for c, i in index[0]])
     inputs: list[list] = []
     for s, stage in enumerate(index):
         if s > 0:
@@ -833,7 +875,7 @@ def _evolve_keeping(rt: dict, factors: list[th.Tensor]) -> tuple[th.Tensor, list
                     kept.append(None)
                     continue
                 kept.append(psi)
-                psi = _apply_group(psi, pieces[c][i], j, j == last and j > 0, pres[j], posts[j])
+                psi = _apply_group(psi, pieces[c][i - offsets[c]], j, j == last and j > 0, pres[j], posts[j])
             inputs.append(kept)
         if rt["perms"][s] is not None:
             psi = psi.index_select(-1, rt["perms"][s])
@@ -843,19 +885,18 @@ def _evolve_keeping(rt: dict, factors: list[th.Tensor]) -> tuple[th.Tensor, list
 
 
 def _evolve_backward(
-    rt: dict, inputs: list[list[th.Tensor]], factors: list[th.Tensor], h: th.Tensor, spaces: list[th.Tensor]
-) -> list:
+    rt: dict, inputs: list[list], mains: list[th.Tensor], columns: list[th.Tensor], h: th.Tensor, spaces: list
+) -> tuple[list[th.Tensor], list[th.Tensor]]:
     """The backward of :func:`_evolve_keeping` on the conjugated gradient ``h = conj(g)`` of the final states (``h``
-    is overwritten): the *conjugated* gradients of the factors, one stack per size class like ``factors``, written
-    into ``spaces`` (one buffer per size class, at least the factors' size). The
-    stages are walked back with the inverse permutations; ``f^T h`` is the conjugated gradient of a factor's input and
-    ``h x^T`` that of the factor, so no product needs a conjugate; the first stage only needs its factors' first
-    columns."""
+    is overwritten): the *conjugated* gradients of the main factors (written into ``spaces``, one buffer per size
+    class) and of the first stage's columns. The stages are walked back with the inverse permutations; ``f^T h`` is
+    the conjugated gradient of a factor's input and ``h x^T`` that of the factor, so no product needs a conjugate."""
     index = rt["factor_index"]
-    grads = [space[: f.numel()].view(f.shape) for f, space in zip(factors, spaces, strict=True)]
-    pieces, grad_pieces = [f.unbind(0) for f in factors], [g.unbind(0) for g in grads]
-    sizes, pres, posts = _geometry(rt, pieces)
-    n, last = factors[0].shape[1], len(sizes) - 1
+    offsets = [c["main"][0] for c in rt["size_classes"]]
+    grads = [space[: f.numel()].view(f.shape) for f, space in zip(mains, spaces, strict=True)]
+    pieces, grad_pieces = [f.unbind(0) for f in mains], [g.unbind(0) for g in grads]
+    sizes, pres, posts = rt["geometry"]
+    n, last = columns[0].shape[1], len(sizes) - 1
     for s in range(len(index) - 1, -1, -1):
         if rt["signs"][s] is not None and s < len(index) - 1:
             h = h.mul_(rt["signs"][s])
@@ -866,22 +907,24 @@ def _evolve_backward(
         for j in range(len(sizes) - 1, -1, -1):
             c, i = index[s][j]
             if inputs[s - 1][j] is None:  # left out of the forward: it cannot change the readout
-                grad_pieces[c][i].zero_()
+                if i - offsets[c] < len(grad_pieces[c]):  # (computed only when not at the end of its class)
+                    grad_pieces[c][i - offsets[c]].zero_()
                 continue
+            k = i - offsets[c]
             h = _apply_group_backward(
-                h, inputs[s - 1][j], pieces[c][i], j, j == last and j > 0, pres[j], posts[j], grad_pieces[c][i]
+                h, inputs[s - 1][j], pieces[c][k], j, j == last and j > 0, pres[j], posts[j], grad_pieces[c][k]
             )
-    columns = [pieces[c][i][..., 0] for c, i in index[0]]
+    column_grads = [th.empty_like(cl) for cl in columns]
+    firsts = [columns[c][i] for c, i in index[0]]
     for j, (c, i) in enumerate(index[0]):
         hj = h.view(n, pres[j], sizes[j] * posts[j])
         if pres[j] > 1:  # contract with the columns before and after group j
-            hj = th.bmm(_first_stage_state(columns[:j]).unsqueeze(1), hj)
+            hj = th.bmm(_first_stage_state(firsts[:j]).unsqueeze(1), hj)
         hj = hj.view(n, sizes[j], posts[j])
         if posts[j] > 1:
-            hj = th.bmm(hj, _first_stage_state(columns[j + 1 :]).unsqueeze(-1))
-        grad_pieces[c][i].zero_()
-        grad_pieces[c][i][..., 0] = hj.view(n, sizes[j])
-    return grads
+            hj = th.bmm(hj, _first_stage_state(firsts[j + 1 :]).unsqueeze(-1))
+        column_grads[c][i].copy_(hj.view(n, sizes[j]))
+    return grads, column_grads
 
 
 def _hand_written(angles: th.Tensor, weights: th.Tensor) -> bool:
@@ -908,8 +951,8 @@ class _Circuit(th.autograd.Function):
         if shared is not None:
             shared["tables"] = tables
         kept: list = []
-        factors = path._factors(rt, angles, tables, keep=kept)
-        psi, inputs = _evolve_keeping(rt, factors)
+        mains, columns = path._readout_factors(rt, angles, tables, kept)
+        psi, inputs = _evolve_keeping(rt, mains, columns)
         ctx.path, ctx.rt, ctx.p, ctx.weights_shape = path, rt, sets.shape[0], weights.shape
         ctx.table_sizes = [t.numel() // 2 for t in tables]  # complex entries
         # saved as the node's tensors (freed after the backward unless the graph is retained), flat in an order that
@@ -922,7 +965,7 @@ class _Circuit(th.autograd.Function):
         for pair in kept:
             leaves += pair
         leaves += tables if ctx.needs_input_grad[2] else [None] * len(tables)
-        leaves += [*factors, psi]
+        leaves += [*mains, *columns, psi]
         for stage in inputs:
             leaves += stage
         ctx.save_for_backward(*leaves)
@@ -942,7 +985,8 @@ class _Circuit(th.autograd.Function):
             kept=[(next(leaves), take(1 if c["size"] == 4 else c["size"] - 1)) for c in size_classes],
         )
         kept = [tuple(take(2)) for _ in size_classes]
-        tables, factors, psi = take(len(size_classes)), take(len(size_classes)), next(leaves)
+        tables, mains, columns = take(len(size_classes)), take(len(size_classes)), take(len(size_classes))
+        psi = next(leaves)
         inputs = [take(len(stage)) for stage in rt["factor_index"][1:]]
         n_obs = grad.shape[-1]
         if p > 1:  # (P, B, n_obs) -> (B P, n_obs), input-major like the states
@@ -952,29 +996,44 @@ class _Circuit(th.autograd.Function):
         h = th.conj_physical(psi).mul_(grad @ rt["signs_back"])
         # the backward's large temporaries (the factors' and the tables' gradients, the latter in two orders) live in
         # one of the path's per-thread buffers: none of them is returned
-        sizes, table_sizes = [f.numel() for f in factors], ctx.table_sizes
-        space = path._workspace("backward", sum(sizes) + 2 * sum(table_sizes), factors[0]).split(
+        sizes, table_sizes = [f.numel() for f in mains], ctx.table_sizes
+        space = path._workspace("backward", sum(sizes) + 2 * sum(table_sizes), psi).split_with_sizes(
             [*sizes, *table_sizes, sum(table_sizes)]
         )
-        conj_grads = _evolve_backward(rt, inputs, factors, h, space[: len(sizes)])
+        main_grads, column_grads = _evolve_backward(rt, inputs, mains, columns, h, space[: len(sizes)])
         grad_angles = grad_sets = None
+        batch = psi.shape[0] // p
         if ctx.needs_input_grad[3]:
-            # factor = products @ table on the real view: the conjugated gradient of the table from that of the factor
-            table_grads = [
-                th.bmm(
-                    products.mT,
-                    th.view_as_real(g).view(g.shape[0], products.shape[1], -1),
-                    out=th.view_as_real(out).view(g.shape[0], products.shape[2], -1),
-                )
-                for (_, products), g, out in zip(kept, conj_grads, space[len(sizes) : -1], strict=True)
-            ]
+            # factor = products @ table on the real view: the conjugated gradient of the table from those of the
+            # factors (the first stage's only in its first columns; the entries the readout skips get zero)
+            table_grads = []
+            for c, (_, products), gm, gc, out in zip(
+                size_classes, kept, main_grads, column_grads, space[len(sizes) : -1], strict=True
+            ):
+                (lo, hi), d = c["main"], products.shape[-1]
+                width = 2 * d * d * p  # the table's last dimension
+                out = th.view_as_real(out).view(products.shape[0], d, width)
+                if hi > lo:
+                    th.bmm(products[lo:hi].mT, th.view_as_real(gm).view(hi - lo, batch, width), out=out[lo:hi])
+                out[:lo].zero_()
+                out[hi:].zero_()
+                cols = th.bmm(products[:lo].mT, th.view_as_real(gc).view(lo, batch, width // d))
+                out[:lo].view(lo, d, p, d, d, 2).select(-2, 0).copy_(cols.view(lo, d, p, d, 2))
+                table_grads.append(out)
             grad_sets = path._weight_side_backward(path._program, rt, saved, table_grads, p, space[-1])
             grad_sets = grad_sets.view(ctx.weights_shape)
         if ctx.needs_input_grad[2]:
-            for c, (arguments, products), g, table in zip(rt["size_classes"], kept, conj_grads, tables, strict=True):
-                entries, d = table.shape[0], table.shape[1]
-                g_real = th.view_as_real(g.conj_physical()).view(entries, products.shape[1], -1)
-                grad_products = th.bmm(g_real, table.mT).transpose(0, 1).reshape(-1, d)
+            for c, (arguments, products), gm, gc, table in zip(
+                size_classes, kept, main_grads, column_grads, tables, strict=True
+            ):
+                (lo, hi), d = c["main"], products.shape[-1]
+                grad_products = th.zeros_like(products)
+                if hi > lo:
+                    g_real = th.view_as_real(gm.conj_physical()).view(hi - lo, batch, table.shape[-1])
+                    th.bmm(g_real, table[lo:hi].mT, out=grad_products[lo:hi])
+                g_real = th.view_as_real(gc.conj_physical()).view(lo, batch, table.shape[-1] // d)
+                th.bmm(g_real, _first_columns(table[:lo], d).mT, out=grad_products[:lo])
+                grad_products = grad_products.transpose(0, 1).reshape(-1, d)
                 grad_feats = (grad_products @ c["to_products"].mT).view(arguments.shape).mul_(th.sin(arguments))
                 term = grad_feats @ c["enc_map"].mT
                 grad_angles = term.neg_() if grad_angles is None else grad_angles.sub_(term)
