@@ -514,13 +514,14 @@ class StatevectorPath:
         return tables, dict(arguments=arguments, kept=kept)
 
     def _weight_side_backward(
-        self, program: dict, rt: dict, saved: dict, conj_grads: list[th.Tensor], p: int, space: th.Tensor | None = None
+        self, program: dict, rt: dict, saved: dict, conj_grads: list[th.Tensor], p: int, space: th.Tensor
     ) -> th.Tensor:
         """The gradient ``(P, n_weights)`` of the weights from the *conjugated* gradients of the weight side's tables
-        (in their real view): the outer products' backward as batched matrix-vector products from the last qubit of a
-        group to the first (on conjugated gradients no product needs a conjugate), then the fitted maps and ``cos``
-        by hand (the conjugation folded into the map). The idle weights get an exact zero. ``space``: a complex buffer
-        of at least the tables' size for the gradients in the outer products' order (fresh memory if ``None``)."""
+        (in their real view): the outer products' backward as batched matrix-vector products (for 4 qubits through
+        the two pairs, else from the last qubit of a group to the first; on conjugated gradients no product needs a
+        conjugate), then the fitted maps and ``cos`` by hand (the conjugation folded into the map). The idle weights
+        get an exact zero. ``space``: a complex buffer of at least the tables' size for the gradients in the outer
+        products' order."""
         s_count, n = program["n_stages"], self.n_qubits
         cdtype = rt["cdtype"]
         grad_e = None  # conjugated gradients of every (stage, qubit)'s E0, E1 entries
@@ -532,10 +533,7 @@ class StatevectorPath:
                 g = g.permute(2, 0, 1, 3).contiguous()
             g = th.view_as_complex(g.view(rows, 2**size * dd, 2))  # the layout's order
             flat = _flat_indices(rows, c["layout"], c["layout_inverse"], c["layout_flat"])[1]
-            if space is None:
-                h = g.reshape(-1).index_select(0, flat)
-            else:
-                h = th.index_select(g.reshape(-1), 0, flat, out=space[: g.numel()])
+            h = th.index_select(g.reshape(-1), 0, flat, out=space[: g.numel()])
             # table = a (x) b: the conjugated gradients are a^T h of b and h b of a (no conjugate needed)
             if size == 4:  # a, b: the pairs (0, 1), (2, 3); then each pair's members
                 hv, pairs = h.view(rows, 64, 64), partials[0]
@@ -579,25 +577,19 @@ class StatevectorPath:
             grad_w.mul_(rt["active_real"])
         return grad_w
 
-    def _factors(
-        self, rt: dict, angles: th.Tensor, tables: list[th.Tensor], reuse: bool = False, keep: list | None = None
-    ) -> list[th.Tensor]:
+    def _factors(self, rt: dict, angles: th.Tensor, tables: list[th.Tensor], reuse: bool = False) -> list[th.Tensor]:
         """The Kronecker factors of every stage and group, per group size class ``(S |J|, B P, d, d)`` (rows ordered
         input-major), from the weight side's tables and the input angles: one ``addmm`` + ``cos``, the products of
         ``cos`` and ``sin`` from one small product with the fitted map, and one batched product per size class.
         ``reuse`` (a no-gradient call whose factors do not outlive it): the products are written into this thread's
-        workspace (:meth:`_workspace`) instead of fresh memory. ``keep``: a list that gets, per size class, the
-        ``cos`` arguments and the products (for a hand-written backward)."""
+        workspace (:meth:`_workspace`) instead of fresh memory."""
         batch, out, offset = angles.shape[0], [], 0
         shapes = [(table.shape[0], batch, table.shape[-1]) for table in tables]
         space = self._workspace("factors", sum(math.prod(s) for s in shapes), tables[0]) if reuse else None
         for c, table, shape in zip(rt["size_classes"], tables, shapes, strict=True):
             entries, d = table.shape[0], 2 ** c["size"]
-            arguments = th.addmm(c["enc_offset"], angles, c["enc_map"])
-            products = (th.cos(arguments).view(batch * entries, d) @ c["to_products"]).view(batch, entries, d)
-            products = products.transpose(0, 1)
-            if keep is not None:
-                keep.append((arguments, products))
+            feats = th.cos(th.addmm(c["enc_offset"], angles, c["enc_map"]))
+            products = (feats.view(batch * entries, d) @ c["to_products"]).view(batch, entries, d).transpose(0, 1)
             if space is None:
                 raw = th.bmm(products, table)
             else:
