@@ -9,9 +9,10 @@ import reference
 import torch as th
 from conftest import capture_logs
 from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_bcqq import BCQQ, from_arrays
-from sb3_bcqq.data import PackedTransitions, TransitionBatch, buffer_arrays
+from sb3_bcqq.data import PackedTransitions, RowSampler, TransitionBatch, buffer_arrays
 from sb3_bcqq.quantum.estimators import spsa_directions
 
 OBS2 = spaces.Box(-10.0, 10.0, (2,), np.float32)
@@ -91,6 +92,45 @@ def test_the_batch_is_the_data_in_order():
     np.testing.assert_array_equal(batch.actions.numpy(), data["action"])
     np.testing.assert_array_equal(batch.rewards.numpy(), data["reward"])
     np.testing.assert_array_equal(batch.terminated.numpy(), data["terminated"].astype(np.float32))
+
+
+@pytest.mark.parametrize("batch_size, chunk", [(32, 4), (1, 64), (7, 3)])
+def test_the_row_sampler_draws_what_batch_by_batch_draws_give(batch_size, chunk):
+    """Batches in chunks equal one draw per batch, and sync() (inside a chunk, at its end, twice) leaves the generator
+    exactly where one draw per batch leaves it."""
+    sampled, single = np.random.default_rng(11), np.random.default_rng(11)
+    sampler = RowSampler(sampled, 1000, batch_size, chunk=chunk)
+    assert sampler.chunk == chunk
+    for handed_out in (chunk + 1, chunk, 0, 2):
+        for _ in range(handed_out):
+            np.testing.assert_array_equal(sampler.next().numpy(), single.integers(0, 1000, size=batch_size))
+        sampler.sync()
+        assert sampled.bit_generator.state == single.bit_generator.state
+
+
+def test_a_save_inside_learn_continues_exactly(tmp_path):
+    """A model saved by a callback in the middle of learn (inside a chunk of mini-batch indices) and loaded continues
+    the uninterrupted run exactly."""
+    data = collect_transitions_small()
+
+    class SaveAt(BaseCallback):
+        def _on_step(self) -> bool:
+            if self.num_timesteps == 7:
+                self.model.save(tmp_path / "at7.zip")
+            return True
+
+    straight = BCQQ("MlpPolicy", None, replay_buffer=data, seed=5, learning_rate=1e-2)
+    straight.learn(20, callback=SaveAt())
+    resumed = BCQQ.load(tmp_path / "at7.zip", replay_buffer=data)
+    resumed.learn(13, reset_num_timesteps=False)
+    for name, value in straight.policy.state_dict().items():
+        assert th.equal(value, resumed.policy.state_dict()[name]), name
+
+
+def collect_transitions_small():
+    from sb3_bcqq import collect_transitions
+
+    return collect_transitions("CartPole-v1", 300, seed=2)
 
 
 def test_spsa_step_matches_its_definition():

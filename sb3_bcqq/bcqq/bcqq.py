@@ -30,6 +30,7 @@ from sb3_bcqq.common.seeds import is_seed
 from sb3_bcqq.common.spaces import check_spaces
 from sb3_bcqq.data.buffers import (
     PackedTransitions,
+    RowSampler,
     TransitionBatch,
     check_matching_spaces,
     check_replay_buffer,
@@ -202,6 +203,7 @@ class BCQQ(OffPolicyAlgorithm):
         self._fused_step: FusedAdamStep | None = None
         self._gradient_step: GradientStep | None = None
         self._dataset: PackedTransitions | None = None
+        self._sampler: RowSampler | None = None  # mini-batch rows from _rng, drawn in chunks
         self._rng: np.random.Generator | None = None
         if env is None and replay_buffer is not None:
             check_spaces(replay_buffer.observation_space, replay_buffer.action_space)
@@ -287,6 +289,7 @@ class BCQQ(OffPolicyAlgorithm):
         """Validate the buffer, keep its transitions as packed tensors for sampling (the buffer is left untouched), let
         the policy fit its angle scalings, and choose the gradient strategy of this :meth:`learn` call."""
         data = validate_buffer(self.replay_buffer, self.observation_space, self.action_space)
+        self._sync_sampling()
         self._dataset = PackedTransitions(data, self.device)
         self.policy.prepare(data["obs"])
         self._gradient_step = make_gradient_step(
@@ -363,9 +366,12 @@ class BCQQ(OffPolicyAlgorithm):
         if not self.policy.training:
             self.policy.set_training_mode(True)
         self._update_learning_rate(self.policy.optimizer)
-        for _ in range(gradient_steps):
+        if self._sampler is None or self._sampler.batch_size != batch_size:
+            self._sync_sampling()
             assert self._rng is not None
-            self._last_step = self.train_on_batch(self._dataset.sample(batch_size, self._rng))
+            self._sampler = RowSampler(self._rng, len(self._dataset), batch_size)
+        for _ in range(gradient_steps):
+            self._last_step = self.train_on_batch(self._dataset.rows(self._sampler.next()))
         self._n_updates += gradient_steps
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
 
@@ -447,8 +453,20 @@ class BCQQ(OffPolicyAlgorithm):
         try:
             return self._learn(total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar)
         finally:
+            self._sync_sampling()
             if self.flush_denormal:
                 th.set_flush_denormal(False)
+
+    def _sync_sampling(self) -> None:
+        """Leave ``_rng`` exactly where drawing every mini-batch so far on its own would have left it (the sampler
+        draws them in chunks): before saving, pickling, and at the end of :meth:`learn`."""
+        if self._sampler is not None:
+            self._sampler.sync()
+            self._sampler = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        self._sync_sampling()
+        return self.__dict__.copy()
 
     def _learn(
         self: SelfBCQQ,
@@ -489,6 +507,7 @@ class BCQQ(OffPolicyAlgorithm):
             "q_net_target",
             "generator",
             "_dataset",
+            "_sampler",
             "_target_pairs",
             "_spsa_generator",
             "_last_step",
@@ -507,6 +526,7 @@ class BCQQ(OffPolicyAlgorithm):
     ) -> None:
         """Save the model (SB3's ``.zip``), with the SPSA generator's state so that a loaded model continues the same
         random stream. The dataset is not saved (``save_replay_buffer`` does that)."""
+        self._sync_sampling()
         if self._spsa_generator is not None:
             self._spsa_generator_state = self._spsa_generator.get_state().numpy()
         super().save(path, exclude=exclude, include=include)

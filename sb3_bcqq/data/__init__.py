@@ -4,6 +4,7 @@ policies; the CartPole expert; validation and the packed tensors training sample
 from sb3_bcqq.data.adapters import from_arrays, from_d3rlpy, from_minari, load_npz, npz_env_id, save_npz, to_minari
 from sb3_bcqq.data.buffers import (
     PackedTransitions,
+    RowSampler,
     TransitionBatch,
     buffer_arrays,
     check_matching_spaces,
@@ -17,6 +18,7 @@ from sb3_bcqq.data.experts import CartPoleExpert, noisy_expert_transitions
 __all__ = [
     "CartPoleExpert",
     "PackedTransitions",
+    "RowSampler",
     "TransitionBatch",
     "buffer_arrays",
     "check_matching_spaces",

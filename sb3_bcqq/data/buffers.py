@@ -18,8 +18,9 @@ key            dtype, shape   meaning
 
 from __future__ import annotations
 
+import copy
 import math
-from typing import NamedTuple, cast
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -194,10 +195,65 @@ class PackedTransitions:
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> TransitionBatch:
         """A mini-batch drawn uniformly with replacement (the row indices from ``rng``)."""
-        index = th.from_numpy(rng.integers(0, len(self), size=batch_size)).to(self.packed.device)
+        return self.rows(th.from_numpy(rng.integers(0, len(self), size=batch_size)))
+
+    def rows(self, index: th.Tensor) -> TransitionBatch:
+        """The mini-batch of the given row indices (int64)."""
+        index = index.to(self.packed.device)
         f, shape = self.n_features, self.observation_shape
         obs, next_obs, reward, terminated = self.packed.index_select(0, index).split([f, f, 1, 1], dim=1)
         if len(shape) > 1:
             obs, next_obs = obs.unflatten(1, shape), next_obs.unflatten(1, shape)
         actions = self.actions.index_select(0, index)
         return TransitionBatch(obs, actions, reward.squeeze(1), next_obs, terminated.squeeze(1))
+
+
+class RowSampler:
+    """Row indices of uniform mini-batches (with replacement) drawn from ``rng`` ``chunk`` batches at a time.
+
+    numpy draws bounded integers one after another from the bit generator, so a chunk holds exactly the indices that
+    drawing its batches one by one gives, and :meth:`sync` leaves ``rng`` exactly where that would have left it after
+    the batches handed out so far (the rest of the chunk is dropped; the next batch is drawn again, the same). Where
+    numpy does not behave so (checked at construction on a copy of ``rng``), every batch is drawn on its own. One
+    call into numpy per chunk instead of per batch: the first numpy call of a training step costs several times its
+    work.
+
+    :param rng: the generator, advanced in place
+    :param n_rows: the number of rows to draw from
+    :param batch_size: rows per batch
+    :param chunk: batches per draw
+    """
+
+    def __init__(self, rng: np.random.Generator, n_rows: int, batch_size: int, chunk: int = 64):
+        self.rng, self.n_rows, self.batch_size = rng, n_rows, batch_size
+        self.chunk = chunk if chunk > 1 and _chunks_match_single_draws(rng, n_rows, batch_size) else 1
+        self._start: Any = None  # the generator's state before the current chunk
+        self._rows: th.Tensor | None = None
+        self._used = 0  # batches of the current chunk handed out
+
+    def next(self) -> th.Tensor:
+        """The next batch's row indices ``(batch_size,)`` (int64)."""
+        if self._rows is None or self._used == self.chunk:
+            self._start = self.rng.bit_generator.state if self.chunk > 1 else None
+            self._rows = th.from_numpy(self.rng.integers(0, self.n_rows, size=self.chunk * self.batch_size))
+            self._used = 0
+        out = self._rows.narrow(0, self._used * self.batch_size, self.batch_size)
+        self._used += 1
+        return out
+
+    def sync(self) -> None:
+        """Leave the generator where drawing the batches handed out so far one by one would have left it."""
+        if self._rows is not None and self._used < self.chunk:
+            assert self._start is not None
+            self.rng.bit_generator.state = self._start
+            if self._used:
+                self.rng.integers(0, self.n_rows, size=self._used * self.batch_size)
+        self._rows, self._start, self._used = None, None, 0
+
+
+def _chunks_match_single_draws(rng: np.random.Generator, n_rows: int, batch_size: int) -> bool:
+    """Whether one draw of two batches equals two draws of one batch each, from the same state (on copies)."""
+    one, two = copy.deepcopy(rng), copy.deepcopy(rng)
+    together = one.integers(0, n_rows, size=2 * batch_size)
+    apart = np.concatenate([two.integers(0, n_rows, size=batch_size) for _ in range(2)])
+    return bool(np.array_equal(together, apart)) and one.bit_generator.state == two.bit_generator.state
