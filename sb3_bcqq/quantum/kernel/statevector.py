@@ -588,8 +588,7 @@ class StatevectorPath:
         space = self._workspace("factors", sum(math.prod(s) for s in shapes), tables[0]) if reuse else None
         for c, table, shape in zip(rt["size_classes"], tables, shapes, strict=True):
             entries, d = table.shape[0], 2 ** c["size"]
-            feats = th.cos(th.addmm(c["enc_offset"], angles, c["enc_map"]))
-            products = (feats.view(batch * entries, d) @ c["to_products"]).view(batch, entries, d).transpose(0, 1)
+            _, products = _input_products(c, angles, entries)
             if space is None:
                 raw = th.bmm(products, table)
             else:
@@ -608,9 +607,7 @@ class StatevectorPath:
         for c, table in zip(rt["size_classes"], tables, strict=True):
             entries, d = table.shape[0], 2 ** c["size"]
             lo, hi = c["main"]
-            arguments = th.addmm(c["enc_offset"], angles, c["enc_map"])
-            products = (th.cos(arguments).view(batch * entries, d) @ c["to_products"]).view(batch, entries, d)
-            products = products.transpose(0, 1)
+            arguments, products = _input_products(c, angles, entries)
             keep.append((arguments, products))
             rows = batch * (table.shape[-1] // (2 * d * d))  # B P
             raw = th.bmm(products[lo:hi], table[lo:hi])
@@ -839,6 +836,15 @@ def _geometry(dims: list[int]) -> tuple[list[int], list[int], list[int]]:
     dim = math.prod(dims)
     pres = [math.prod(dims[:j]) for j in range(len(dims))]
     return dims, pres, [dim // (pres[j] * dims[j]) for j in range(len(dims))]
+
+
+def _input_products(size_class: dict, angles: th.Tensor, entries: int) -> tuple[th.Tensor, th.Tensor]:
+    """The ``cos`` arguments of the inputs' trigonometric features ``(B, entries d)`` and the products of ``cos`` and
+    ``sin`` of the half angles ``(entries, B, d)`` of a size class (one ``addmm`` + ``cos``, one small product)."""
+    batch, d = angles.shape[0], 2 ** size_class["size"]
+    arguments = th.addmm(size_class["enc_offset"], angles, size_class["enc_map"])
+    products = (th.cos(arguments).view(batch * entries, d) @ size_class["to_products"]).view(batch, entries, d)
+    return arguments, products.transpose(0, 1)
 
 
 def _first_columns(table: th.Tensor, d: int) -> th.Tensor:
