@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_bcqq.common.imports import require
+from sb3_bcqq.common.imports import require, require_in_background
 from sb3_bcqq.hardware import statevector_expectations, to_qiskit
 from sb3_bcqq.quantum import VQC
 
@@ -44,6 +44,26 @@ def test_missing_extra_names_what_to_install(monkeypatch):
     monkeypatch.setitem(sys.modules, "qiskit", None)  # as if qiskit were not installed
     with pytest.raises(ImportError, match=r"qiskit is not installed.*sb3-bcqq\[hardware\]"):
         to_qiskit(VQC())
+
+
+def test_a_background_import_gives_the_module_or_the_plain_import_error(tmp_path, monkeypatch):
+    import json as json_module
+
+    assert require_in_background("json", "pip install json")() is json_module
+    with pytest.raises(ImportError, match=r"not_installed_backend is not installed.*sb3-bcqq\[hardware\]"):
+        require_in_background("not_installed_backend", "pip install 'sb3-bcqq[hardware]'")()
+    # a module whose import fails in the thread is imported again in the caller's thread, with that error
+    (tmp_path / "failing_once.py").write_text(
+        "import threading\n"
+        "if threading.current_thread() is not threading.main_thread():\n"
+        "    raise RuntimeError('not in this thread')\n"
+        "VALUE = 7\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    assert require_in_background("failing_once", "-")().VALUE == 7
+    (tmp_path / "failing_always.py").write_text("raise RuntimeError('broken module')\n")
+    with pytest.raises(RuntimeError, match="broken module"):
+        require_in_background("failing_always", "-")()
 
 
 def test_backend_estimator_on_aer_matches_exact_within_shot_noise_and_zne_helps_under_noise():

@@ -23,7 +23,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
-from sb3_bcqq.common.imports import require
+from sb3_bcqq.common.imports import require, require_in_background
 from sb3_bcqq.experiments.spec import ExperimentSpec, Trial, load_spec
 from sb3_bcqq.experiments.trial import is_complete, run_trial, trial_dir, trial_error
 
@@ -152,7 +152,6 @@ def run_experiment(
         the report covers what is complete
     """
     ray = require("ray", EXTRA)
-    tune = require("ray.tune", EXTRA)
     spec = load_spec(spec_path)
     out = pathlib.Path(out).resolve()
     if agents is not None:
@@ -172,6 +171,8 @@ def run_experiment(
     start = time.perf_counter()
     if pending:
         started = not ray.is_initialized()
+        # Tune's import (about a second of CPU) runs while ray.init waits for Ray's daemons to start
+        tune_module = require_in_background("ray.tune", EXTRA) if started else (lambda: require("ray.tune", EXTRA))
         if started:
             if address is not None:
                 ray.init(address=address, log_to_driver=False)
@@ -180,6 +181,7 @@ def run_experiment(
                     address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False
                 )
         try:
+            tune = tune_module()
             concurrent = workers if workers is not None else None
             tuner = tune.Tuner(
                 tune.with_resources(_tune_trial, {"cpu": 1}),
