@@ -27,7 +27,7 @@ class FusedAdamStep:
 
     def __init__(self, optimizer: th.optim.Optimizer):
         self.optimizer = optimizer
-        self._plan: Any = None  # (state, param_groups, [(group, params, exp_avgs, exp_avg_sqs, max_sqs, steps)])
+        self._plan: Any = None  # (state, param_groups, n_groups, [(group, params, n, ..., max_sqs, steps, one)])
 
     def _eligible(self) -> bool:
         opt = self.optimizer
@@ -63,7 +63,9 @@ class FusedAdamStep:
             if any(st.device != th.device("cpu") for st in steps):
                 return None
             exp_avgs, exp_avg_sqs = [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states]
-            groups.append((group, group["params"], len(params), params, exp_avgs, exp_avg_sqs, max_sqs, steps))
+            # the steps' increment as a tensor, as torch's own CPU Adam does: a plain 1 is wrapped anew for each step
+            one = th.ones((), dtype=steps[0].dtype)
+            groups.append((group, group["params"], len(params), params, exp_avgs, exp_avg_sqs, max_sqs, steps, one))
         return (opt.state, opt.param_groups, len(opt.param_groups), groups)
 
     def _current_plan(self) -> tuple | None:
@@ -92,9 +94,11 @@ class FusedAdamStep:
                 self.optimizer.step()  # Adam skips parameters without gradient: its own step handles that
                 return
             grads_per_group.append(grads)
-        for (group, _, _, params, exp_avgs, exp_avg_sqs, max_sqs, steps), grads in zip(plan[3], grads_per_group, strict=True):
+        for (group, _, _, params, exp_avgs, exp_avg_sqs, max_sqs, steps, one), grads in zip(
+            plan[3], grads_per_group, strict=True
+        ):
             beta1, beta2 = group["betas"]
-            th._foreach_add_(steps, 1)
+            th._foreach_add_(steps, one, alpha=1.0)
             _KERNEL(  # type: ignore[misc]  # checked in _eligible
                 params,
                 grads,
