@@ -18,15 +18,15 @@ def allowed_actions(logits: th.Tensor, threshold: float) -> th.Tensor:
     ``A~(s)`` is never empty and ``threshold=1`` keeps exactly that action (ties keep all tied actions)."""
     if threshold <= 0.0:
         return th.ones_like(logits, dtype=th.bool)
-    gap = logits - logits.max(dim=-1, keepdim=True).values
+    gap = logits - logits.amax(dim=-1, keepdim=True)
     if threshold >= 1.0:
         return gap == 0.0
     return gap > math.log(threshold)  # the argmax (gap 0) is above log(threshold) < 0
 
 
-def constrained_argmax(q_values: th.Tensor, mask: th.Tensor) -> th.Tensor:
-    """``argmax`` of ``q_values`` over the allowed actions (last dimension)."""
-    return th.where(mask, q_values, -th.inf).argmax(dim=-1)
+def constrained_argmax(q_values: th.Tensor, mask: th.Tensor, keepdim: bool = False) -> th.Tensor:
+    """``argmax`` of ``q_values`` over the allowed actions (last dimension, kept with ``keepdim``)."""
+    return th.where(mask, q_values, -th.inf).argmax(dim=-1, keepdim=keepdim)
 
 
 def bcq_target(
@@ -42,8 +42,7 @@ def bcq_target(
     ``a' = argmax_{a in A~(s')} Q_theta(s', a)``; returns ``(y, mask of A~(s'))``. A time-limit truncation is not a
     terminal: pass ``terminated = 0`` for it. Call it under ``torch.no_grad()``."""
     mask = allowed_actions(next_logits, threshold)
-    next_actions = constrained_argmax(next_q_online, mask)
-    next_q = next_q_target.gather(1, next_actions.unsqueeze(1)).squeeze(1)
+    next_q = next_q_target.gather(1, constrained_argmax(next_q_online, mask, keepdim=True)).squeeze(1)
     return th.addcmul(rewards, 1.0 - terminated, next_q, value=gamma), mask
 
 
