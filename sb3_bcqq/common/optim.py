@@ -1,8 +1,8 @@
 """A faster ``optimizer.step()`` for ``torch.optim.Adam(fused=True)``, the update BCQQ's policies use.
 
 At batch 32 the networks' arithmetic is so small that the Python side of ``Adam.step`` (collecting the parameters
-with gradients, grouping them by device and dtype, the profiler and hook machinery) costs about as much as the fused
-update itself: 0.22 ms against 0.13 ms per step for two 256x256 MLPs here. :class:`FusedAdamStep` collects the state
+with gradients, grouping them by device and dtype, the profiler and hook machinery) costs more than the fused update
+itself (figures in ``docs/benchmarks.md``). :class:`FusedAdamStep` collects the state
 once and then calls the same fused kernel that ``Adam.step`` calls (``torch._fused_adam_``), so the update is
 identical. Whenever its shortcut does not apply (another optimizer, hooks, a parameter without gradient or state,
 AdamW, a tensor learning rate, a step wrapped on the instance, a torch without the kernel) it calls

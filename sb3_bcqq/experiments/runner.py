@@ -171,7 +171,7 @@ def run_experiment(
     start = time.perf_counter()
     if pending:
         started = not ray.is_initialized()
-        # Tune's import (about a second of CPU) runs while ray.init waits for Ray's daemons to start
+        # Tune's large import runs while ray.init waits for Ray's daemons to start
         tune_module = require_in_background("ray.tune", EXTRA) if started else (lambda: require("ray.tune", EXTRA))
         if started:
             if address is not None:

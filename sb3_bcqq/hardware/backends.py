@@ -48,7 +48,7 @@ class DeviceSimulator:
     layout); ``run`` then moves each circuit onto its active physical qubits and simulates it with the device's noise
     model restricted to them (every gate, relaxation and readout error of those qubits is kept; errors of idle qubits
     cannot act on the result). Same physics as ``AerSimulator.from_backend(device)``, without shipping the 27-qubit
-    noise model with every call (about 1 s per call here, against tens of milliseconds).
+    noise model with every call (which costs far more than simulating the few active qubits).
 
     :param device: a backend with a ``target`` (an IBM fake device or a real one)
     :param seed: Aer's sampling seed
