@@ -108,6 +108,17 @@ def test_the_row_sampler_draws_what_batch_by_batch_draws_give(batch_size, chunk)
         assert sampled.bit_generator.state == single.bit_generator.state
 
 
+def test_a_sampled_batch_is_the_rows_the_sampler_draws_from_the_same_generator():
+    packed = PackedTransitions(buffer_arrays(collect_transitions_small()))
+    batch = packed.sample(16, np.random.default_rng(4))
+    index = RowSampler(np.random.default_rng(4), len(packed), 16).next()
+    rows = packed.rows(index)
+    for name, value in batch._asdict().items():
+        assert th.equal(value, getattr(rows, name)), name
+    assert th.equal(rows.observations, packed.observations.index_select(0, index))
+    assert th.equal(rows.actions, packed.actions.index_select(0, index))
+
+
 def test_a_save_inside_learn_continues_exactly(tmp_path):
     """A model saved by a callback in the middle of learn (inside a chunk of mini-batch indices) and loaded continues
     the uninterrupted run exactly."""
