@@ -161,7 +161,7 @@ def test_circuits_beyond_the_papers_match_the_reference(path, n):
 
 
 # the paper circuit (4 qubits, 5 layers, cyclic) at fixed weights and inputs, as computed by the fused path: values
-# and gradients in float64, and their float32 bits
+# and gradients in float64 (float32's rounding depends on the CPU's vector instructions: it is checked against these)
 VAL64 = [
     [0.05460361289889098, 0.35430359868063577],
     [0.12811587044917597, 0.13157216052522053],
@@ -220,64 +220,6 @@ GX64 = [
     [0.16209810367724303, -0.20215845068699864, 0.09183952671422577, -0.19637023742168713],
     [-0.6071647144379914, -0.7870708687830629, -0.38763504313434083, 0.30967613531810945],
 ]
-VAL32 = [
-    [1029679085, 1052075847],
-    [1040396486, 1040628427],
-    [1048698722, 1047452947],
-    [1051179383, 1053265355],
-    [1053487499, 1034989679],
-    [3165639852, 1024367467],
-]
-GW32 = [
-    3198901644,
-    3181699050,
-    3157095040,
-    1052541836,
-    3188997220,
-    3207877521,
-    1055606973,
-    1037946948,
-    3194089477,
-    1066588752,
-    3201243894,
-    1058531672,
-    3204078908,
-    3213168299,
-    1064655698,
-    3197061118,
-    3213031244,
-    1058549629,
-    1056079478,
-    1052269498,
-    1027187320,
-    3213094418,
-    3204274730,
-    3185900622,
-    3189087414,
-    1058681595,
-    1039361654,
-    1062306180,
-    3190937175,
-    3162744512,
-    1043383948,
-    3188092327,
-    3204494307,
-    0,
-    3197077986,
-    0,
-    1049319709,
-    2147483648,
-    1059849203,
-    2147483648,
-]
-GX32 = [
-    [1046587390, 3201298854, 3185057759, 1035122621],
-    [1045499770, 3172622714, 1038825240, 3182470964],
-    [3205509616, 3197137146, 3187618242, 1053784474],
-    [1047285663, 1051833054, 3184940412, 1045858585],
-    [1042677016, 3192849106, 1035736662, 3192460613],
-    [3206246187, 3209264511, 3200677915, 1050578401],
-]
 
 
 def _golden_inputs(dtype):
@@ -298,9 +240,11 @@ def test_the_paper_circuit_is_computed_exactly_as_it_was():
     w, x = _golden_inputs(th.float32)
     out = kernel.expectations(x, w)
     (out * th.tensor([[1.0, -0.5]])).sum().backward()
-    assert out.detach().numpy().view(np.uint32).tolist() == VAL32  # bit for bit
-    assert w.grad.numpy().view(np.uint32).tolist() == GW32
-    assert x.grad.numpy().view(np.uint32).tolist() == GX32
+    assert out.dtype == w.grad.dtype == x.grad.dtype == th.float32
+    # float32 to its precision: within 4e-6 of the float64 values (its rounding depends on the CPU, its bits are not kept)
+    np.testing.assert_allclose(out.detach().numpy(), VAL64, rtol=0, atol=4e-6)
+    np.testing.assert_allclose(w.grad.numpy(), GW64, rtol=0, atol=4e-6)
+    np.testing.assert_allclose(x.grad.numpy(), GX64, rtol=0, atol=4e-6)
     statevector = CircuitKernel(build_circuit(4, 5, 2, "cyclic"), "statevector")
     w, x = _golden_inputs(th.float64)
     np.testing.assert_allclose(statevector.expectations(x, w).detach().numpy(), VAL64, rtol=0, atol=1e-13)
