@@ -1,5 +1,6 @@
 """The command line as an experiment tool (rl-zoo's conventions): collect -> train -> evaluate, options, errors."""
 
+import json
 import subprocess
 import sys
 
@@ -15,6 +16,31 @@ def run_cli(*args, ok=True):
     out = subprocess.run([sys.executable, "-m", "sb3_bcqq", *map(str, args)], capture_output=True, text=True, check=False)
     assert (out.returncode == 0) is ok, out.stderr[-3000:]
     return out.stdout, out.stderr
+
+
+# runs ``main`` on each argument list in turn, as ``python -m sb3_bcqq`` would, and prints (exit code, stderr) of each
+_CASES_DRIVER = """
+import contextlib, io, json, sys
+from sb3_bcqq.cli import main
+results = []
+for args in json.loads(sys.argv[1]):
+    err, code = io.StringIO(), 0
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            main(args)
+        except SystemExit as exit:
+            code = exit.code
+    results.append((code, err.getvalue()))
+print(json.dumps(results))
+"""
+
+
+def run_cli_cases(cases: list[list]) -> list[tuple[int, str]]:
+    """(exit code, stderr) of the command line on each argument list, all in one fresh process."""
+    args = json.dumps([[str(a) for a in case] for case in cases])
+    out = subprocess.run([sys.executable, "-c", _CASES_DRIVER, args], capture_output=True, text=True, check=False)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return [tuple(r) for r in json.loads(out.stdout)]
 
 
 def test_collect_from_a_dqn_zip_train_with_hyperparams_and_evaluate_without_env(tmp_path, capsys):
@@ -151,9 +177,10 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
         (["experiment", "run", "no-such-spec", "--out", tmp_path / "x"], "No spec at no-such-spec"),
         (["experiment", "run", "noisy-expert", "--out", tmp_path / "x", "--agents", "vqc,dqn"], "has no agent dqn"),
     ]
-    for args, message in cases:
-        _, err = run_cli(*args, ok=False)
-        assert err.count("\n") == 1 and message in err and "Traceback" not in err, (args, err)
+    for (args, message), (code, err) in zip(cases, run_cli_cases([args for args, _ in cases]), strict=True):
+        assert code == 2 and err.count("\n") == 1 and message in err and "Traceback" not in err, (args, code, err)
+    _, err = run_cli("train", "--data", tmp_path / "d.npz", "--hyperparams", "threshold:1.5", ok=False)  # on its own
+    assert err == "sb3-bcqq train: error: threshold must lie in [0, 1], got 1.5\n"
 
 
 def test_out_without_suffix_reports_the_file_written_and_evaluate_refuses_another_env(tmp_path):
