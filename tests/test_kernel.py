@@ -241,7 +241,7 @@ def test_the_paper_circuit_is_computed_exactly_as_it_was():
     out = kernel.expectations(x, w)
     (out * th.tensor([[1.0, -0.5]])).sum().backward()
     assert out.dtype == w.grad.dtype == x.grad.dtype == th.float32
-    # float32 to its precision: within 4e-6 of the float64 values (its rounding depends on the CPU, its bits are not kept)
+    # float32 to its precision (see above): within 4e-6 of the float64 values
     np.testing.assert_allclose(out.detach().numpy(), VAL64, rtol=0, atol=4e-6)
     np.testing.assert_allclose(w.grad.numpy(), GW64, rtol=0, atol=4e-6)
     np.testing.assert_allclose(x.grad.numpy(), GX64, rtol=0, atol=4e-6)
