@@ -7,7 +7,10 @@ The trials: the quantum agent on noisy-expert CartPole data (50 transitions), ev
 episodes; ``--trials`` of them (datasets x seeds). Both runs write every checkpoint and row, so they do the same work.
 Each side runs in a fresh interpreter, and its wall time includes importing Ray and starting it (or starting the
 pool's workers). The rounds alternate the order (pool then Ray, Ray then pool, ...), so that a drift in the machine's
-load moves both sides alike; prints every round's times and ratio, and the median ratio.
+load moves both sides alike; prints every round's times and ratio, and the median ratio. Each side's time is also
+split, from the file times of every trial's first and last file, into its start-up (until the first trial starts),
+the trials' mean duration and the rest (from the last trial's end), so that the engine's fixed cost can be told from
+the load's effect on the trials.
 """
 
 from __future__ import annotations
@@ -22,17 +25,32 @@ import time
 
 import yaml
 
+KEYS = ("start_unix", "wall_s")  # what a side prints for the parent
+
 
 def _run_side(side: str, spec: pathlib.Path, out: pathlib.Path, workers: int) -> None:
-    """One side in this interpreter; prints its wall time (Ray not yet imported)."""
+    """One side in this interpreter; prints its start (Unix time) and wall time (Ray not yet imported)."""
     from sb3_bcqq.experiments.runner import run_experiment, run_in_process_pool
 
+    print(f"start_unix={time.time():.6f}", flush=True)
     start = time.perf_counter()
     if side == "ray":
         run_experiment(spec, out, workers=workers, verbose=0, report=False)
     else:
         run_in_process_pool(spec, out, workers=workers)
     print(f"wall_s={time.perf_counter() - start:.3f}", flush=True)
+
+
+def _split(out: pathlib.Path, start: float, wall: float) -> str:
+    """A side's wall time split by its trials' file times: ``trial.json`` is written as a trial starts, ``result.json``
+    as it ends."""
+    spans = [
+        ((d / "trial.json").stat().st_mtime - start, (d / "result.json").stat().st_mtime - start)
+        for d in (out / "trials").iterdir()
+    ]
+    first, last = min(s for s, _ in spans), max(e for _, e in spans)
+    mean = statistics.mean(e - s for s, e in spans)
+    return f"start-up {first:.1f} s, trials {mean:.1f} s each, after the last {wall - last:.1f} s"
 
 
 def main() -> None:
@@ -68,21 +86,23 @@ def main() -> None:
         load_dataset(dict(kind="noisy_expert", size=50, epsilon=0.1, seed=d), "CartPole-v1", args.out / "cache")
     ratios = []
     for r in range(args.rounds):
-        times = {}
+        times, splits = {}, {}
         for side in ("pool", "ray") if r % 2 == 0 else ("ray", "pool"):  # ABBA: a drift in load moves both sides
             out = args.out / side
             shutil.rmtree(out, ignore_errors=True)
             shutil.copytree(args.out / "cache", out / "datasets")
             command = [sys.executable, __file__, "--side", side, "--out", str(args.out), "--workers", str(args.workers)]
             result = subprocess.run(command, capture_output=True, text=True, check=False)
-            lines = [line for line in result.stdout.splitlines() if line.startswith("wall_s=")]
-            if result.returncode != 0 or not lines:
+            values = {k: v for k, _, v in (line.partition("=") for line in result.stdout.splitlines()) if k in KEYS}
+            if result.returncode != 0 or "wall_s" not in values:
                 sys.exit(f"the {side} run failed:\n{result.stderr[-4000:]}")
-            times[side] = float(lines[-1].split("=")[1])
+            times[side] = float(values["wall_s"])
+            splits[side] = _split(out, float(values["start_unix"]), times[side])
         ratios.append(times["ray"] / times["pool"])
         print(
             f"round {r + 1}: {len(seeds) * len(datasets)} trials of {args.steps} steps on {args.workers} workers: "
-            f"pool {times['pool']:.1f} s, Ray Tune {times['ray']:.1f} s, ratio {ratios[-1]:.3f}x",
+            f"pool {times['pool']:.1f} s, Ray Tune {times['ray']:.1f} s, ratio {ratios[-1]:.3f}x\n"
+            f"  pool: {splits['pool']}\n  Ray Tune: {splits['ray']}",
             flush=True,
         )
     print(f"Ray Tune / process pool, median of {args.rounds} rounds: {statistics.median(ratios):.3f}x")
