@@ -297,6 +297,19 @@ def test_a_local_ray_is_stopped_monitor_first_and_a_joined_cluster_is_left_alone
     assert callable(ray._private.node.Node.kill_monitor) and hasattr(ray._private.worker, "_global_node")
 
 
+def test_environment_settings_hold_inside_the_block_and_are_undone_after_it(monkeypatch):
+    from sb3_bcqq.experiments.runner import _environment
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setenv("TUNE_DISABLE_AUTO_CALLBACK_LOGGERS", "0")
+    with _environment(OMP_NUM_THREADS="1", TUNE_DISABLE_AUTO_CALLBACK_LOGGERS="1"):
+        assert os.environ["OMP_NUM_THREADS"] == "1" and os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] == "1"
+    assert "OMP_NUM_THREADS" not in os.environ and os.environ["TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"] == "0"
+    with pytest.raises(KeyError), _environment(OMP_NUM_THREADS="1"):
+        raise KeyError("inside")
+    assert "OMP_NUM_THREADS" not in os.environ  # undone after an error too
+
+
 def test_confidence_intervals_do_not_depend_on_numpy_global_state():
     import numpy as np
     from rliable import metrics

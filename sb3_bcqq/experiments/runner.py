@@ -50,24 +50,33 @@ class RunSummary:
 
 
 @contextmanager
+def _environment(**values: str) -> Iterator[None]:
+    """``os.environ`` with ``values`` set while the block runs, and as it was afterwards."""
+    before = {key: os.environ.get(key) for key in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for key, value in before.items():
+            if value is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = value
+
+
+@contextmanager
 def _without_tune_loggers() -> Iterator[None]:
     """Tune's own CSV / JSON / TensorBoard result loggers off while it runs (each trial writes its rows and checkpoints
     itself; Tune's copies cost time per result), the environment restored afterwards. Tune's closing warning that it
     found none of those copies is silenced with them; the run's own summary says what completed."""
-    key = "TUNE_DISABLE_AUTO_CALLBACK_LOGGERS"
-    before = os.environ.get(key)
     analysis = logging.getLogger("ray.tune.analysis.experiment_analysis")
     level = analysis.level
-    os.environ[key] = "1"
     analysis.setLevel(logging.ERROR)
     try:
-        yield
+        with _environment(TUNE_DISABLE_AUTO_CALLBACK_LOGGERS="1"):
+            yield
     finally:
         analysis.setLevel(level)
-        if before is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = before
 
 
 def _tune_trial(config: dict) -> None:
@@ -223,7 +232,11 @@ def run_experiment(
 
 
 def run_in_process_pool(spec_path: str | pathlib.Path, out: str | pathlib.Path, workers: int) -> RunSummary:
-    """The same trials in a plain ``multiprocessing`` pool (no Ray): the baseline of the engine-overhead benchmark."""
+    """The same trials in a plain ``multiprocessing`` pool (no Ray): the baseline of the engine-overhead benchmark.
+
+    Its workers start with the thread setting that Ray gives the worker of a one-CPU trial, ``OMP_NUM_THREADS=1``
+    (unless the variable is set already), so that both sides run the same processes: without it numpy's OpenBLAS
+    starts a second thread in every worker, which spins for a while after each call that wakes it."""
     import multiprocessing as mp
 
     spec = load_spec(spec_path)
@@ -231,7 +244,8 @@ def run_in_process_pool(spec_path: str | pathlib.Path, out: str | pathlib.Path, 
     prepare_folder(spec, out, resume=False)
     trials = spec.trials()
     start = time.perf_counter()
-    with mp.get_context("spawn").Pool(workers) as pool:
+    threads = os.environ.get("OMP_NUM_THREADS", "1")
+    with _environment(OMP_NUM_THREADS=threads), mp.get_context("spawn").Pool(workers) as pool:
         pool.starmap(run_trial, [(t.as_dict(), str(out)) for t in trials])
     return RunSummary(
         out=out, trials=len(trials), already_done=0, completed=[t.key for t in trials], wall_s=time.perf_counter() - start
