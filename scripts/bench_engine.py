@@ -6,11 +6,12 @@
 The trials: the quantum agent on noisy-expert CartPole data (50 transitions), evaluated every 1,000 steps on 10
 episodes; ``--trials`` of them (datasets x seeds). Both runs write every checkpoint and row, so they do the same work.
 Each side runs in a fresh interpreter, and its wall time includes importing Ray and starting it (or starting the
-pool's workers). The rounds alternate the order (pool then Ray, Ray then pool, ...), so that a drift in the machine's
-load moves both sides alike; prints every round's times and ratio, and the median ratio. Each side's time is also
-split, from the file times of every trial's first and last file, into its start-up (until the first trial starts),
-the trials' mean duration and the rest (from the last trial's end), so that the engine's fixed cost can be told from
-the load's effect on the trials.
+pool's workers). Every round runs the four sides pool, Ray Tune, Ray Tune, pool (an ABBA block) and its ratio is
+Ray Tune's two times over the pool's two: a drift in the machine's load that is linear over the block, and any cost
+of running second, fall on both sides alike. Prints every side's time, every round's ratio and the median ratio.
+Each side's time is also split, from the file times of every trial's first and last file, into its start-up (until
+the first trial starts), the trials' mean duration and the rest (from the last trial's end), so that the engine's
+fixed cost can be told from the load's effect on the trials.
 """
 
 from __future__ import annotations
@@ -86,8 +87,9 @@ def main() -> None:
         load_dataset(dict(kind="noisy_expert", size=50, epsilon=0.1, seed=d), "CartPole-v1", args.out / "cache")
     ratios = []
     for r in range(args.rounds):
-        times, splits = {}, {}
-        for side in ("pool", "ray") if r % 2 == 0 else ("ray", "pool"):  # ABBA: a drift in load moves both sides
+        times: dict[str, list[float]] = {"pool": [], "ray": []}
+        lines = []
+        for side in ("pool", "ray", "ray", "pool"):  # ABBA: a linear drift in load moves both sides alike
             out = args.out / side
             shutil.rmtree(out, ignore_errors=True)
             shutil.copytree(args.out / "cache", out / "datasets")
@@ -96,13 +98,14 @@ def main() -> None:
             values = {k: v for k, _, v in (line.partition("=") for line in result.stdout.splitlines()) if k in KEYS}
             if result.returncode != 0 or "wall_s" not in values:
                 sys.exit(f"the {side} run failed:\n{result.stderr[-4000:]}")
-            times[side] = float(values["wall_s"])
-            splits[side] = _split(out, float(values["start_unix"]), times[side])
-        ratios.append(times["ray"] / times["pool"])
+            wall = float(values["wall_s"])
+            times[side].append(wall)
+            name = "Ray Tune" if side == "ray" else "pool"
+            lines.append(f"  {name} {wall:.1f} s: {_split(out, float(values['start_unix']), wall)}")
+        ratios.append(sum(times["ray"]) / sum(times["pool"]))
         print(
-            f"round {r + 1}: {len(seeds) * len(datasets)} trials of {args.steps} steps on {args.workers} workers: "
-            f"pool {times['pool']:.1f} s, Ray Tune {times['ray']:.1f} s, ratio {ratios[-1]:.3f}x\n"
-            f"  pool: {splits['pool']}\n  Ray Tune: {splits['ray']}",
+            f"round {r + 1}: {len(seeds) * len(datasets)} trials of {args.steps} steps on {args.workers} workers, "
+            f"pool / Ray Tune / Ray Tune / pool: ratio {ratios[-1]:.3f}x\n" + "\n".join(lines),
             flush=True,
         )
     print(f"Ray Tune / process pool, median of {args.rounds} rounds: {statistics.median(ratios):.3f}x")
