@@ -1,6 +1,7 @@
 """The fast paths give the plain paths' results: the MLP policy's hand-written backward (against autograd), the VQC
-policy's one-call evaluation of its three circuits (against one call per network) and the optimizer step
-(:class:`FusedAdamStep` against ``Adam.step``, bit for bit); ``fast_paths=False`` turns all of them off."""
+policy's one-call evaluation of its three circuits, with exact gradients and with SPSA (against one call per network)
+and the optimizer step (:class:`FusedAdamStep` against ``Adam.step``, bit for bit); ``fast_paths=False`` turns all of
+them off."""
 
 import copy
 
@@ -97,6 +98,57 @@ def test_vqc_training_with_one_kernel_call_equals_one_call_per_network(cartpole_
     assert not th.equal(a["q_net.vqc.weights"], start["q_net.vqc.weights"])
     for name in a:
         th.testing.assert_close(a[name], b[name], rtol=1e-4, atol=1e-5, msg=name)
+
+
+def _count_kernel_calls(model, method):
+    """Wrap ``method`` of the model's circuit kernels (each once) to count its calls."""
+    calls = []
+    nets = (model.q_net, model.generator, model.q_net_target)
+    kernels = {id(net.vqc.kernel): net.vqc.kernel for net in nets if hasattr(net, "vqc")}
+
+    def counting(inner):
+        def counted(*args, **kwargs):
+            calls.append(1)
+            return inner(*args, **kwargs)
+
+        return counted
+
+    for kernel in kernels.values():
+        setattr(kernel, method, counting(getattr(kernel, method)))
+    return calls
+
+
+@pytest.mark.parametrize("angle_scaling", ["fitted", "minmax"])
+def test_spsa_training_with_one_unperturbed_kernel_call_equals_one_call_per_network(cartpole_buffer, angle_scaling):
+    vqc_kwargs = dict(n_layers=3, gradient_method="spsa", spsa_directions=4)
+    kwargs = dict(learning_rate=0.01, seed=3, tau=0.1, policy_kwargs=dict(vqc_kwargs=vqc_kwargs, angle_scaling=angle_scaling))
+    models, counts = [], []
+    for fast in (True, False):
+        model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, fast_paths=fast, **copy.deepcopy(kwargs))
+        model.learn(1, log_interval=0)  # fits the scalings
+        counts.append(_count_kernel_calls(model, "probabilities"))
+        model.learn(20, log_interval=0, reset_num_timesteps=False)
+        models.append(model)
+    assert (len(counts[0]), len(counts[1])) == (20, 60)  # Q, G and the target unperturbed: one call, or one each
+    a, b = (m.policy.state_dict() for m in models)
+    assert not th.equal(a["q_net.vqc.weights"], a["q_net_target.vqc.weights"])
+    for name in a:
+        th.testing.assert_close(a[name], b[name], rtol=1e-5, atol=1e-6, msg=name)
+    assert th.equal(models[0].spsa_generator.get_state(), models[1].spsa_generator.get_state())
+
+
+def test_spsa_with_an_mlp_generator_calls_each_network_alone(cartpole_buffer):
+    model = BCQQ(
+        "VQCPolicy",
+        None,
+        replay_buffer=cartpole_buffer,
+        seed=0,
+        policy_kwargs=dict(generator_network="mlp", net_arch=[8], vqc_kwargs=dict(n_layers=2, gradient_method="spsa")),
+    )
+    model.learn(1, log_interval=0)
+    calls = _count_kernel_calls(model, "probabilities")
+    model.learn(5, log_interval=0, reset_num_timesteps=False)
+    assert len(calls) == 10  # the Q-network's unperturbed values and the target's
 
 
 def _adam_runs(make_optimizer, steps=25, between=None):

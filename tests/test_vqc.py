@@ -154,3 +154,22 @@ def test_joint_forward_equals_separate_calls_and_refuses_other_circuits():
     a.circuit = other.circuit  # a circuit swapped in later is compared again
     with pytest.raises(ValueError, match="one circuit"):
         joint_forward([a, b], x)
+
+
+def test_joint_estimate_equals_each_estimate_with_output_weight_gradients_only():
+    from sb3_bcqq.quantum.vqc import joint_estimate
+
+    th.manual_seed(0)
+    a, b = VQC(n_qubits=4, n_layers=2, gradient_method="spsa"), VQC(n_qubits=4, n_layers=2, gradient_method="spsa")
+    x = th.randn(6, 4)
+    joint = joint_estimate([a, b], x)
+    for vqc, values in zip((a, b), joint, strict=True):
+        expected = vqc.estimate(x, vqc.weights.detach().reshape(-1)) * vqc.output_weights
+        th.testing.assert_close(values, expected, rtol=0, atol=1e-6)
+    joint[0].sum().backward()
+    assert a.weights.grad is None and a.output_weights.grad is not None and b.output_weights.grad is None
+    b.set_estimator(shots=10)
+    with pytest.raises(ValueError, match="exact estimates"):
+        joint_estimate([a, b], x)
+    with pytest.raises(ValueError, match="one circuit"):
+        joint_estimate([a, VQC(n_qubits=4, n_layers=3)], x)

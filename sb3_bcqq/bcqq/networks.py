@@ -15,6 +15,7 @@ from sb3_bcqq.quantum.circuit import max_outputs_qubits
 from sb3_bcqq.quantum.estimators import SPSAPerturbation
 from sb3_bcqq.quantum.scaling import AngleScaling, make_scaling
 from sb3_bcqq.quantum.vqc import VQC
+from sb3_bcqq.quantum.vqc import joint_estimate as vqc_joint_estimate
 from sb3_bcqq.quantum.vqc import joint_forward as vqc_joint_forward
 from sb3_bcqq.quantum.vqc import joint_forward_with_next as vqc_joint_forward_with_next
 
@@ -195,9 +196,9 @@ class VQCNetwork(nn.Module):
         return self.vqc(self.angles(obs))
 
     def joins(self, other: VQCNetwork) -> bool:
-        """Whether ``other`` can be evaluated with this network in one kernel call (:func:`~sb3_bcqq.quantum.vqc.
-        joint_forward`): the same circuit and the same angles (scaling type, settings and fitted values; no input
-        map), exact backprop gradients in both."""
+        """Whether ``other`` has the structure to be evaluated with this network in one kernel call
+        (:func:`joint_forward`, :func:`joint_estimate`): the same circuit and the same angles (scaling type, settings
+        and fitted values; no input map). The estimators, which may change between calls, are checked by the caller."""
         a, b = self.scaling, other.scaling
 
         def settings(m: nn.Module) -> dict:
@@ -206,8 +207,6 @@ class VQCNetwork(nn.Module):
         return (
             self.input_map is None
             and other.input_map is None
-            and self.vqc.exact_backprop
-            and other.vqc.exact_backprop
             and self.vqc.circuit == other.vqc.circuit
             and type(a) is type(b)
             and settings(a) == settings(b)
@@ -228,12 +227,19 @@ class VQCNetwork(nn.Module):
         vqc = self.vqc
         with th.no_grad():
             angles = self.angles(th.cat([obs, next_obs], dim=0))
-            weights = vqc.weights.detach().reshape(-1)
-            raw = vqc.estimate(angles, weights)
-            perturbed = vqc.forward_batched(angles[: obs.shape[0]], perturbation.points(weights))
+            raw = vqc.estimate(angles, vqc.weights.detach().reshape(-1))
+            perturbed = self.spsa_perturbed(angles[: obs.shape[0]], perturbation)
         values = raw if vqc.output_weights is None else raw * vqc.output_weights
         n = obs.shape[0]
         return values[:n], values[n:].detach(), perturbed
+
+    def spsa_perturbed(self, angles: th.Tensor, perturbation: SPSAPerturbation) -> th.Tensor:
+        """The values ``(2K, B, A)`` of the ``2 K`` perturbed circuits (:meth:`SPSAPerturbation.points` of the current
+        weights) on input ``angles`` (:meth:`angles`), their output weights at the current value, in one batched call
+        (no gradient)."""
+        vqc = self.vqc
+        with th.no_grad():
+            return vqc.forward_batched(angles, perturbation.points(vqc.weights.detach().reshape(-1)))
 
     def spsa_perturbation(self, generator: th.Generator | None = None) -> SPSAPerturbation:
         """Fresh Rademacher directions for one SPSA estimate of the circuit weights (the VQC's ``spsa_directions`` and
@@ -251,6 +257,13 @@ def joint_forward(networks: list[VQCNetwork], obs: th.Tensor) -> list[th.Tensor]
     """``net(obs)`` of several VQC networks that :meth:`VQCNetwork.joins` in one kernel call (the first network's
     angles, every network's weights), each differentiable in its own weights."""
     return vqc_joint_forward([net.vqc for net in networks], networks[0].angles(obs))
+
+
+def joint_estimate(networks: list[VQCNetwork], angles: th.Tensor) -> list[th.Tensor]:
+    """The values of several VQC networks that :meth:`VQCNetwork.joins` on input ``angles`` (the first network's
+    :meth:`VQCNetwork.angles`, which they share) in one kernel call without a gradient in the circuit weights, each
+    differentiable in its output weights (:func:`sb3_bcqq.quantum.vqc.joint_estimate`)."""
+    return vqc_joint_estimate([net.vqc for net in networks], angles)
 
 
 def joint_forward_with_next(

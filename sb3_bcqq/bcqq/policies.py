@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple, cast
+from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import numpy as np
 import torch as th
@@ -14,8 +14,18 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from torch import nn
 
 from sb3_bcqq.bcqq.losses import allowed_actions, constrained_argmax
-from sb3_bcqq.bcqq.networks import NETWORK_KINDS, VQCNetwork, joint_forward, joint_forward_with_next, make_network
+from sb3_bcqq.bcqq.networks import (
+    NETWORK_KINDS,
+    VQCNetwork,
+    joint_estimate,
+    joint_forward,
+    joint_forward_with_next,
+    make_network,
+)
 from sb3_bcqq.common.spaces import check_spaces
+
+if TYPE_CHECKING:
+    from sb3_bcqq.quantum.estimators import SPSAPerturbation
 
 
 class BCQValues(NamedTuple):
@@ -189,15 +199,26 @@ class BCQQPolicy(BasePolicy):
             return net.angles(self.features(x.reshape(-1, *shape))).cpu().numpy()
 
     # ------------------------------------------------------------------ training values
-    def _joins(self) -> bool:
-        """One kernel call can evaluate the Q-network, generator and target (:meth:`VQCNetwork.joins`); the structure
-        is checked once per :meth:`prepare`, the estimators (which a callback may change) at every call."""
+    def _joins(self, spsa: bool = False) -> bool:
+        """One kernel call can evaluate the Q-network, generator and target (:meth:`VQCNetwork.joins`), all with exact
+        backprop gradients, or with ``spsa`` for a loss-level SPSA step (the Q-network and the generator trained by
+        SPSA, all three with exact estimates, the fused path); the structure is checked once per :meth:`prepare`, the
+        estimators (which a callback may change) at every call."""
         q, g, target = self.q_net, self.generator, self.q_net_target
         if not (isinstance(q, VQCNetwork) and isinstance(g, VQCNetwork) and isinstance(target, VQCNetwork)):
             return False
         if self._joint_structure is None:
             self._joint_structure = q.joins(g) and q.joins(target)
-        return bool(self._joint_structure and q.vqc.exact_backprop and g.vqc.exact_backprop and target.vqc.exact_backprop)
+        vqcs = (q.vqc, g.vqc, target.vqc)
+        if not spsa:
+            return bool(self._joint_structure and all(vqc.exact_backprop for vqc in vqcs))
+        return bool(
+            self._joint_structure
+            and q.uses_spsa
+            and g.uses_spsa
+            and all(vqc.exact_estimates for vqc in vqcs)
+            and q.vqc.kernel.path_name == "fused"  # its cost is per call; on the statevector path it is arithmetic
+        )
 
     @property
     def joint_evaluation(self) -> bool:
@@ -242,6 +263,46 @@ class BCQQPolicy(BasePolicy):
         with th.no_grad():
             next_q_target = self.q_net_target(next_obs)
         return BCQValues(q_values, logits, next_q_values, next_logits, next_q_target)
+
+    def spsa_evaluate(
+        self, obs: th.Tensor, next_obs: th.Tensor, perturbations: dict[str, SPSAPerturbation], joint: bool = True
+    ) -> tuple[BCQValues, dict[str, th.Tensor]]:
+        """The values of a loss-level SPSA step: Q(s), G(s), Q(s'), G(s') and the target's Q(s') (an SPSA network's
+        differentiable in its output weights only), and the values on ``s`` ``(2K, B, A)`` of the perturbed circuits of
+        each network in ``perturbations`` (keys ``"q_net"``, ``"generator"``; :meth:`VQCNetwork.spsa_perturbed`).
+        With ``joint`` on and the three networks VQCs of one circuit and the same angles, both trained by SPSA with
+        exact estimates, the unperturbed values come from one kernel call on the ``2B`` rows (the same values as one
+        call per network).
+
+        :param obs: observations ``(B, *obs_shape)``
+        :param next_obs: next observations ``(B, *obs_shape)``
+        :param perturbations: the perturbation of each SPSA network
+        :param joint: allow the joint kernel call (``False``: one call per network)
+        """
+        obs, next_obs = self.features(obs), self.features(next_obs)
+        n = obs.shape[0]
+        nets = {"q_net": self.q_net, "generator": self.generator}
+        if joint and self._joins(spsa=True):
+            spsa_nets = [cast(VQCNetwork, net) for net in (self.q_net, self.generator, self.q_net_target)]
+            with th.no_grad():
+                angles = spsa_nets[0].angles(th.cat([obs, next_obs], dim=0))
+            q_all, g_all, t_all = joint_estimate(spsa_nets, angles)
+            perturbed = {
+                key: cast(VQCNetwork, nets[key]).spsa_perturbed(angles[:n], perturbation)
+                for key, perturbation in perturbations.items()
+            }
+            return BCQValues(q_all[:n], g_all[:n], q_all[n:].detach(), g_all[n:].detach(), t_all[n:].detach()), perturbed
+        values, perturbed = {}, {}
+        for key, net in nets.items():
+            if key in perturbations:
+                this, other, perturbed[key] = cast(VQCNetwork, net).spsa_values(obs, next_obs, perturbations[key])
+                values[key] = (this, other)
+            else:
+                values[key] = self._with_next(net, obs, next_obs)
+        with th.no_grad():
+            next_q_target = self.q_net_target(next_obs)
+        (q_values, next_q), (logits, next_logits) = values["q_net"], values["generator"]
+        return BCQValues(q_values, logits, next_q, next_logits, next_q_target), perturbed
 
     # ------------------------------------------------------------------ acting
     def constrained_actions(self, obs: th.Tensor, deterministic: bool = True) -> th.Tensor:

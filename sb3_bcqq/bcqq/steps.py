@@ -11,7 +11,8 @@ Every strategy has the same two calls, used by :meth:`~sb3_bcqq.bcqq.bcqq.BCQQ.t
 * :class:`AutogradStep`: exact gradients by autograd (MLPs, VQCs with backprop or parameter-shift); with the fast
   paths on, the policy runs its three VQCs in one kernel call;
 * :class:`ManualMlpStep` (fast path): MLP policies with the gradient written by hand, the same values as autograd;
-* :class:`SpsaStep`: loss-level SPSA for VQC networks with ``gradient_method="spsa"`` (autograd for the rest).
+* :class:`SpsaStep`: loss-level SPSA for VQC networks with ``gradient_method="spsa"`` (autograd for the rest); with
+  the fast paths on, the policy takes the unperturbed values of its three VQCs from one kernel call.
 """
 
 from __future__ import annotations
@@ -138,6 +139,8 @@ class SpsaStep(GradientStep):
     :param generator: random generator of the directions (the model's, saved with it)
     :param frozen: with ``fixed_directions``, the directions drawn once per network and reused at every step
     :param fixed_directions: reuse one set of directions per network (the paper's authors' code did, by accident)
+    :param joint: let the policy take the unperturbed values of its three VQCs from one kernel call where it can (a
+        fast path; :meth:`~sb3_bcqq.bcqq.policies.BCQQPolicy.spsa_evaluate`)
     """
 
     name = "spsa"
@@ -150,11 +153,13 @@ class SpsaStep(GradientStep):
         generator: th.Generator | None = None,
         frozen: dict | None = None,
         fixed_directions: bool = False,
+        joint: bool = True,
     ):
         super().__init__(policy, loss, generator_l2)
         self.generator = generator
         self.frozen = {} if frozen is None else frozen
         self.fixed_directions = fixed_directions
+        self.joint = joint
         self._pending: dict = {}
 
     @staticmethod
@@ -170,23 +175,15 @@ class SpsaStep(GradientStep):
             self.frozen[key] = perturbation
         return perturbation
 
-    def _values(self, key: str, net, obs: th.Tensor, next_obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-        if isinstance(net, VQCNetwork) and net.uses_spsa:
-            perturbation = self._perturbation(key, net)
-            values, next_values, perturbed = net.spsa_values(obs, next_obs, perturbation)
-            self._pending[key] = (net, perturbation, perturbed)
-            return values, next_values
-        return BCQQPolicy._with_next(net, obs, next_obs)
-
     def evaluate(self, obs: th.Tensor, next_obs: th.Tensor) -> BCQValues:
         policy = self.policy
-        obs, next_obs = policy.features(obs), policy.features(next_obs)
-        self._pending = {}
-        q_values, next_q_values = self._values("q_net", policy.q_net, obs, next_obs)
-        logits, next_logits = self._values("generator", policy.generator, obs, next_obs)
-        with th.no_grad():
-            next_q_target = policy.q_net_target(next_obs)
-        return BCQValues(q_values, logits, next_q_values, next_logits, next_q_target)
+        nets = {"q_net": policy.q_net, "generator": policy.generator}
+        perturbations = {
+            key: self._perturbation(key, net) for key, net in nets.items() if isinstance(net, VQCNetwork) and net.uses_spsa
+        }
+        values, perturbed = policy.spsa_evaluate(obs, next_obs, perturbations, joint=self.joint)
+        self._pending = {key: (nets[key], perturbations[key], perturbed[key]) for key in perturbations}
+        return values
 
     def backward(self, values: BCQValues, actions: th.Tensor, target: th.Tensor) -> None:
         self.policy.optimizer.zero_grad(set_to_none=True)
@@ -211,9 +208,9 @@ def make_gradient_step(
     fixed_directions: bool = False,
 ) -> GradientStep:
     """The gradient strategy for ``policy``: SPSA if a network asks for it, else with ``fast_paths`` the hand-written
-    MLP backward where it applies, else autograd (with ``fast_paths``: the joint VQC call)."""
+    MLP backward where it applies, else autograd (with ``fast_paths``: the joint VQC calls)."""
     if SpsaStep.applies(policy):
-        return SpsaStep(policy, loss, generator_l2, spsa_generator, frozen_directions, fixed_directions)
+        return SpsaStep(policy, loss, generator_l2, spsa_generator, frozen_directions, fixed_directions, joint=fast_paths)
     if fast_paths and ManualMlpStep.applies(policy):
         return ManualMlpStep(policy, loss, generator_l2)
     return AutogradStep(policy, loss, generator_l2, joint=fast_paths)

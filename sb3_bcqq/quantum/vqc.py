@@ -215,11 +215,15 @@ class VQC(nn.Module):
         return values if scale is None else values * (scale if scale.dim() < 2 else scale[:, None, :])
 
     @property
+    def exact_estimates(self) -> bool:
+        """Values are exact expectations on this simulator (no shots, noise or backend): what :func:`joint_estimate`
+        needs."""
+        return self.shots is None and self.noise is None and self.backend_estimator is None
+
+    @property
     def exact_backprop(self) -> bool:
         """Exact expectations differentiated by backprop (the default estimator): what :func:`joint_forward` needs."""
-        return (
-            self.gradient_method == "backprop" and self.shots is None and self.noise is None and self.backend_estimator is None
-        )
+        return self.gradient_method == "backprop" and self.exact_estimates
 
 
 def joint_forward(vqcs: list[VQC], angles: th.Tensor) -> list[th.Tensor]:
@@ -249,11 +253,28 @@ def joint_forward_with_next(
         return values, _scaled(vqcs, raw_next)
 
 
-def _check_joint(vqcs: list[VQC]) -> None:
+def joint_estimate(vqcs: list[VQC], angles: th.Tensor) -> list[th.Tensor]:
+    """``vqc(angles)`` of several VQCs of one circuit in a single kernel call without a gradient in the circuit weights
+    (loss-level SPSA estimates it from perturbed circuits): each one's :meth:`VQC.estimate` of its own weights, the
+    same values, times its output weights, differentiable in those. Every VQC must have :attr:`~VQC.exact_estimates`
+    and the same circuit; raises ``ValueError`` otherwise."""
+    _check_joint(vqcs, exact_backprop=False)
+    kernel = vqcs[0].kernel
+    with th.no_grad():
+        weights = th.stack([vqc.weights.detach().reshape(-1) for vqc in vqcs])
+        raw = kernel.probabilities(angles, weights) @ kernel.signs(weights)  # the readout of estimate's own-weights path
+    return _scaled(vqcs, raw)
+
+
+def _check_joint(vqcs: list[VQC], exact_backprop: bool = True) -> None:
     first = vqcs[0]
     for vqc in vqcs:
-        if not vqc.exact_backprop or not _same_circuit(first, vqc):
-            raise ValueError("joint_forward needs VQCs of one circuit, all with exact backprop gradients")
+        if not _same_circuit(first, vqc):
+            raise ValueError("a joint evaluation needs VQCs of one circuit")
+        if exact_backprop and not vqc.exact_backprop:
+            raise ValueError("joint_forward needs VQCs with exact backprop gradients (no shots, noise or backend)")
+        if not vqc.exact_estimates:
+            raise ValueError("joint_estimate needs VQCs with exact estimates (no shots, noise or backend)")
 
 
 def _same_circuit(a: VQC, b: VQC) -> bool:
