@@ -2,12 +2,12 @@
 
     python scripts/bench_training_step.py [--steps 3000] [--d3rlpy-python /path/to/venv/bin/python]
 
-One thread, batch 32, a CartPole-v1 random buffer of 10,000 transitions (MlpPolicy 256x256, VQCPolicy with each
-gradient method), and a VQCPolicy on LunarLander's shape (8 features, 4 actions: 8 qubits, the statevector path) on a
-random buffer of that shape. The steps whose ratios are goals (MlpPolicy, VQCPolicy 4/2, SPSA, VQCPolicy 8/4) run in
-``--rounds`` rounds of alternating blocks, so that every ratio comes from blocks that saw the same load on a shared
-machine: the table gives their medians, the lines below it the ratios of every round. d3rlpy pins an old gymnasium, so
-it lives in a virtual environment of its own: pass its Python and the same run measures it
+One thread, batch 32, a CartPole-v1 random buffer of 10,000 transitions (MlpPolicy 256x256, VQCPolicy with each gradient
+method), and a VQCPolicy on LunarLander's shape (8 features, 4 actions: 8 qubits, the statevector path) on a random
+buffer of that shape. The steps whose ratios are goals (MlpPolicy, VQCPolicy 4/2, SPSA, VQCPolicy 8/4) and the SPSA step
+without its fast paths run in ``--rounds`` rounds of alternating blocks, so that every ratio comes from blocks that saw
+the same load on a shared machine: the table gives their medians, the lines below it the ratios of every round. d3rlpy
+pins an old gymnasium, so it lives in a virtual environment of its own: pass its Python and the same run measures it
 (``scripts/_d3rlpy_step.py``) in blocks that alternate with blocks of an MlpPolicy step of its own, with the ratio of
 every pair printed (its table column compares it with the other MlpPolicy median). Every figure comes from one run:
 compare the ratios.
@@ -123,6 +123,7 @@ def main() -> None:
             "mlp": (make_model(buffer, "MlpPolicy", {}, 1e-3), max(n // 3, 200)),
             "vqc": (make_model(buffer, "VQCPolicy", {}, 1e-2), max(n // 3, 200)),
             "spsa": (make_model(buffer, "VQCPolicy", spsa, 1e-2), max(n // 10, 100)),
+            "spsa_plain": (make_model(buffer, "VQCPolicy", spsa, 1e-2, fast_paths=False), max(n // 10, 100)),
             "lunar": (make_model(lunar, "VQCPolicy", {}, 1e-3), max(n // 15, 100)),
         },
         args.rounds,
@@ -140,6 +141,7 @@ def main() -> None:
             ),
         ),
         ("VQCPolicy SPSA K=32 (AMSGrad)", median["spsa"]),
+        ("  the same, fast_paths=False", median["spsa_plain"]),
         ("VQCPolicy backprop (Adam), LunarLander's 8/4", median["lunar"]),
     ]
     if paired is not None:
@@ -154,6 +156,7 @@ def main() -> None:
         ("VQCPolicy 4/2 / MlpPolicy", "vqc", "mlp"),
         ("SPSA / MlpPolicy", "spsa", "mlp"),
         ("VQCPolicy 8/4 / 4/2", "lunar", "vqc"),
+        ("SPSA / the same with fast_paths=False", "spsa", "spsa_plain"),
     ):
         ratios = ", ".join(f"{a / b:.2f}x" for a, b in zip(blocks[fast], blocks[slow], strict=True))
         print(f"  {label}: {ratios} (median {float(np.median(np.divide(blocks[fast], blocks[slow]))):.2f}x)")
