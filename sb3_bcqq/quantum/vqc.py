@@ -273,7 +273,7 @@ def _check_joint(vqcs: list[VQC], exact_backprop: bool = True) -> None:
             raise ValueError("a joint evaluation needs VQCs of one circuit")
         if exact_backprop and not vqc.exact_backprop:
             raise ValueError("joint_forward needs VQCs with exact backprop gradients (no shots, noise or backend)")
-        if not vqc.exact_estimates:
+        if not exact_backprop and not vqc.exact_estimates:
             raise ValueError("joint_estimate needs VQCs with exact estimates (no shots, noise or backend)")
 
 
