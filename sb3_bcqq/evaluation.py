@@ -26,13 +26,16 @@ def evaluate_seeded(
 
     :param model: a BCQQ model or policy, anything with SB3's ``predict(obs, deterministic=True)`` or a callable
         ``obs -> action`` (called on one observation at a time): see :func:`~sb3_bcqq.common.actions.action_function`
-    :param env: environment or id (an id is made with ``max_episode_steps`` if given)
+    :param env: environment or id
     :param n_episodes: number of episodes
     :param seed: seed of the first episode
-    :param max_episode_steps: time limit for an env made from an id (``None``: the registered one)
+    :param max_episode_steps: time limit of every episode: an id is made with it, a given env is truncated after that
+        many steps as well as by its own limit (``None``: the registered limit, or the env's own)
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    if max_episode_steps is not None and (isinstance(max_episode_steps, bool) or int(max_episode_steps) < 1):
+        raise ValueError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}")
     act = action_function(model, batched=True)
     if isinstance(env, str):
         kwargs: dict[str, Any] = dict(max_episode_steps=max_episode_steps) if max_episode_steps else {}
@@ -42,6 +45,8 @@ def evaluate_seeded(
         finally:
             for e in envs:
                 e.close()
+    if max_episode_steps is not None:  # a wrapper of the given env for these episodes only
+        env = gym.wrappers.TimeLimit(env, max_episode_steps=int(max_episode_steps))
     return np.array([_run_side_by_side([env], act, seed + i)[0] for i in range(n_episodes)])
 
 

@@ -65,6 +65,31 @@ def test_side_by_side_evaluation_equals_one_after_another(cartpole_buffer):
         evaluate_seeded(model, "CartPole-v1", 0)
 
 
+class _Endless(gym.Env):
+    """Reward 1 a step, never ends (no time limit)."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,))
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        return np.zeros(2, dtype=np.float32), {}
+
+    def step(self, action):
+        return np.zeros(2, dtype=np.float32), 1.0, False, False, {}
+
+
+def test_evaluation_applies_the_time_limit_to_a_given_env():
+    env = _Endless()
+    assert evaluate_seeded(lambda obs: 0, env, 3, seed=0, max_episode_steps=7).tolist() == [7.0, 7.0, 7.0]
+    limited = gym.wrappers.TimeLimit(_Endless(), max_episode_steps=4)  # its own limit, when shorter, stays
+    assert evaluate_seeded(lambda obs: 1, limited, 2, max_episode_steps=10).tolist() == [4.0, 4.0]
+    assert evaluate_seeded(lambda obs: 0, "CartPole-v1", 2, max_episode_steps=5).tolist() == [5.0, 5.0]
+    for bad in (0, -3, True):
+        with pytest.raises(ValueError, match="max_episode_steps must be a positive integer or None"):
+            evaluate_seeded(lambda obs: 0, env, 1, max_episode_steps=bad)
+
+
 def test_noisy_expert_buffers_have_n_transitions_and_the_experts_epsilon():
     from sb3_bcqq.data import noisy_expert_transitions
 
