@@ -1,5 +1,7 @@
 """VQCPolicy beyond CartPole: other discrete envs train with the defaults, through the API and the command line."""
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -50,6 +52,20 @@ def test_fewer_qubits_than_features_upload_every_feature():
             replay_buffer=buffer,
             policy_kwargs=dict(input_map="linear", vqc_kwargs=dict(gradient_method="spsa")),
         )
+
+
+def test_many_features_warn_that_one_qubit_each_is_slow():
+    states = np.eye(16, dtype=np.float32)  # one-hot observations of 16 states (FlattenObservation of Discrete(16))
+    buffer = from_arrays(
+        states[np.arange(20) % 16], np.arange(20) % 4, np.zeros(20), states[np.arange(1, 21) % 16], n_actions=4
+    )
+    with pytest.warns(UserWarning, match="16 observation features a qubit by default: 16 qubits") as record:
+        BCQQ("VQCPolicy", None, replay_buffer=buffer, seed=0)
+    assert "vqc_kwargs=dict(n_qubits=8)" in str(record[0].message)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model = BCQQ("VQCPolicy", None, replay_buffer=buffer, seed=0, policy_kwargs=dict(vqc_kwargs=dict(n_qubits=4)))
+        assert model.policy.q_net.vqc.n_qubits == 4
 
 
 def test_five_actions_on_two_features_train():

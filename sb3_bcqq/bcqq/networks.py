@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from typing import Any, NamedTuple, cast
 
@@ -20,6 +21,7 @@ from sb3_bcqq.quantum.vqc import joint_forward as vqc_joint_forward
 from sb3_bcqq.quantum.vqc import joint_forward_with_next as vqc_joint_forward_with_next
 
 NETWORK_KINDS = ("mlp", "vqc")
+WARN_DEFAULT_QUBITS = 12  # a default of one qubit per feature beyond this many warns (the simulator's cost is 2**n)
 INPUT_MAPS = (None, "linear")
 
 # The activations an MLP can be differentiated through by hand: the function, and d act(z)/dz applied to an upstream
@@ -171,8 +173,18 @@ class VQCNetwork(nn.Module):
     ):
         super().__init__()
         kwargs = dict(vqc_kwargs or {})
-        n_qubits = int(kwargs.pop("n_qubits", None) or default_n_qubits(n_features, n_actions))
+        given = kwargs.pop("n_qubits", None)
+        n_qubits = int(given or default_n_qubits(n_features, n_actions))
         check_qubit_budget(n_qubits, density_matrix=kwargs.get("noise") is not None, n_features=n_features)
+        if not given and n_qubits > WARN_DEFAULT_QUBITS:
+            warnings.warn(
+                f"VQCPolicy gives each of the {n_features} observation features a qubit by default: {n_qubits} qubits, "
+                "whose state vectors make every training step slow (the cost doubles with each qubit). Choose fewer, "
+                "e.g. policy_kwargs=dict(vqc_kwargs=dict(n_qubits=8)) (cyclic re-uploading still uploads every "
+                "feature), or input_map='linear'",
+                UserWarning,
+                stacklevel=2,
+            )
         if input_map not in INPUT_MAPS:
             raise ValueError(f"input_map must be one of {INPUT_MAPS}, got {input_map!r}")
         if input_map is not None and kwargs.get("gradient_method", "backprop") != "backprop":
