@@ -91,3 +91,22 @@ def test_other_envs_through_the_command_line(tmp_path, capsys):
         assert BCQQ.load(model).policy.q_net.vqc.n_outputs == gym.make(env_id).action_space.n
     out = capsys.readouterr().out
     assert "MountainCar-v0, 1 episodes" in out and "Acrobot-v1, 1 episodes" in out
+
+
+def test_a_discrete_observation_env_through_the_command_line_as_the_error_says(tmp_path, capsys, monkeypatch):
+    with pytest.raises(SystemExit):  # the bare id: refused, with the way out
+        main(["collect", "--env", "FrozenLake-v1", "--n", "10", "--out", str(tmp_path / "refused.npz")])
+    assert "--env my_module:MyEnv-v0" in capsys.readouterr().err
+    (tmp_path / "my_lakes.py").write_text(
+        "import gymnasium as gym\n"
+        "from gymnasium.wrappers import FlattenObservation\n"
+        "gym.register(id='FlatLakeForTests-v1', entry_point='gymnasium.envs.toy_text.frozen_lake:FrozenLakeEnv',\n"
+        "             max_episode_steps=20, additional_wrappers=(FlattenObservation.wrapper_spec(),))\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    data, model = tmp_path / "lake.npz", tmp_path / "lake.zip"
+    main(["collect", "--env", "my_lakes:FlatLakeForTests-v1", "--n", "50", "--out", str(data)])
+    main(["train", "--data", str(data), "--policy", "MlpPolicy", "--steps", "10", "--out", str(model)])
+    main(["evaluate", "--model", str(model), "--episodes", "2"])
+    assert BCQQ.load(model).observation_space.shape == (16,)  # one-hot of the 16 states
+    assert "my_lakes:FlatLakeForTests-v1, 2 episodes" in capsys.readouterr().out

@@ -15,5 +15,7 @@ def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) ->
     if not isinstance(observation_space, spaces.Box):
         raise ValueError(
             f"BCQQ needs a Box observation space, got {observation_space}; flatten or encode the observations first "
-            "(e.g. gymnasium.wrappers.FlattenObservation)"
+            "(e.g. gymnasium.wrappers.FlattenObservation: one-hot for Discrete). On the command line, register the "
+            "wrapped env in a module of yours, gymnasium.register(id='MyEnv-v0', entry_point=..., "
+            "additional_wrappers=(FlattenObservation.wrapper_spec(),)), and pass --env my_module:MyEnv-v0"
         )
