@@ -38,7 +38,7 @@ def evaluate_seeded(
         raise ValueError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}")
     act = action_function(model, batched=True)
     if isinstance(env, str):
-        kwargs: dict[str, Any] = dict(max_episode_steps=max_episode_steps) if max_episode_steps else {}
+        kwargs: dict[str, Any] = dict(max_episode_steps=int(max_episode_steps)) if max_episode_steps is not None else {}
         envs = [gym.make(env, **kwargs) for _ in range(n_episodes)]
         try:
             return _run_side_by_side(envs, act, seed)
