@@ -148,16 +148,17 @@ def _behaviour(name: str, algo: str | None, env_id: str):
 def cmd_collect(args: argparse.Namespace) -> None:
     import gymnasium as gym
 
+    from sb3_bcqq.common.spaces import observations_match
     from sb3_bcqq.data import collect_transitions, save_npz, to_minari
 
     if args.n < 1:
         raise CliError(f"--n must be >= 1 transitions, got {args.n}")
     env = gym.make(args.env)
     policy = _behaviour(args.policy, args.algo, args.env)
-    if hasattr(policy, "observation_space") and policy.observation_space.shape != env.observation_space.shape:
+    if hasattr(policy, "observation_space") and not observations_match(policy.observation_space, env.observation_space):
         raise CliError(
-            f"the model acts on observations of shape {policy.observation_space.shape}, {args.env} has "
-            f"{env.observation_space.shape}: collect in the env it was trained on"
+            f"the model acts on observations of {policy.observation_space}, {args.env} has {env.observation_space}: "
+            "collect in the env it was trained on"
         )
     buffer = collect_transitions(env, args.n, policy, args.epsilon, args.seed)
     out = args.out

@@ -138,6 +138,17 @@ def test_to_minari_and_back_is_the_same_data(minari_store):
     assert n_transitions(from_minari(minari_store / "cartpole" / "random-v0")) == 120  # a dataset folder works too
 
 
+def test_discrete_observations_to_minari_and_back_are_the_same_data(minari_store):
+    buffer = collect_transitions("FrozenLake-v1", 60, seed=0)
+    dataset = to_minari(buffer, "lake/random-v0", env="FrozenLake-v1")
+    assert dataset.observation_space == gym.spaces.Discrete(16)
+    assert np.array_equal(next(dataset.iterate_episodes()).observations[:3], buffer.observations[:3, 0, 0])
+    back = from_minari("lake/random-v0")
+    assert back.observation_space == buffer.observation_space
+    a, b = buffer_arrays(buffer), buffer_arrays(back)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+
+
 def _expected_d3rlpy_transitions():
     """The transitions of the fixture (written by d3rlpy 2.8.1 from these arrays): d3rlpy's own rule, one row per step
     except the last step of an episode that ended without termination."""

@@ -160,7 +160,7 @@ def test_bad_data_and_spaces_are_refused(cartpole_buffer):
         BCQQ("MlpPolicy", gym.make("Pendulum-v1"))
     dict_env = gym.make("CartPole-v1")
     dict_env.observation_space = spaces.Dict({"x": spaces.Box(-1, 1, (2,))})
-    with pytest.raises(ValueError, match="Box observation space") as err:
+    with pytest.raises(ValueError, match="Box, Discrete, MultiDiscrete or MultiBinary observation space") as err:
         BCQQ("MlpPolicy", dict_env)
     assert "FlattenObservation" in str(err.value) and "--env my_module:MyEnv-v0" in str(err.value)
     with pytest.raises(ValueError, match="env= or replay_buffer="):

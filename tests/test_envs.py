@@ -6,6 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from gymnasium import spaces
 
 from sb3_bcqq import BCQQ, collect_transitions, from_arrays
 from sb3_bcqq.cli import main
@@ -93,20 +94,33 @@ def test_other_envs_through_the_command_line(tmp_path, capsys):
     assert "MountainCar-v0, 1 episodes" in out and "Acrobot-v1, 1 episodes" in out
 
 
-def test_a_discrete_observation_env_through_the_command_line_as_the_error_says(tmp_path, capsys, monkeypatch):
-    with pytest.raises(SystemExit):  # the bare id: refused, with the way out
-        main(["collect", "--env", "FrozenLake-v1", "--n", "10", "--out", str(tmp_path / "refused.npz")])
-    assert "--env my_module:MyEnv-v0" in capsys.readouterr().err
-    (tmp_path / "my_lakes.py").write_text(
-        "import gymnasium as gym\n"
-        "from gymnasium.wrappers import FlattenObservation\n"
-        "gym.register(id='FlatLakeForTests-v1', entry_point='gymnasium.envs.toy_text.frozen_lake:FrozenLakeEnv',\n"
-        "             max_episode_steps=20, additional_wrappers=(FlattenObservation.wrapper_spec(),))\n"
-    )
-    monkeypatch.syspath_prepend(str(tmp_path))
+def test_a_discrete_observation_env_through_the_command_line(tmp_path, capsys):
     data, model = tmp_path / "lake.npz", tmp_path / "lake.zip"
-    main(["collect", "--env", "my_lakes:FlatLakeForTests-v1", "--n", "50", "--out", str(data)])
+    main(["collect", "--env", "FrozenLake-v1", "--n", "50", "--out", str(data)])
     main(["train", "--data", str(data), "--policy", "MlpPolicy", "--steps", "10", "--out", str(model)])
     main(["evaluate", "--model", str(model), "--episodes", "2"])
-    assert BCQQ.load(model).observation_space.shape == (16,)  # one-hot of the 16 states
-    assert "my_lakes:FlatLakeForTests-v1, 2 episodes" in capsys.readouterr().out
+    loaded = BCQQ.load(model)
+    assert loaded.observation_space == spaces.Discrete(16) and loaded.policy.n_features == 16  # one-hot
+    assert "FrozenLake-v1, 2 episodes" in capsys.readouterr().out
+    with pytest.raises(SystemExit):  # a model of FrozenLake's 16 states cannot act in Taxi's 500
+        main(["collect", "--env", "Taxi-v4", "--policy", str(model), "--n", "10", "--out", str(tmp_path / "taxi.npz")])
+    assert "acts on observations of Discrete(16), Taxi-v4 has Discrete(500)" in capsys.readouterr().err
+
+
+def test_a_tuple_observation_env_through_the_command_line_as_the_error_says(tmp_path, capsys, monkeypatch):
+    with pytest.raises(SystemExit):  # Blackjack's Tuple of Discrete spaces: refused, with the way out
+        main(["collect", "--env", "Blackjack-v1", "--n", "10", "--out", str(tmp_path / "refused.npz")])
+    assert "--env my_module:MyEnv-v0" in capsys.readouterr().err
+    (tmp_path / "my_tables.py").write_text(
+        "import gymnasium as gym\n"
+        "from gymnasium.wrappers import FlattenObservation\n"
+        "gym.register(id='FlatBlackjackForTests-v1', entry_point='gymnasium.envs.toy_text.blackjack:BlackjackEnv',\n"
+        "             additional_wrappers=(FlattenObservation.wrapper_spec(),))\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    data, model = tmp_path / "blackjack.npz", tmp_path / "blackjack.zip"
+    main(["collect", "--env", "my_tables:FlatBlackjackForTests-v1", "--n", "50", "--out", str(data)])
+    main(["train", "--data", str(data), "--policy", "MlpPolicy", "--steps", "10", "--out", str(model)])
+    main(["evaluate", "--model", str(model), "--episodes", "2"])
+    assert BCQQ.load(model).observation_space.shape == (32 + 11 + 2,)  # the one-hots of the three parts
+    assert "my_tables:FlatBlackjackForTests-v1, 2 episodes" in capsys.readouterr().out

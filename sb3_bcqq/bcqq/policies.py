@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import numpy as np
@@ -22,7 +21,7 @@ from sb3_bcqq.bcqq.networks import (
     joint_forward_with_next,
     make_network,
 )
-from sb3_bcqq.common.spaces import check_spaces
+from sb3_bcqq.common.spaces import check_spaces, n_features
 
 if TYPE_CHECKING:
     from sb3_bcqq.quantum.estimators import SPSAPerturbation
@@ -44,7 +43,8 @@ class BCQQPolicy(BasePolicy):
     ``deterministic=False`` it explores as DQN does, but within the batch constraint: with probability
     ``exploration_rate`` (default 0, i.e. the greedy action) an action drawn uniformly from ``A~(s)``.
 
-    :param observation_space: observation space (``Box``)
+    :param observation_space: observation space (``Box``; or ``Discrete``, ``MultiDiscrete``, ``MultiBinary``, seen
+        one-hot / as bits, as SB3 does)
     :param action_space: action space (``Discrete``)
     :param lr_schedule: learning rate schedule
     :param q_network: ``"mlp"`` or ``"vqc"``
@@ -114,7 +114,7 @@ class BCQQPolicy(BasePolicy):
             raise ValueError(f"exploration_rate must lie in [0, 1], got {exploration_rate}")
         self.exploration_rate = float(exploration_rate)
         assert isinstance(action_space, spaces.Discrete)
-        self.n_features = int(math.prod(observation_space.shape or ()))
+        self.n_features = n_features(observation_space)
         self.n_actions = int(action_space.n)
         self._joint_structure: bool | None = None
         self._build(lr_schedule)
@@ -178,6 +178,8 @@ class BCQQPolicy(BasePolicy):
     def prepare(self, observations: np.ndarray | th.Tensor) -> None:
         """Get ready to train on a dataset: fit the data-dependent angle scalings on its observations (once: a fitted
         scaling is kept, and saved with the model) and choose how :meth:`evaluate` runs its networks."""
+        if not isinstance(self.observation_space, spaces.Box):  # fitted on the features the networks see (one-hot)
+            observations = self.features(th.as_tensor(np.asarray(observations), device=self.device))
         for net in (self.q_net, self.q_net_target, self.generator):
             if isinstance(net, VQCNetwork) and not net.scaling.is_fitted:
                 net.scaling.fit(observations)

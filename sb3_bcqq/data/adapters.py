@@ -8,7 +8,9 @@ the last action would give a model with too few): it comes from the dataset's ow
 
 ``.npz`` format (one row per transition, ``N`` rows): the arrays of :mod:`sb3_bcqq.data.buffers` (``obs``,
 ``action``, ``reward``, ``next_obs``, ``terminated``, ``truncated``) plus ``n_actions`` (int64 scalar) and optionally
-``obs_low``, ``obs_high`` (the observation-space bounds) and ``env_id`` (a string).
+``obs_low``, ``obs_high`` (the bounds of a ``Box`` observation space), ``obs_space`` (a string: ``Discrete``,
+``MultiDiscrete`` or ``MultiBinary`` for data of such a space, absent for a ``Box``) with ``obs_nvec`` (int64: ``n``
+of a ``Discrete``, ``nvec`` of a ``MultiDiscrete``, the shape of a ``MultiBinary``) and ``env_id`` (a string).
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.imports import require
-from sb3_bcqq.common.spaces import check_spaces
+from sb3_bcqq.common.spaces import check_spaces, invalid_observation_rows, stored_shape
 from sb3_bcqq.data.buffers import arrays_to_buffer, buffer_arrays, env_id_of, n_transitions, record_env_id
 
 _MINARI_EXTRA = "pip install 'sb3-bcqq[data]' (or: pip install 'minari[hdf5,create]')"
@@ -67,7 +69,7 @@ def from_arrays(
     truncated: Any = None,
     n_actions: int | None = None,
     action_space: spaces.Space | None = None,
-    observation_space: spaces.Box | None = None,
+    observation_space: spaces.Space | None = None,
     device: str = "cpu",
 ) -> ReplayBuffer:
     """Transitions given as arrays -> SB3 ``ReplayBuffer``.
@@ -85,7 +87,9 @@ def from_arrays(
     :param truncated: episode cut by a time limit ``(N,)`` (default: never)
     :param n_actions: number of discrete actions (or give ``action_space``); required
     :param action_space: a ``gymnasium.spaces.Discrete`` action space
-    :param observation_space: a ``Box`` (default: unbounded, float32, the observations' shape)
+    :param observation_space: a ``Box`` (default: unbounded, float32, the observations' shape), or the ``Discrete``,
+        ``MultiDiscrete`` or ``MultiBinary`` space of integer observations (state indices ``(N,)``, ``(N, k)``
+        indices, bits); it is never guessed from the data
     :param device: device of the buffer
     """
     observations = np.asarray(obs, dtype=np.float32)
@@ -132,8 +136,19 @@ def from_arrays(
         shape = observations.shape[1:]
         observation_space = spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.float32)
     check_spaces(observation_space, space)
-    if observation_space.shape != observations.shape[1:]:
-        raise ValueError(f"observation_space has shape {observation_space.shape}, the observations {observations.shape[1:]}")
+    shape = stored_shape(observation_space)
+    if shape != observations.shape[1:]:
+        raise ValueError(
+            f"observation_space {observation_space} stores observations of shape {shape}, the observations have "
+            f"{observations.shape[1:]}"
+        )
+    for key, values in (("obs", observations), ("next_obs", next_observations)):
+        rows = invalid_observation_rows(values, observation_space)
+        if rows.size:
+            raise ValueError(
+                f"{key}[{rows[0]}] = {values[rows[0]].tolist()} is no state of the observation space {observation_space}; "
+                "give integer states in its range"
+            )
     data = dict(
         obs=observations, action=actions, reward=rewards, next_obs=next_observations, terminated=terminal, truncated=cut
     )
@@ -148,13 +163,15 @@ def save_npz(buffer: ReplayBuffer, path: str | pathlib.Path, env_id: str | None 
     if path.suffix != ".npz":
         path = path.with_suffix(path.suffix + ".npz")
     path.parent.mkdir(parents=True, exist_ok=True)
-    obs_space = cast(spaces.Box, buffer.observation_space)
+    obs_space = buffer.observation_space
     arrays: dict[str, Any] = dict(buffer_arrays(buffer))
-    arrays.update(
-        n_actions=np.int64(cast(spaces.Discrete, buffer.action_space).n),
-        obs_low=np.asarray(obs_space.low, dtype=np.float32),
-        obs_high=np.asarray(obs_space.high, dtype=np.float32),
-    )
+    arrays["n_actions"] = np.int64(cast(spaces.Discrete, buffer.action_space).n)
+    if isinstance(obs_space, spaces.Box):
+        arrays.update(
+            obs_low=np.asarray(obs_space.low, dtype=np.float32), obs_high=np.asarray(obs_space.high, dtype=np.float32)
+        )
+    else:
+        arrays.update(obs_space=np.array(type(obs_space).__name__), obs_nvec=_space_sizes(obs_space))
     env_id = env_id if env_id is not None else env_id_of(buffer)
     if env_id is not None:
         arrays["env_id"] = np.array(env_id)
@@ -191,9 +208,13 @@ def load_npz(
             f"{path} does not record the number of actions: pass n_actions= (or action_space=); it is not taken from "
             "max(action) + 1, which is too small when an action never occurs"
         )
-    shape = data["obs"].shape[1:]
-    low = data.get("obs_low", np.full(shape, -np.inf, dtype=np.float32))
-    high = data.get("obs_high", np.full(shape, np.inf, dtype=np.float32))
+    if "obs_space" in data:
+        observation_space = _space_from_sizes(str(data["obs_space"]), data.get("obs_nvec"), path)
+    else:
+        shape = data["obs"].shape[1:]
+        low = data.get("obs_low", np.full(shape, -np.inf, dtype=np.float32))
+        high = data.get("obs_high", np.full(shape, np.inf, dtype=np.float32))
+        observation_space = spaces.Box(low=low, high=high, shape=shape, dtype=np.float32)
     buffer = from_arrays(
         data["obs"],
         data["action"],
@@ -203,10 +224,37 @@ def load_npz(
         truncated=data.get("truncated"),
         n_actions=n_actions,
         action_space=action_space,
-        observation_space=spaces.Box(low=low, high=high, shape=shape, dtype=np.float32),
+        observation_space=observation_space,
         device=device,
     )
     return record_env_id(buffer, env_id)
+
+
+_DISCRETE_KINDS = {"Discrete": spaces.Discrete, "MultiDiscrete": spaces.MultiDiscrete, "MultiBinary": spaces.MultiBinary}
+
+
+def _space_sizes(space: spaces.Space) -> np.ndarray:
+    """``obs_nvec`` of a ``.npz`` file: ``n`` of a ``Discrete``, ``nvec`` of a ``MultiDiscrete``, the shape of a
+    ``MultiBinary``."""
+    if isinstance(space, spaces.Discrete):
+        return np.asarray(space.n, dtype=np.int64)
+    if isinstance(space, spaces.MultiDiscrete):
+        return np.asarray(space.nvec, dtype=np.int64)
+    return np.asarray(cast(spaces.MultiBinary, space).shape, dtype=np.int64)
+
+
+def _space_from_sizes(kind: str, sizes: Any, path: Any) -> spaces.Space:
+    if kind not in _DISCRETE_KINDS or sizes is None:
+        raise ValueError(
+            f"{path} records obs_space={kind!r}{'' if sizes is not None else ' without obs_nvec'}; a BCQQ dataset "
+            f"records one of {sorted(_DISCRETE_KINDS)} with its obs_nvec (or no obs_space, for a Box)"
+        )
+    sizes = np.asarray(sizes, dtype=np.int64)
+    if kind == "Discrete":
+        return spaces.Discrete(int(sizes))
+    if kind == "MultiDiscrete":
+        return spaces.MultiDiscrete(sizes)
+    return spaces.MultiBinary([int(k) for k in sizes.reshape(-1)])
 
 
 # ---------------------------------------------------------------------------------------------------------- Minari
@@ -325,7 +373,9 @@ def to_minari(
     episodes = [
         EpisodeBuffer(
             id=i,
-            observations=ep["observations"].astype(buffer.observation_space.dtype),
+            observations=ep["observations"]
+            .reshape(len(ep["observations"]), *(buffer.observation_space.shape or ()))
+            .astype(buffer.observation_space.dtype),
             actions=ep["actions"],
             rewards=ep["rewards"],
             terminations=ep["terminations"],
@@ -361,7 +411,7 @@ def _d3rlpy_episodes_from_file(path: pathlib.Path) -> list[dict[str, Any]]:
 
 
 def from_d3rlpy(
-    dataset: Any, n_actions: int | None = None, observation_space: spaces.Box | None = None, device: str = "cpu"
+    dataset: Any, n_actions: int | None = None, observation_space: spaces.Space | None = None, device: str = "cpu"
 ) -> ReplayBuffer:
     """A d3rlpy dataset (``MDPDataset`` / ``ReplayBuffer`` object, or the file its ``dump`` wrote) -> SB3
     ``ReplayBuffer``, without importing d3rlpy.
@@ -373,7 +423,8 @@ def from_d3rlpy(
     :param dataset: the dataset object, or the path of a file written by ``dataset.dump(path)``
     :param n_actions: number of discrete actions (an object knows it: ``dataset.dataset_info.action_size``; a file
         does not record it, so it is required there)
-    :param observation_space: a ``Box`` (default: unbounded)
+    :param observation_space: a ``Box`` (default: unbounded), or the discrete space of integer observations (see
+        :func:`from_arrays`)
     :param device: device of the buffer
     """
     if isinstance(dataset, (str, pathlib.Path)):

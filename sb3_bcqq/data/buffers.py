@@ -7,7 +7,7 @@ timeout and bootstrapped through). Its transitions as flat arrays (:func:`buffer
 ============== ============== =====================================================
 key            dtype, shape   meaning
 ============== ============== =====================================================
-``obs``        float32 (N, *) observation ``s``
+``obs``        float32 (N, *) observation ``s`` (as stored: the index of a ``Discrete`` state, ``(N, 1)``)
 ``action``     int64 (N,)     action ``a``
 ``reward``     float32 (N,)   reward ``r``
 ``next_obs``   float32 (N, *) next observation ``s'``
@@ -27,7 +27,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
-from sb3_bcqq.common.spaces import check_spaces
+from sb3_bcqq.common.spaces import check_spaces, invalid_observation_rows, observations_match
 
 
 def env_id_of(buffer: object) -> str | None:
@@ -86,10 +86,11 @@ def buffer_arrays(buffer: ReplayBuffer) -> dict[str, np.ndarray]:
 def check_matching_spaces(
     buffer: ReplayBuffer, observation_space: spaces.Space, action_space: spaces.Space, owner: str = "model"
 ) -> None:
-    """Raise ``ValueError`` unless the buffer's spaces have the observation shape and number of actions given (the
-    one check of a dataset against a model or an environment)."""
+    """Raise ``ValueError`` unless the buffer's spaces have the observations (:func:`observations_match`: a ``Box``
+    of the same shape, or the same discrete space) and the number of actions given (the one check of a dataset
+    against a model or an environment)."""
     if (
-        buffer.observation_space.shape != observation_space.shape
+        not observations_match(buffer.observation_space, observation_space)
         or not isinstance(buffer.action_space, spaces.Discrete)
         or not isinstance(action_space, spaces.Discrete)
         or int(buffer.action_space.n) != int(action_space.n)
@@ -118,6 +119,13 @@ def validate_buffer(buffer: ReplayBuffer | None, observation_space: spaces.Space
             raise ValueError(
                 f"The replay buffer holds NaN or inf in '{key}' (first at transition {row}); clean the data first"
             )
+    for key in ("obs", "next_obs"):
+        rows = invalid_observation_rows(data[key], observation_space)
+        if rows.size:
+            raise ValueError(
+                f"The replay buffer holds {data[key][rows[0]].tolist()} in '{key}' at transition {rows[0]}, which is no "
+                f"state of the observation space {observation_space}; use data collected in that space"
+            )
     actions, n_actions = data["action"], int(cast(spaces.Discrete, action_space).n)
     if actions.min() < 0 or actions.max() >= n_actions:
         raise ValueError(f"Buffer actions must lie in 0..{n_actions - 1}, got range {actions.min()}..{actions.max()}")
@@ -125,7 +133,7 @@ def validate_buffer(buffer: ReplayBuffer | None, observation_space: spaces.Space
 
 
 def arrays_to_buffer(
-    data: dict[str, np.ndarray], observation_space: spaces.Box, action_space: spaces.Discrete, device: str = "cpu"
+    data: dict[str, np.ndarray], observation_space: spaces.Space, action_space: spaces.Discrete, device: str = "cpu"
 ) -> ReplayBuffer:
     """An SB3 ``ReplayBuffer`` (``handle_timeout_termination=True``) holding exactly the given transitions (arrays
     already in the layout of the module docstring; :func:`~sb3_bcqq.data.adapters.from_arrays` checks and converts
@@ -134,8 +142,8 @@ def arrays_to_buffer(
     if size == 0:
         raise ValueError("Cannot build a replay buffer from zero transitions")
     buffer = ReplayBuffer(size, observation_space, action_space, device=device, n_envs=1, handle_timeout_termination=True)
-    buffer.observations[:, 0] = data["obs"].reshape(size, *observation_space.shape)
-    buffer.next_observations[:, 0] = data["next_obs"].reshape(size, *observation_space.shape)
+    buffer.observations[:, 0] = data["obs"].reshape(size, *buffer.obs_shape)
+    buffer.next_observations[:, 0] = data["next_obs"].reshape(size, *buffer.obs_shape)
     buffer.actions[:, 0] = np.asarray(data["action"]).reshape(size, *buffer.actions.shape[2:])
     buffer.rewards[:, 0] = np.asarray(data["reward"]).reshape(size)
     terminated = np.asarray(data["terminated"], dtype=bool).reshape(size)

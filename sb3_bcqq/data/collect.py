@@ -11,7 +11,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.actions import action_function
 from sb3_bcqq.common.seeds import is_seed
-from sb3_bcqq.common.spaces import check_spaces
+from sb3_bcqq.common.spaces import check_spaces, stored_shape
 from sb3_bcqq.data.buffers import arrays_to_buffer, record_env_id
 
 
@@ -52,10 +52,10 @@ def collect_transitions(
         else:
             raise ValueError(f"policy must be 'random', a callable obs -> action or an SB3 model, got {policy!r}")
         rng = np.random.default_rng(seed)
-        observation_space = cast(spaces.Box, environment.observation_space)
+        observation_space = environment.observation_space
         action_space = cast(spaces.Discrete, environment.action_space)
         n_actions = int(action_space.n)
-        obs_shape = tuple(observation_space.shape)
+        obs_shape = stored_shape(observation_space)
         data: dict[str, np.ndarray] = dict(
             obs=np.empty((n, *obs_shape), dtype=np.float32),
             next_obs=np.empty((n, *obs_shape), dtype=np.float32),

@@ -8,7 +8,6 @@ import pathlib
 from typing import Any, cast
 
 import numpy as np
-from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.data.adapters import from_arrays, from_minari, load_npz, save_npz
@@ -36,7 +35,7 @@ def _first(buffer: ReplayBuffer, size: int | None) -> ReplayBuffer:
     if size > len(data["action"]):
         raise ValueError(f"The dataset has {len(data['action'])} transitions, fewer than the size {size} asked for")
     part: dict[str, Any] = {k: v[:size] for k, v in data.items()}
-    return from_arrays(**part, action_space=buffer.action_space, observation_space=cast(spaces.Box, buffer.observation_space))
+    return from_arrays(**part, action_space=buffer.action_space, observation_space=buffer.observation_space)
 
 
 def build_dataset(dataset: dict, env_id: str) -> ReplayBuffer:
