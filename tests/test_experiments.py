@@ -183,6 +183,15 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         load_spec(missing)
 
 
+def test_the_summary_counts_runs_solved_at_the_envs_registered_threshold(tmp_path):
+    lake = dict(env="FrozenLake-v1", datasets=dict(kind="random", size=[25], seeds=[0]))
+    for env, threshold in (("CartPole-v1", 475.0), ("FrozenLake-v1", 0.7), ("Blackjack-v1", 475.0)):  # Blackjack: none
+        spec = load_spec(write_spec(tmp_path / "spec.yml", env=env, datasets=lake["datasets"]))
+        assert spec.summary["threshold"] == threshold
+    given = write_spec(tmp_path / "spec.yml", **lake, summary=dict(threshold=0.5))
+    assert load_spec(given).summary["threshold"] == 0.5
+
+
 def test_the_shipped_specs_load_and_expand():
     names = shipped_specs()
     assert {"noisy-expert", "noisy-expert-tuning", "random-buffers", "reproduction-study"} <= set(names)

@@ -31,7 +31,8 @@ Keys (``*`` required):
   ``threshold`` (500), ``every`` (``authors``: 50);
 * ``search``: a grid over agent keyword arguments, ``agents`` (names, default all) and ``grid`` (dotted key ->
   list of values, e.g. ``policy_kwargs.output_lr_scale: [1, 10]``); every point is a configuration of its own;
-* ``summary``: ``threshold`` (return counted as solved, default 475), ``bootstrap`` (resamples, default 2000);
+* ``summary``: ``threshold`` (return counted as solved; default the env's registered ``reward_threshold``, 475 for
+  CartPole-v1, or 475 where none is registered), ``bootstrap`` (resamples, default 2000);
 * ``checkpoint_every``: evaluations between checkpoints of a trial (default 1: after every evaluation).
 """
 
@@ -207,6 +208,17 @@ def _positive_int(source: str, key: str, value: Any) -> int:
     return value
 
 
+def registered_threshold(env_id: str, default: float = 475.0) -> float:
+    """The return at which gymnasium counts ``env_id`` solved (its spec's ``reward_threshold``), else ``default``."""
+    import gymnasium as gym
+
+    try:
+        threshold = gym.spec(env_id).reward_threshold
+    except (gym.error.Error, ImportError):
+        return default
+    return default if threshold is None else float(threshold)
+
+
 def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None) -> ExperimentSpec:  # noqa: C901
     """Check a spec's keys and values; raise :class:`SpecError` naming the file and the key."""
     if not isinstance(raw, dict):
@@ -319,7 +331,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         names = search.get("agents", list(agents))
         if not isinstance(names, list) or set(names) - set(agents):
             raise _fail(source, "search.agents", f"must list agents of the spec ({sorted(agents)})")
-    summary = dict(threshold=475.0, bootstrap=2000)
+    summary = dict(threshold=registered_threshold(raw["env"]), bootstrap=2000)
     given = raw.get("summary") or {}
     if not isinstance(given, dict) or set(given) - set(summary):
         raise _fail(source, "summary", f"takes the keys {sorted(summary)}")
