@@ -4,10 +4,12 @@ Ray cluster joined by address, the rliable report."""
 import csv
 import json
 import os
+import pathlib
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 
 import pytest
@@ -268,6 +270,9 @@ def test_joining_a_ray_cluster_by_address(tmp_path):
     finally:
         kill_session(head.pid)
         head.wait()
+        address_file = pathlib.Path(tempfile.gettempdir(), "ray", "ray_current_cluster")
+        if address_file.exists() and address_file.read_text().strip().endswith(f":{port}"):
+            address_file.unlink()  # the killed head's address: a later ray.init() would try to join it
 
 
 def test_a_local_ray_is_stopped_monitor_first_and_a_joined_cluster_is_left_alone():
