@@ -209,6 +209,8 @@ def test_the_shipped_specs_load_and_expand():
     assert len(tuning_specs) >= 3
     for name in tuning_specs:  # settings chosen on other datasets than reported on
         assert not {t.dataset["seed"] for t in load_spec(name).trials()} & reported, name
+    lake = {t.dataset["seed"] for t in load_spec("frozen-lake").trials()}
+    assert lake and not {t.dataset["seed"] for t in load_spec("frozen-lake-tuning").trials()} & lake
     table = load_spec("random-buffers").trials()
     assert {
         (t.dataset["size"], len({u.dataset["seed"] for u in table if u.dataset["size"] == t.dataset["size"]})) for t in table
@@ -364,3 +366,27 @@ def test_the_spread_between_datasets_and_seeds():
     mixed = [*rows, row("vqc", 1, 2, 490.0)]
     assert dataset_seed_table(mixed, 475.0).splitlines()[2].endswith("| 2 (5 runs) | 1 | 1 | 0 | 0.39 |")
     assert dataset_seed_table([row("mlp", d, 0, 200.0) for d in range(3)], 475.0) == ""  # one seed per dataset
+
+
+def test_the_summary_shows_scores_of_a_fraction_of_one_with_their_digits():
+    from sb3_bcqq.experiments.results import summary_table
+
+    def rows(values, scale):
+        return [
+            dict(
+                agent="a",
+                config="default",
+                dataset_size="1000",
+                dataset_seed=str(d),
+                seed="0",
+                step="1000",
+                mean_return=str(v * scale),
+            )
+            for d, v in enumerate(values)
+        ]
+
+    lake, _ = summary_table(rows([0.74, 0.5, 0.625, 0.7], 1.0), [], threshold=0.7, reps=200)
+    assert "| runs >= 0.7 |" in lake.splitlines()[0]
+    assert lake.splitlines()[2].startswith("| a | default | 1000 | 4 (4 x 1) | 0.662 [") and "| 2/4 (50%) |" in lake
+    cart, _ = summary_table(rows([0.74, 0.5, 0.625, 0.7], 500.0), [], threshold=475.0, reps=200)
+    assert cart.splitlines()[2].startswith("| a | default | 1000 | 4 (4 x 1) | 331.2 [") and "| 0/4 (0%) |" in cart

@@ -20,7 +20,7 @@ from contextlib import contextmanager
 import numpy as np
 
 from sb3_bcqq.common.imports import require
-from sb3_bcqq.experiments.spec import Trial
+from sb3_bcqq.experiments.spec import Trial, registered_threshold
 from sb3_bcqq.experiments.trial import COLUMNS, is_complete, trial_dir, why_incomplete
 
 EXTRA = "pip install 'sb3-bcqq[experiments]'"
@@ -134,13 +134,18 @@ def summary_table(rows: list[dict], trials: list[Trial], threshold: float, reps:
         f"| runs >= {threshold:g} | last-quarter IQM [95% CI] |",
         "|---|---|---|---|---|---|---|---|",
     ]
+    scale = max([abs(threshold)] + [abs(v) for r in records for v in (r["final_mean"], *r["final_mean_ci"])])
+    digits = 1 if scale >= 10 else 3  # returns of hundreds (CartPole) or of a fraction of one (FrozenLake)
+
+    def score(r: dict, key: str) -> str:
+        low, high = r[f"{key}_ci"]
+        return f"{r[key]:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
+
     for r in records:
         lines.append(
             f"| {r['agent']} | {r['config']} | {r['dataset_size'] or 'all'} | {r['runs']} ({_grid(r)}) "
-            f"| {r['final_iqm']:.1f} [{r['final_iqm_ci'][0]:.1f}, {r['final_iqm_ci'][1]:.1f}] "
-            f"| {r['final_mean']:.1f} [{r['final_mean_ci'][0]:.1f}, {r['final_mean_ci'][1]:.1f}] "
-            f"| {r['solved']}/{r['runs']} ({r['solved'] / r['runs']:.0%}) "
-            f"| {r['quarter_iqm']:.1f} [{r['quarter_iqm_ci'][0]:.1f}, {r['quarter_iqm_ci'][1]:.1f}] |"
+            f"| {score(r, 'final_iqm')} | {score(r, 'final_mean')} "
+            f"| {r['solved']}/{r['runs']} ({r['solved'] / r['runs']:.0%}) | {score(r, 'quarter_iqm')} |"
         )
     return "\n".join(lines) + "\n", records
 
@@ -275,7 +280,8 @@ def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
     rows = collect_rows(out)
     write_evaluations(out, rows)
     summary = spec.get("summary") or {}
-    threshold, reps = float(summary.get("threshold", 475.0)), int(summary.get("bootstrap", 2000))
+    threshold = float(summary.get("threshold", registered_threshold(spec["env"])))
+    reps = int(summary.get("bootstrap", 2000))
     complete = sum(is_complete(out, t) for t in trials)
     header = f"# {spec['name']}\n\n{complete} of {len(trials)} trials complete; {len(rows)} evaluation rows.\n\n"
     if not rows:
