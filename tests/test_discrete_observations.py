@@ -119,3 +119,16 @@ def test_discrete_observations_are_checked():
     ):
         BCQQ("MlpPolicy", None, replay_buffer=written).learn(1)
     assert written.next_observations[0, 0, 0] == 20  # reported, never altered
+
+
+def test_binary_observations_are_seen_as_bits_and_kept_in_npz(tmp_path):
+    bits = np.array([[0, 1, 1], [1, 0, 0], [1, 1, 0], [0, 0, 1]])
+    for space in (spaces.MultiBinary(3), spaces.MultiBinary([3])):
+        data = from_arrays(bits, [0, 1, 0, 1], [0.0, 1.0, 0.0, 1.0], next_obs=bits[::-1], n_actions=2, observation_space=space)
+        model = BCQQ("VQCPolicy", None, replay_buffer=data, seed=0)
+        assert model.policy.n_features == 3 and th.equal(model.policy.features(th.as_tensor(bits)), th.as_tensor(bits).float())
+        model.learn(5)
+        back = load_npz(save_npz(data, tmp_path / "bits"))
+        assert back.observation_space == space and np.array_equal(back.observations, data.observations)
+    with pytest.raises(ValueError, match=r"obs\[0\] = \[0.0, 2.0, 1.0\] is no state of the observation space MultiBinary"):
+        from_arrays([[0, 2, 1]], [0], [0.0], next_obs=[[0, 1, 1]], n_actions=2, observation_space=spaces.MultiBinary(3))

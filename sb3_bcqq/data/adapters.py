@@ -230,17 +230,15 @@ def load_npz(
     return record_env_id(buffer, env_id)
 
 
-_DISCRETE_KINDS = {"Discrete": spaces.Discrete, "MultiDiscrete": spaces.MultiDiscrete, "MultiBinary": spaces.MultiBinary}
+_DISCRETE_KINDS = ("Discrete", "MultiDiscrete", "MultiBinary")
 
 
 def _space_sizes(space: spaces.Space) -> np.ndarray:
-    """``obs_nvec`` of a ``.npz`` file: ``n`` of a ``Discrete``, ``nvec`` of a ``MultiDiscrete``, the shape of a
-    ``MultiBinary``."""
-    if isinstance(space, spaces.Discrete):
-        return np.asarray(space.n, dtype=np.int64)
+    """``obs_nvec`` of a ``.npz`` file: ``n`` of a ``Discrete``, ``nvec`` of a ``MultiDiscrete``, ``n`` of a
+    ``MultiBinary`` (an int, or its shape)."""
     if isinstance(space, spaces.MultiDiscrete):
         return np.asarray(space.nvec, dtype=np.int64)
-    return np.asarray(cast(spaces.MultiBinary, space).shape, dtype=np.int64)
+    return np.asarray(cast(spaces.Discrete | spaces.MultiBinary, space).n, dtype=np.int64)
 
 
 def _space_from_sizes(kind: str, sizes: Any, path: Any) -> spaces.Space:
@@ -254,7 +252,7 @@ def _space_from_sizes(kind: str, sizes: Any, path: Any) -> spaces.Space:
         return spaces.Discrete(int(sizes))
     if kind == "MultiDiscrete":
         return spaces.MultiDiscrete(sizes)
-    return spaces.MultiBinary([int(k) for k in sizes.reshape(-1)])
+    return spaces.MultiBinary(int(sizes) if sizes.ndim == 0 else [int(k) for k in sizes])  # n as it was given
 
 
 # ---------------------------------------------------------------------------------------------------------- Minari
