@@ -34,7 +34,9 @@ def evaluate_seeded(
     """
     if n_episodes < 1:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
-    if max_episode_steps is not None and (isinstance(max_episode_steps, bool) or int(max_episode_steps) < 1):
+    if max_episode_steps is not None and (
+        isinstance(max_episode_steps, bool) or int(max_episode_steps) != max_episode_steps or max_episode_steps < 1
+    ):
         raise ValueError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}")
     act = action_function(model, batched=True)
     if isinstance(env, str):

@@ -85,7 +85,7 @@ def test_evaluation_applies_the_time_limit_to_a_given_env():
     limited = gym.wrappers.TimeLimit(_Endless(), max_episode_steps=4)  # its own limit, when shorter, stays
     assert evaluate_seeded(lambda obs: 1, limited, 2, max_episode_steps=10).tolist() == [4.0, 4.0]
     assert evaluate_seeded(lambda obs: 0, "CartPole-v1", 2, max_episode_steps=5).tolist() == [5.0, 5.0]
-    for bad in (0, -3, True):
+    for bad in (0, -3, True, 7.5):  # 7.5 is not read as 7
         with pytest.raises(ValueError, match="max_episode_steps must be a positive integer or None"):
             evaluate_seeded(lambda obs: 0, env, 1, max_episode_steps=bad)
 
