@@ -295,11 +295,14 @@ def test_a_training_steps_two_evaluations_equal_separate_calls(path):
     assert next_values.shape == (3, 3, len(circuit.observables)) and not next_values.requires_grad
 
 
-@pytest.mark.parametrize("circuit", [build_circuit(8, 3, 4, "cyclic"), build_circuit(1, 1, 1, "cyclic")])
+@pytest.mark.parametrize(
+    "circuit", [build_circuit(8, 3, 4, "cyclic"), build_circuit(9, 2, 3, "cyclic", "ring"), build_circuit(1, 1, 1, "cyclic")]
+)
 def test_no_gradient_results_are_not_changed_by_later_calls(circuit):
-    """The statevector path reuses the memory of a no-gradient call's factors: a state, probabilities or values it
-    returned stay as they were after later calls on other inputs and weights, and equal those of a call with gradient
-    (one stage and one qubit group included, where the first stage's state is a view of its factors)."""
+    """The statevector path reuses the memory of a no-gradient call's factors, and its states alternate between two
+    buffers of the call: a state, probabilities or values it returned stay as they were after later calls on other
+    inputs and weights, and equal those of a call with gradient (three qubit groups included, and one stage and one
+    group, where the first stage's state is a view of its factors)."""
     kernel = CircuitKernel(circuit, "statevector")
     gen = th.Generator().manual_seed(3)
     w, x = th.rand(circuit.n_weights, dtype=th.float64, generator=gen) * 6, th.rand(4, circuit.n_features, dtype=th.float64)
@@ -313,6 +316,24 @@ def test_no_gradient_results_are_not_changed_by_later_calls(circuit):
     for now, before in zip((psi, probs, values), kept, strict=True):
         assert th.equal(now, before)
     th.testing.assert_close(values, kernel.expectations(x, w.clone().requires_grad_()).detach(), rtol=0, atol=1e-12)
+
+
+def test_the_backward_leaves_what_the_graph_keeps_as_it_was():
+    """The statevector path's backward writes its gradients into buffers of its own, never into the states the
+    forward kept: a second backward through a retained graph (three qubit groups: one between the others) adds
+    exactly the first one's gradients again."""
+    circuit = build_circuit(9, 2, 3, "cyclic", "ring")
+    kernel = CircuitKernel(circuit, "statevector")
+    gen = th.Generator().manual_seed(4)
+    w = (th.rand(circuit.n_weights, dtype=th.float64, generator=gen) * 6).requires_grad_()
+    x = th.rand(5, circuit.n_features, dtype=th.float64, generator=gen).requires_grad_()
+    upstream = th.rand(5, len(circuit.observables), dtype=th.float64, generator=gen)
+    loss = (kernel.expectations(x, w) * upstream).sum()
+    loss.backward(retain_graph=True)
+    first = (w.grad.clone(), x.grad.clone())
+    loss.backward()
+    assert th.equal(w.grad, 2 * first[0]) and th.equal(x.grad, 2 * first[1])
+    _check_against_reference(circuit, "statevector", seed=4, batch=3)
 
 
 @pytest.mark.parametrize("path", PATHS)

@@ -635,10 +635,11 @@ class StatevectorPath:
         pieces = [f.unbind(0) for f in factors]
         return [[pieces[c][i] for c, i in stage] for stage in rt["factor_index"]]
 
-    def _evolve(self, rt: dict, factors: list[th.Tensor], readout: bool = False) -> th.Tensor:
+    def _evolve(self, rt: dict, factors: list[th.Tensor], readout: bool = False, in_place: bool = False) -> th.Tensor:
         """The final states ``(B P, D)`` (input-major rows) of the stages' factors, starting from ``|0...0>``; with
-        ``readout`` as the readout sees them (:func:`_evolve_keeping`)."""
-        return _evolve_plain(self._per_stage(rt, factors), rt["perms"], rt["signs"], rt["readout_skip"] if readout else None)
+        ``readout`` as the readout sees them (:func:`_evolve_keeping`); ``in_place``: see :func:`_evolve_plain`."""
+        skip = rt["readout_skip"] if readout else None
+        return _evolve_plain(self._per_stage(rt, factors), rt["perms"], rt["signs"], skip, in_place)
 
     def _sets(self, weights: th.Tensor, single_set: bool) -> tuple[th.Tensor, tuple]:
         if single_set:
@@ -673,7 +674,7 @@ class StatevectorPath:
         tables = prepared if prepared is not None else self._tables(rt, sets)
         # without gradient (and outside torch.func) the factors live only inside this call: their memory is reused
         reuse = not th.is_grad_enabled() and not th._C._are_functorch_transforms_active()
-        psi = self._evolve(rt, self._factors(rt, angles, tables, reuse=reuse), readout)
+        psi = self._evolve(rt, self._factors(rt, angles, tables, reuse=reuse), readout, in_place=reuse)
         batch, p = angles.shape[0], sets.shape[0]
         if p > 1:
             psi = psi.view(batch, p, self.dim).transpose(0, 1)
@@ -773,35 +774,50 @@ def _factor_index(program: dict, n_groups: int) -> list[list[tuple[int, int]]]:
     return index
 
 
-def _apply_group(x: th.Tensor, f: th.Tensor, j: int, last: bool, pre: int, post: int) -> th.Tensor:
+def _apply_group(
+    x: th.Tensor, f: th.Tensor, j: int, last: bool, pre: int, post: int, out: th.Tensor | None = None
+) -> th.Tensor:
     """``x`` ``(N, D)`` with the factor ``f`` ``(N, d, d)`` applied to group ``j`` (``pre`` amplitudes before it,
-    ``post`` after it in the index order)."""
+    ``post`` after it in the index order); written into ``out`` (``(N, D)``, contiguous, not ``x``) when given."""
     n, d = f.shape[0], f.shape[-1]
     if j == 0:
-        return th.bmm(f, x.reshape(n, d, post)).view(n, -1)
+        return th.bmm(f, x.reshape(n, d, post), out=None if out is None else out.view(n, d, post)).view(n, -1)
     if last:
-        return th.bmm(x.reshape(n, pre, d), f.mT).view(n, -1)
-    return (f.unsqueeze(1) @ x.reshape(n, pre, d, post)).view(n, -1)
+        return th.bmm(x.reshape(n, pre, d), f.mT, out=None if out is None else out.view(n, pre, d)).view(n, -1)
+    y = th.matmul(f.unsqueeze(1), x.reshape(n, pre, d, post), out=None if out is None else out.view(n, pre, d, post))
+    return y.view(n, -1)
 
 
 def _apply_group_backward(
-    h: th.Tensor, x: th.Tensor, f: th.Tensor, j: int, last: bool, pre: int, post: int, grad_f: th.Tensor
+    h: th.Tensor,
+    x: th.Tensor,
+    f: th.Tensor,
+    j: int,
+    last: bool,
+    pre: int,
+    post: int,
+    grad_f: th.Tensor,
+    out: th.Tensor | None = None,
+    scratch: th.Tensor | None = None,
 ) -> th.Tensor:
     """The backward of :func:`_apply_group` on the conjugated output gradient ``h = conj(g)``: writes the conjugated
-    factor gradient ``conj(g x^H)`` into ``grad_f`` and returns the conjugated input gradient ``conj(f^H g) = f^T h``;
-    no conjugate is formed."""
+    factor gradient ``conj(g x^H)`` into ``grad_f`` and returns the conjugated input gradient ``conj(f^H g) = f^T h``
+    (into ``out``, ``(N, D)`` and not ``h``, when given); no conjugate is formed. A group between others sums its
+    factor gradient over the amplitudes before it from ``N pre d d`` products, kept in ``scratch`` when given."""
     n, d = f.shape[0], f.shape[-1]
     if j == 0:
         h3, x3 = h.view(n, d, post), x.view(n, d, post)
         th.bmm(h3, x3.mT, out=grad_f)
-        return th.bmm(f.mT, h3).view(n, -1)
+        return th.bmm(f.mT, h3, out=None if out is None else out.view(n, d, post)).view(n, -1)
     if last:
         h3, x3 = h.view(n, pre, d), x.view(n, pre, d)
         th.bmm(h3.mT, x3, out=grad_f)
-        return th.bmm(h3, f).view(n, -1)
+        return th.bmm(h3, f, out=None if out is None else out.view(n, pre, d)).view(n, -1)
     h4, x4 = h.view(n, pre, d, post), x.view(n, pre, d, post)
-    th.sum(h4 @ x4.mT, dim=1, out=grad_f)
-    return (f.mT.unsqueeze(1) @ h4).view(n, -1)
+    products = th.matmul(h4, x4.mT, out=None if scratch is None else scratch[: n * pre * d * d].view(n, pre, d, d))
+    th.sum(products, dim=1, out=grad_f)
+    y = th.matmul(f.mT.unsqueeze(1), h4, out=None if out is None else out.view(n, pre, d, post))
+    return y.view(n, -1)
 
 
 def _first_stage_state(columns: list[th.Tensor]) -> th.Tensor:
@@ -813,22 +829,51 @@ def _first_stage_state(columns: list[th.Tensor]) -> th.Tensor:
 
 
 def _evolve_plain(
-    per_stage: list[list[th.Tensor]], perms: list, signs: list, readout_skip: tuple[int, ...] | None = None
+    per_stage: list[list[th.Tensor]],
+    perms: list,
+    signs: list,
+    readout_skip: tuple[int, ...] | None = None,
+    in_place: bool = False,
 ) -> th.Tensor:
     """The evolution of :func:`_evolve_keeping` in plain differentiable ops (without gradient and under
-    ``torch.func`` transforms); ``readout_skip`` (``None``: the true state) as there."""
+    ``torch.func`` transforms); ``readout_skip`` (``None``: the true state) as there. With ``in_place`` (no gradient,
+    no transform) the states alternate between two buffers of this call instead of taking fresh memory at every
+    product, gather and sign: the same ops, the same values. From about 17 qubits a batch's state is larger than the
+    blocks that glibc keeps for reuse, and every fresh one is faulted in page by page."""
     psi = _first_stage_state([f[..., 0] for f in per_stage[0]])
     if len(per_stage[0]) == 1:  # a view of the factors, which may be reused after the call: the state gets its own
         psi = psi.clone()
+    spare = th.empty_like(psi) if in_place else None
     final = len(per_stage) - 1
     for s, factors in enumerate(per_stage):
         if s > 0:
-            psi = apply_factors(psi, factors, readout_skip if s == final and readout_skip else ())
+            skip = readout_skip if s == final and readout_skip else ()
+            if spare is None:
+                psi = apply_factors(psi, factors, skip)
+            else:
+                psi, spare = _apply_factors_into(psi, spare, factors, skip)
         if perms[s] is not None:
-            psi = psi.index_select(-1, perms[s])
+            if spare is None:
+                psi = psi.index_select(-1, perms[s])
+            else:
+                psi, spare = th.index_select(psi, -1, perms[s], out=spare), psi
         if signs[s] is not None and not (s == final > 0 and readout_skip is not None):
-            psi = psi * signs[s]
+            psi = psi * signs[s] if spare is None else psi.mul_(signs[s])
     return psi
+
+
+def _apply_factors_into(
+    psi: th.Tensor, spare: th.Tensor, factors: list[th.Tensor], skip: tuple[int, ...]
+) -> tuple[th.Tensor, th.Tensor]:
+    """:func:`apply_factors` alternating between the states ``psi`` and ``spare`` (both ``(N, D)``, contiguous):
+    returns the result and the other buffer."""
+    sizes, dim, last = [f.shape[-1] for f in factors], psi.shape[1], len(factors) - 1
+    for j, f in enumerate(factors):
+        if j in skip:
+            continue
+        pre = math.prod(sizes[:j])
+        psi, spare = _apply_group(psi, f, j, j == last and j > 0, pre, dim // (pre * sizes[j]), out=spare), psi
+    return psi, spare
 
 
 def _geometry(dims: list[int]) -> tuple[list[int], list[int], list[int]]:
@@ -895,11 +940,14 @@ def _evolve_backward(
     pieces, grad_pieces = [f.unbind(0) for f in mains], [g.unbind(0) for g in grads]
     sizes, pres, posts = rt["geometry"]
     n, last = columns[0].shape[1], len(sizes) - 1
+    spare = th.empty_like(h)  # h and spare alternate (as in _evolve_plain): no fresh state at every product
+    middle = [n * pres[j] * sizes[j] ** 2 for j in range(1, len(sizes) - 1)]
+    scratch = h.new_empty(max(middle)) if middle else None
     for s in range(len(index) - 1, -1, -1):
         if rt["signs"][s] is not None and s < len(index) - 1:
             h = h.mul_(rt["signs"][s])
         if rt["inverse_perms"][s] is not None:
-            h = h.index_select(-1, rt["inverse_perms"][s])
+            h, spare = th.index_select(h, -1, rt["inverse_perms"][s], out=spare), h
         if s == 0:
             break
         for j in range(len(sizes) - 1, -1, -1):
@@ -909,8 +957,20 @@ def _evolve_backward(
                     grad_pieces[c][i - offsets[c]].zero_()
                 continue
             k = i - offsets[c]
-            h = _apply_group_backward(
-                h, inputs[s - 1][j], pieces[c][k], j, j == last and j > 0, pres[j], posts[j], grad_pieces[c][k]
+            h, spare = (
+                _apply_group_backward(
+                    h,
+                    inputs[s - 1][j],
+                    pieces[c][k],
+                    j,
+                    j == last and j > 0,
+                    pres[j],
+                    posts[j],
+                    grad_pieces[c][k],
+                    spare,
+                    scratch,
+                ),
+                h,
             )
     column_grads = [th.empty_like(cl) for cl in columns]
     firsts = [columns[c][i] for c, i in index[0]]
