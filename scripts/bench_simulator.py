@@ -5,6 +5,10 @@ at batch 32 and 1024, one thread: our kernel (the path it chooses, and both path
 ``TorchConnector`` (4 qubits, batch 32).
 
     python scripts/bench_simulator.py [--qubits 4 6 8 10 12] [--repeats 200] [--no-qiskit] [--no-lightning]
+    python scripts/bench_simulator.py --qubits 14 16 18 20 --batches 32 --no-qiskit   # up to the qubit budget
+
+Beyond ``--max-default-qubits`` (16) default.qubit is left out (minutes and tens of GB per call), and the last
+column compares with lightning.qubit. From 18 qubits ours is timed on fewer calls (3 trials of one call).
 
 Every figure comes from one run: compare the ratios. Ours and PennyLane default.qubit (the goal's ratio) are timed in
 alternating rounds (5 at the small sizes, 3 or 1 at the large), so that both see the same load on a shared machine:
@@ -145,13 +149,14 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=200, help="calls per trial of our kernel at 4 qubits (fewer above)")
     parser.add_argument("--no-qiskit", action="store_true", help="skip qiskit-machine-learning (about 1 min)")
     parser.add_argument("--no-lightning", action="store_true", help="skip PennyLane lightning.qubit (slow at batch 1024)")
+    parser.add_argument("--max-default-qubits", type=int, default=16, help="leave default.qubit out above this size")
     parser.add_argument("--profile", action="store_true")
     args = parser.parse_args()
     th.set_num_threads(1)
     print(f"{platform.processor() or platform.machine()}, torch {th.__version__}, 1 thread; forward + backward in ms")
     header = (
         f"{'qubits':>6s} {'batch':>6s} {'path':>12s} {'sb3-bcqq':>10s} {'other path':>11s} {'MLP':>8s} "
-        f"{'PL default':>11s} {'PL lightning':>13s} {'qiskit-ml':>10s} {'vs default.qubit':>17s}"
+        f"{'PL default':>11s} {'PL lightning':>13s} {'qiskit-ml':>10s} {'vs default.qubit':>17s} {'vs lightning':>13s}"
     )
     print(header)
     agreement = []
@@ -183,6 +188,9 @@ def main() -> None:
                 if name == "lightning.qubit" and (args.no_lightning or (batch > 32 and n > 8)):
                     peers.append(None)
                     continue
+                if name == "default.qubit" and n > args.max_default_qubits:
+                    peers.append(None)
+                    continue
                 peer = pennylane_peer(vqc, x, name, method)
                 cost = 2 ** max(0, n - 6) * (batch / 32)
                 reps = 3 if name == "default.qubit" and cost <= 4 else 1
@@ -197,7 +205,10 @@ def main() -> None:
                         (f"PennyLane {name}, {n} qubits, batch {batch}", float((peer[1] - reference).abs().max()))
                     )
             if ratio_value is None:  # no default.qubit to alternate with
-                t_ours = timeit(ours(vqc, x), our_repeats)
+                if n >= 18:  # seconds per call
+                    t_ours = timeit(ours(vqc, x), 1, trials=3, warmup=1)
+                else:
+                    t_ours = timeit(ours(vqc, x), our_repeats)
             peer = None if args.no_qiskit or batch != 32 or n != 4 else qiskit_peer(vqc, x)
             peers.append(None if peer is None else timeit(peer[0], 1, trials=1, warmup=1))
             if peer is not None:
@@ -209,9 +220,10 @@ def main() -> None:
                 return "-" if t is None else f"{t:.3f}" if t < 10 else f"{t:,.1f}"
 
             ratio = "-" if ratio_value is None else f"{ratio_value:.1f}x"
+            vs_lightning = "-" if peers[1] is None else f"{peers[1] / t_ours:.1f}x"
             print(
                 f"{n:6d} {batch:6d} {path:>12s} {fmt(t_ours):>10s} {fmt(t_other):>11s} {fmt(t_mlp):>8s} {fmt(peers[0]):>11s} "
-                f"{fmt(peers[1]):>13s} {fmt(peers[2]):>10s} {ratio:>17s}",
+                f"{fmt(peers[1]):>13s} {fmt(peers[2]):>10s} {ratio:>17s} {vs_lightning:>13s}",
                 flush=True,
             )
             if args.profile and batch == 32:

@@ -26,11 +26,12 @@ and its signs are left out: neither changes an expectation.
 With gradient, a call is one autograd node with a hand-written backward (:class:`_Circuit`): the forward keeps the
 weight side's partial products, the inputs' products of ``cos`` and ``sin``, the factors and the state before every
 factor; the backward runs on conjugated gradients throughout (readout, evolution, factors, weight side), so that no
-product needs a conjugate, and keeps its large temporaries in buffers the path reuses. The weights the readout cannot
-depend on get an exact zero gradient. Parameter sets ``(P, n_weights)`` run together like the batch, forward and
-backward. Without gradient and under ``torch.func`` transforms the same computation runs as plain differentiable
-ops, which compose; without gradient the factors do not outlive the call, so their memory (the call's largest
-temporary) is reused from call to call, one buffer per thread.
+product needs a conjugate, and keeps its large temporaries in buffers the path reuses; its state gradients alternate
+between two buffers of the call. The weights the readout cannot depend on get an exact zero gradient. Parameter sets
+``(P, n_weights)`` run together like the batch, forward and backward. Without gradient and under ``torch.func``
+transforms the same computation runs as plain differentiable ops, which compose; without gradient the factors do not
+outlive the call, so their memory (the call's largest temporary) is reused from call to call, one buffer per thread,
+and the states alternate between two buffers of the call.
 """
 
 from __future__ import annotations
