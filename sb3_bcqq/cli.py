@@ -14,6 +14,7 @@ from typing import Any, NoReturn
 
 import numpy as np
 import torch as th
+from gymnasium import error as gym_error
 
 PROG = "sb3-bcqq"
 ACTIVATIONS = {"ReLU": th.nn.ReLU, "Tanh": th.nn.Tanh, "ELU": th.nn.ELU, "LeakyReLU": th.nn.LeakyReLU, "GELU": th.nn.GELU}
@@ -481,7 +482,7 @@ def main(argv: list[str] | None = None) -> None:
     th.set_num_threads(args.threads)
     try:
         args.func(args)
-    except (CliError, ValueError, TypeError, FileNotFoundError, ImportError, KeyError) as err:
+    except (CliError, ValueError, TypeError, FileNotFoundError, ImportError, KeyError, gym_error.Error) as err:
         message = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         print(f"{command}: error: {message}", file=sys.stderr)
         sys.exit(2)

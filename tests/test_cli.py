@@ -176,6 +176,8 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
         (["train", "--data", tmp_path / "d.npz", "--steps", "x"], "invalid int value: 'x'"),
         (["experiment", "run", "no-such-spec", "--out", tmp_path / "x"], "No spec at no-such-spec"),
         (["experiment", "run", "noisy-expert", "--out", tmp_path / "x", "--agents", "vqc,dqn"], "has no agent dqn"),
+        (["collect", "--env", "CartPole-v9", "--n", "5"], "Environment version `v9` for environment `CartPole`"),
+        (["train", "--data", tmp_path / "d.npz", "--eval-env", "cartpole-v1"], "Did you mean: `CartPole`?"),
     ]
     for (args, message), (code, err) in zip(cases, run_cli_cases([args for args, _ in cases]), strict=True):
         assert code == 2 and err.count("\n") == 1 and message in err and "Traceback" not in err, (args, code, err)

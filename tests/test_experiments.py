@@ -173,6 +173,8 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(seeds=[0, -1]), r"'seeds' must be an integer or a list of integers, each >= 0, got \[0, -1\]"),
         (dict(datasets=dict(kind="random", size=[0], seeds=[0])), "'datasets.size' must be an integer .* each >= 1"),
         (dict(datasets=dict(kind="random", size=[25], seeds=[-3])), "'datasets.seeds' must be .* each >= 0"),
+        (dict(env="CartPol-v1"), "'env' is not a registered gymnasium id .*Did you mean: `CartPole`"),
+        (dict(env="no_such_module:Env-v0"), "'env' is not a registered gymnasium id .*No module named 'no_such_module'"),
     ]
     for changes, message in cases:
         path = write_spec(tmp_path / "spec.yml", **changes)
@@ -187,7 +189,9 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
 
 def test_the_summary_counts_runs_solved_at_the_envs_registered_threshold(tmp_path):
     lake = dict(env="FrozenLake-v1", datasets=dict(kind="random", size=[25], seeds=[0]))
-    for env, threshold in (("CartPole-v1", 475.0), ("FrozenLake-v1", 0.7), ("Blackjack-v1", 475.0)):  # Blackjack: none
+    envs = [("CartPole-v1", 475.0), ("FrozenLake-v1", 0.7), ("Blackjack-v1", 475.0)]  # Blackjack: none registered
+    envs.append(("gymnasium.envs.toy_text:FrozenLake-v1", 0.7))  # gymnasium.make's module:id form
+    for env, threshold in envs:
         spec = load_spec(write_spec(tmp_path / "spec.yml", env=env, datasets=lake["datasets"]))
         assert spec.summary["threshold"] == threshold
     given = write_spec(tmp_path / "spec.yml", **lake, summary=dict(threshold=0.5))

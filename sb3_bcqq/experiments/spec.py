@@ -208,15 +208,40 @@ def _positive_int(source: str, key: str, value: Any) -> int:
     return value
 
 
+def _env_spec(env_id: str) -> Any:
+    """gymnasium's registered spec of ``env_id``; a ``module:Env-v0`` id imports its module first, as
+    ``gymnasium.make`` does (the module registers the env when imported)."""
+    import importlib
+
+    import gymnasium as gym
+
+    module, _, name = env_id.rpartition(":")
+    if module:
+        importlib.import_module(module)
+    return gym.spec(name)
+
+
 def registered_threshold(env_id: str, default: float = 475.0) -> float:
     """The return at which gymnasium counts ``env_id`` solved (its spec's ``reward_threshold``), else ``default``."""
     import gymnasium as gym
 
     try:
-        threshold = gym.spec(env_id).reward_threshold
+        threshold = _env_spec(env_id).reward_threshold
     except (gym.error.Error, ImportError):
         return default
     return default if threshold is None else float(threshold)
+
+
+def _check_registered(source: str, env_id: str) -> None:
+    """Refuse an ``env`` that gymnasium does not know, before any trial starts (gymnasium's message says what is
+    close)."""
+    import gymnasium as gym
+
+    try:
+        _env_spec(env_id)
+    except (gym.error.Error, ImportError) as err:
+        reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise _fail(source, "env", f"is not a registered gymnasium id ({reason}); give an id from gymnasium.registry") from err
 
 
 def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None) -> ExperimentSpec:  # noqa: C901
@@ -233,6 +258,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         raise _fail(source, "name", f"must be a non-empty string, got {raw['name']!r}")
     if not isinstance(raw["env"], str):
         raise _fail(source, "env", f"must be a gymnasium id, got {raw['env']!r}")
+    _check_registered(source, raw["env"])
     datasets = raw["datasets"]
     if not isinstance(datasets, dict):
         raise _fail(source, "datasets", "must be a mapping with a 'kind'")
