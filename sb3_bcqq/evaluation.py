@@ -8,6 +8,20 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_bcqq.common.actions import action_function
+from sb3_bcqq.common.spaces import observations_match
+
+
+def _check_fits(model: Any, env: gym.Env, name: str) -> None:
+    """Raise ``ValueError`` unless a model that states its spaces (a BCQQ or SB3 model, a policy) has the env's
+    observations and actions; a plain callable is taken as it is."""
+    observation_space, action_space = getattr(model, "observation_space", None), getattr(model, "action_space", None)
+    if observation_space is None or action_space is None:
+        return
+    if not observations_match(observation_space, env.observation_space) or action_space != env.action_space:
+        raise ValueError(
+            f"The model's spaces ({observation_space}, {action_space}) do not match the env {name}'s "
+            f"({env.observation_space}, {env.action_space}); evaluate it in the env its data came from"
+        )
 
 
 def evaluate_seeded(
@@ -43,10 +57,12 @@ def evaluate_seeded(
         kwargs: dict[str, Any] = dict(max_episode_steps=int(max_episode_steps)) if max_episode_steps is not None else {}
         envs = [gym.make(env, **kwargs) for _ in range(n_episodes)]
         try:
+            _check_fits(model, envs[0], env)
             return _run_side_by_side(envs, act, seed)
         finally:
             for e in envs:
                 e.close()
+    _check_fits(model, env, str(env))
     if max_episode_steps is not None:  # a wrapper of the given env for these episodes only
         env = gym.wrappers.TimeLimit(env, max_episode_steps=int(max_episode_steps))
     return np.array([_run_side_by_side([env], act, seed + i)[0] for i in range(n_episodes)])
@@ -87,6 +103,7 @@ def run_until_failure(
     act = action_function(model)
     total, steps, terminated = 0.0, 0, False
     try:
+        _check_fits(model, environment, str(env))
         obs, _ = environment.reset(seed=seed)
         while total < max_return:
             obs, reward, terminated, truncated, _ = environment.step(act(obs))

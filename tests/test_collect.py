@@ -65,6 +65,21 @@ def test_side_by_side_evaluation_equals_one_after_another(cartpole_buffer):
         evaluate_seeded(model, "CartPole-v1", 0)
 
 
+def test_evaluation_refuses_an_env_whose_spaces_the_model_does_not_have(cartpole_buffer):
+    from sb3_bcqq.evaluation import run_until_failure
+
+    model = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, seed=0)
+    message = r"The model's spaces .*\(4,\).* do not match the env Acrobot-v1's .*\(6,\).*; evaluate it in the env"
+    for evaluate in (lambda env: evaluate_seeded(model, env, 2), lambda env: evaluate_seeded(model.policy, env, 2)):
+        with pytest.raises(ValueError, match=message):
+            evaluate("Acrobot-v1")
+    with pytest.raises(ValueError, match="do not match the env"):
+        evaluate_seeded(model, gym.make("Acrobot-v1"), 1)
+    with pytest.raises(ValueError, match="do not match the env MountainCar-v0's"):
+        run_until_failure(model, "MountainCar-v0")
+    assert evaluate_seeded(lambda obs: 0, "Acrobot-v1", 1).tolist() == [-500.0]  # a callable states no spaces
+
+
 class _Endless(gym.Env):
     """Reward 1 a step, never ends (no time limit)."""
 

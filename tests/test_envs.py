@@ -67,6 +67,8 @@ def test_many_features_warn_that_one_qubit_each_is_slow():
         warnings.simplefilter("error")
         model = BCQQ("VQCPolicy", None, replay_buffer=buffer, seed=0, policy_kwargs=dict(vqc_kwargs=dict(n_qubits=4)))
         assert model.policy.q_net.vqc.n_qubits == 4
+    with pytest.raises(ValueError, match="n_qubits and n_layers must be >= 1, got 0"):  # a given 0 is not the default
+        BCQQ("VQCPolicy", None, replay_buffer=buffer, seed=0, policy_kwargs=dict(vqc_kwargs=dict(n_qubits=0)))
 
 
 def test_five_actions_on_two_features_train():

@@ -174,9 +174,9 @@ class VQCNetwork(nn.Module):
         super().__init__()
         kwargs = dict(vqc_kwargs or {})
         given = kwargs.pop("n_qubits", None)
-        n_qubits = int(given or default_n_qubits(n_features, n_actions))
+        n_qubits = default_n_qubits(n_features, n_actions) if given is None else given  # a given 0 is refused below
         check_qubit_budget(n_qubits, density_matrix=kwargs.get("noise") is not None, n_features=n_features)
-        if not given and n_qubits > WARN_DEFAULT_QUBITS:
+        if given is None and n_qubits > WARN_DEFAULT_QUBITS:
             warnings.warn(
                 f"VQCPolicy gives each of the {n_features} observation features a qubit by default: {n_qubits} qubits, "
                 "whose state vectors make every training step slow (the cost doubles with each qubit). Choose fewer, "
