@@ -189,13 +189,22 @@ def _permute_rows(x: th.Tensor, perm: th.Tensor, inverse: th.Tensor, flat_cache:
 def apply_factors(psi: th.Tensor, factors: list[th.Tensor], skip: tuple[int, ...] = ()) -> th.Tensor:
     """``(F_0 (x) F_1 (x) ...) psi`` for states ``(N, D)`` and factors ``(N, d_j, d_j)`` (factor 0 on the most
     significant qubits), one batched product per factor; the factors ``skip`` are left out (the identity)."""
+    return _apply_factors(psi, factors, skip)[0]
+
+
+def _apply_factors(
+    psi: th.Tensor, factors: list[th.Tensor], skip: tuple[int, ...] = (), spare: th.Tensor | None = None
+) -> tuple[th.Tensor, th.Tensor | None]:
+    """:func:`apply_factors`; with ``spare`` (``(N, D)``, contiguous, like ``psi``) every product writes into the
+    other of the two buffers instead of fresh memory. Returns the result and the other buffer (``None`` without)."""
     sizes, dim, last = [f.shape[-1] for f in factors], psi.shape[1], len(factors) - 1
     for j, f in enumerate(factors):
         if j in skip:
             continue
         pre = math.prod(sizes[:j])
-        psi = _apply_group(psi, f, j, j == last and j > 0, pre, dim // (pre * sizes[j]))
-    return psi
+        out = _apply_group(psi, f, j, j == last and j > 0, pre, dim // (pre * sizes[j]), out=spare)
+        psi, spare = out, (psi if spare is not None else None)
+    return psi, spare
 
 
 def _kron(a: th.Tensor, b: th.Tensor) -> th.Tensor:
@@ -848,11 +857,7 @@ def _evolve_plain(
     final = len(per_stage) - 1
     for s, factors in enumerate(per_stage):
         if s > 0:
-            skip = readout_skip if s == final and readout_skip else ()
-            if spare is None:
-                psi = apply_factors(psi, factors, skip)
-            else:
-                psi, spare = _apply_factors_into(psi, spare, factors, skip)
+            psi, spare = _apply_factors(psi, factors, readout_skip if s == final and readout_skip else (), spare)
         if perms[s] is not None:
             if spare is None:
                 psi = psi.index_select(-1, perms[s])
@@ -861,20 +866,6 @@ def _evolve_plain(
         if signs[s] is not None and not (s == final > 0 and readout_skip is not None):
             psi = psi * signs[s] if spare is None else psi.mul_(signs[s])
     return psi
-
-
-def _apply_factors_into(
-    psi: th.Tensor, spare: th.Tensor, factors: list[th.Tensor], skip: tuple[int, ...]
-) -> tuple[th.Tensor, th.Tensor]:
-    """:func:`apply_factors` alternating between the states ``psi`` and ``spare`` (both ``(N, D)``, contiguous):
-    returns the result and the other buffer."""
-    sizes, dim, last = [f.shape[-1] for f in factors], psi.shape[1], len(factors) - 1
-    for j, f in enumerate(factors):
-        if j in skip:
-            continue
-        pre = math.prod(sizes[:j])
-        psi, spare = _apply_group(psi, f, j, j == last and j > 0, pre, dim // (pre * sizes[j]), out=spare), psi
-    return psi, spare
 
 
 def _geometry(dims: list[int]) -> tuple[list[int], list[int], list[int]]:
