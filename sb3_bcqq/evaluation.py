@@ -8,7 +8,7 @@ import gymnasium as gym
 import numpy as np
 
 from sb3_bcqq.common.actions import action_function
-from sb3_bcqq.common.spaces import observations_match
+from sb3_bcqq.common.spaces import spaces_match
 
 
 def _check_fits(model: Any, env: gym.Env, name: str) -> None:
@@ -17,7 +17,7 @@ def _check_fits(model: Any, env: gym.Env, name: str) -> None:
     observation_space, action_space = getattr(model, "observation_space", None), getattr(model, "action_space", None)
     if observation_space is None or action_space is None:
         return
-    if not observations_match(observation_space, env.observation_space) or action_space != env.action_space:
+    if not spaces_match(observation_space, action_space, env.observation_space, env.action_space):
         raise ValueError(
             f"The model's spaces ({observation_space}, {action_space}) do not match the env {name}'s "
             f"({env.observation_space}, {env.action_space}); evaluate it in the env its data came from"

@@ -64,6 +64,19 @@ def observations_match(a: spaces.Space, b: spaces.Space) -> bool:
     return type(a) is type(b) and a == b
 
 
+def spaces_match(
+    observation_space: spaces.Space, action_space: spaces.Space, other_observations: spaces.Space, other_actions: spaces.Space
+) -> bool:
+    """Whether two pairs of spaces (data, model, env) fit each other: :func:`observations_match` and two ``Discrete``
+    action spaces of the same size (the one space match of a dataset, a model and an environment)."""
+    return (
+        observations_match(observation_space, other_observations)
+        and isinstance(action_space, spaces.Discrete)
+        and isinstance(other_actions, spaces.Discrete)
+        and int(action_space.n) == int(other_actions.n)
+    )
+
+
 def invalid_observation_rows(observations: np.ndarray, observation_space: spaces.Space) -> np.ndarray:
     """The rows of stored observations ``(N, *stored_shape)`` that are no state of a ``Discrete``, ``MultiDiscrete``
     or ``MultiBinary`` space (not an integer in range, or not 0/1); a ``Box`` has none (its bounds are not

@@ -27,7 +27,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
-from sb3_bcqq.common.spaces import check_spaces, invalid_observation_rows, observations_match
+from sb3_bcqq.common.spaces import check_spaces, invalid_observation_rows, spaces_match
 
 
 def env_id_of(buffer: object) -> str | None:
@@ -86,15 +86,10 @@ def buffer_arrays(buffer: ReplayBuffer) -> dict[str, np.ndarray]:
 def check_matching_spaces(
     buffer: ReplayBuffer, observation_space: spaces.Space, action_space: spaces.Space, owner: str = "model"
 ) -> None:
-    """Raise ``ValueError`` unless the buffer's spaces have the observations (:func:`observations_match`: a ``Box``
-    of the same shape, or the same discrete space) and the number of actions given (the one check of a dataset
-    against a model or an environment)."""
-    if (
-        not observations_match(buffer.observation_space, observation_space)
-        or not isinstance(buffer.action_space, spaces.Discrete)
-        or not isinstance(action_space, spaces.Discrete)
-        or int(buffer.action_space.n) != int(action_space.n)
-    ):
+    """Raise ``ValueError`` unless the buffer's spaces fit the model's or the environment's
+    (:func:`~sb3_bcqq.common.spaces.spaces_match`: a ``Box`` of the same shape or the same discrete space, and the
+    same number of actions)."""
+    if not spaces_match(buffer.observation_space, buffer.action_space, observation_space, action_space):
         raise ValueError(
             f"The replay buffer's spaces ({buffer.observation_space}, {buffer.action_space}) do not match the {owner}'s "
             f"({observation_space}, {action_space}); use data collected in the same environment"

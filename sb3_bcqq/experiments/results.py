@@ -280,7 +280,7 @@ def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
     rows = collect_rows(out)
     write_evaluations(out, rows)
     summary = spec.get("summary") or {}
-    threshold = float(summary.get("threshold", registered_threshold(spec["env"])))
+    threshold = float(summary["threshold"] if "threshold" in summary else registered_threshold(spec["env"]))
     reps = int(summary.get("bootstrap", 2000))
     complete = sum(is_complete(out, t) for t in trials)
     header = f"# {spec['name']}\n\n{complete} of {len(trials)} trials complete; {len(rows)} evaluation rows.\n\n"
