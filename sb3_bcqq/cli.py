@@ -103,6 +103,34 @@ def load_conf_file(path: str, env_id: str | None) -> dict:
 
 
 # ------------------------------------------------------------------------------------------------ data
+def output_file(path: pathlib.Path, overwrite: bool) -> pathlib.Path:
+    """``path``, checked before any work starts: a file the command may write; an existing one only with
+    ``--overwrite``, so that nothing saved earlier is replaced by accident."""
+    if path.is_dir():
+        raise CliError(f"--out {path} is a folder; name a file in it, e.g. --out {path / 'name'}")
+    if path.exists() and not overwrite:
+        raise CliError(f"{path} exists; pass --overwrite to replace it, or choose another --out")
+    return path
+
+
+def output_folder(path: pathlib.Path, overwrite: bool) -> pathlib.Path:
+    """A folder the command writes files into: one that holds files already only with ``--overwrite``."""
+    if path.is_file() or (path.is_dir() and any(path.iterdir()) and not overwrite):
+        raise CliError(f"{path} holds earlier output; pass --overwrite to write into it, or choose another --out")
+    return path
+
+
+def model_file(out: str, overwrite: bool) -> pathlib.Path:
+    """The ``.zip`` a model is saved to for ``--out``: SB3 appends ``.zip`` to a name without a suffix, and saves a
+    name with another suffix as it is, so any other suffix is refused (it would write a zip over, say, a dataset)."""
+    path = pathlib.Path(out)
+    if path.suffix == "":
+        path = pathlib.Path(f"{path}.zip")
+    elif path.suffix != ".zip":
+        raise CliError(f"--out {out}: a model is saved as a .zip file; use --out {out}.zip or a name ending in .zip")
+    return output_file(path, overwrite)
+
+
 def load_data(source: str, n_actions: int | None = None):
     """A dataset: ``.npz`` (our format), ``.pkl`` (an SB3 ``ReplayBuffer``), ``.h5`` (a d3rlpy dump), ``minari:ID`` or
     a Minari dataset folder."""
@@ -151,9 +179,13 @@ def cmd_collect(args: argparse.Namespace) -> None:
 
     from sb3_bcqq.common.spaces import observations_match
     from sb3_bcqq.data import collect_transitions, save_npz, to_minari
+    from sb3_bcqq.data.adapters import npz_path
 
     if args.n < 1:
         raise CliError(f"--n must be >= 1 transitions, got {args.n}")
+    out = args.out
+    if not out.startswith("minari:"):  # Minari refuses an existing dataset id itself
+        output_file(pathlib.Path(out) if out.endswith(".pkl") else npz_path(out), args.overwrite)
     env = gym.make(args.env)
     policy = _behaviour(args.policy, args.algo, args.env)
     if hasattr(policy, "observation_space") and not observations_match(policy.observation_space, env.observation_space):
@@ -162,7 +194,6 @@ def cmd_collect(args: argparse.Namespace) -> None:
             "collect in the env it was trained on"
         )
     buffer = collect_transitions(env, args.n, policy, args.epsilon, args.seed)
-    out = args.out
     if out.startswith("minari:"):
         dataset = to_minari(buffer, out.removeprefix("minari:"), env=args.env, algorithm_name=args.policy)
         written = f"the local Minari dataset {dataset.spec.dataset_id!r}"
@@ -205,6 +236,13 @@ def cmd_train(args: argparse.Namespace) -> None:
     from sb3_bcqq.data import check_matching_spaces, npz_env_id
     from sb3_bcqq.data.buffers import env_id_of
 
+    out = model_file(args.out, args.overwrite)
+    stem = out.with_suffix("")
+    eval_dir, checkpoint_dir = stem.parent / f"{stem.name}_eval", stem.parent / f"{stem.name}_checkpoints"
+    evaluating = bool(args.eval_freq or args.stop_at is not None or args.eval_env)
+    for folder, used in ((eval_dir, evaluating), (checkpoint_dir, bool(args.save_freq))):
+        if used:
+            output_folder(folder, args.overwrite)
     buffer = load_data(args.data, args.n_actions)
     env_id = args.env or env_id_of(buffer)
     if env_id is None and str(args.data).endswith(".npz"):
@@ -225,7 +263,7 @@ def cmd_train(args: argparse.Namespace) -> None:
         **settings,
     )
     callbacks: list[BaseCallback] = []
-    if args.eval_freq or args.stop_at is not None or args.eval_env:
+    if evaluating:
         import gymnasium as gym
         from stable_baselines3.common.monitor import Monitor
 
@@ -235,27 +273,24 @@ def cmd_train(args: argparse.Namespace) -> None:
         eval_env = Monitor(gym.make(eval_id))
         check_matching_spaces(buffer, eval_env.observation_space, eval_env.action_space, owner=f"eval env {eval_id}")
         stop = None if args.stop_at is None else StopTrainingOnRewardThreshold(args.stop_at, verbose=args.verbose)
-        out_dir = pathlib.Path(args.out).with_suffix("").parent
         callbacks.append(
             EvalCallback(
                 eval_env,
                 callback_on_new_best=stop,
                 n_eval_episodes=args.eval_episodes,
                 eval_freq=args.eval_freq or 1000,
-                log_path=str(out_dir / "eval"),
-                best_model_save_path=str(out_dir / "best"),
+                log_path=str(eval_dir),
+                best_model_save_path=str(eval_dir),
                 deterministic=True,
                 verbose=args.verbose,
             )
         )
     if args.save_freq:
-        path = pathlib.Path(args.out).with_suffix("")
-        callbacks.append(CheckpointCallback(args.save_freq, str(path.parent / f"{path.name}_checkpoints"), name_prefix="bcqq"))
+        callbacks.append(CheckpointCallback(args.save_freq, str(checkpoint_dir), name_prefix="bcqq"))
     start = time.perf_counter()
     model.learn(steps, callback=callbacks or None, progress_bar=args.progress, log_interval=args.log_interval)
-    model.save(args.out)
-    written = args.out if str(args.out).endswith(".zip") else f"{args.out}.zip"
-    print(f"trained {model.num_timesteps} gradient steps in {time.perf_counter() - start:.0f} s; saved the model to {written}")
+    model.save(out)
+    print(f"trained {model.num_timesteps} gradient steps in {time.perf_counter() - start:.0f} s; saved the model to {out}")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
@@ -309,6 +344,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
     if args.data_seed < 0:
         raise CliError(f"--data-seed must be >= 0, got {args.data_seed}")
+    out = model_file(args.out, args.overwrite)
     d = replace(DEMO, data_seed=args.data_seed)
     print(f"1/3 collecting {d.n} transitions of the CartPole expert (epsilon {d.epsilon}, data seed {d.data_seed})")
     buffer = noisy_expert_transitions(d.n, epsilon=d.epsilon, seed=d.data_seed)
@@ -334,7 +370,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
         counts = sum(p.numel() for p in model.q_net.parameters()), sum(p.numel() for p in model.generator.parameters())
         rows.append((label, f"{counts[0]}+{counts[1]}", returns, seconds))
         if i == 2:
-            model.save(args.out)
+            model.save(out)
     rng = np.random.default_rng(0)
     random_returns = evaluate_seeded(lambda o: int(rng.integers(2)), d.env, d.episodes, seed=d.eval_seed)
     print(f"\nevaluation: {d.episodes} episodes, reset seeds {d.eval_seed}..{d.eval_seed + d.episodes - 1}\n")
@@ -343,8 +379,7 @@ def cmd_demo(args: argparse.Namespace) -> None:
     print(f"| random policy | - | {random_returns.mean():.1f} | {random_returns.min():.0f} | {random_returns.max():.0f} | - |")
     for label, params, returns, seconds in rows:
         print(f"| {label} | {params} | {returns.mean():.1f} | {returns.min():.0f} | {returns.max():.0f} | {seconds:.0f} s |")
-    written = args.out if str(args.out).endswith(".zip") else f"{args.out}.zip"
-    print(f"\nthe quantum agent is saved to {written} (BCQQ.load('{written}'))")
+    print(f"\nthe quantum agent is saved to {out} (BCQQ.load('{out}'))")
 
 
 # ------------------------------------------------------------------------------------------------ experiments
@@ -408,6 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epsilon", type=float, default=0.0, help="probability of a uniformly random action")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="data.npz", help="FILE.npz, FILE.pkl (an SB3 ReplayBuffer) or minari:NAMESPACE/NAME-vN")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file (refused without it)")
     p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("train", help="train BCQQ on a dataset")
@@ -435,7 +471,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None)
     p.add_argument("-v", "--verbose", type=int, default=0, nargs="?", const=1)
     p.add_argument("--progress", action="store_true", help="show a progress bar")
-    p.add_argument("--out", default="bcqq_model.zip")
+    p.add_argument(
+        "--out",
+        default="bcqq_model.zip",
+        help="the model's .zip; evaluation writes OUT_eval/ (evaluations.npz, best_model.zip), --save-freq OUT_checkpoints/",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace existing output files (refused without it)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="evaluate a saved model on seeded episodes")
@@ -451,6 +492,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=20_000, help="gradient steps per agent")
     p.add_argument("--data-seed", type=int, default=DEMO.data_seed, help="which noisy-expert dataset (README: 0)")
     p.add_argument("--out", default="bcqq_demo.zip")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out file (refused without it)")
     p.add_argument("--progress", action="store_true")
     p.set_defaults(func=cmd_demo)
 

@@ -148,7 +148,8 @@ def test_train_options_eval_stop_checkpoints_tensorboard_and_conf_file(tmp_path,
         "bcqq_10_steps.zip",
         "bcqq_20_steps.zip",
     ]
-    assert (tmp_path / "run" / "eval" / "evaluations.npz").exists() and list((tmp_path / "tb").iterdir())
+    assert sorted(p.name for p in (tmp_path / "run" / "model_eval").iterdir()) == ["best_model.zip", "evaluations.npz"]
+    assert list((tmp_path / "tb").iterdir())
     assert "trained 20 gradient steps" in capsys.readouterr().out
 
 
@@ -183,6 +184,31 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
         assert code == 2 and err.count("\n") == 1 and message in err and "Traceback" not in err, (args, code, err)
     _, err = run_cli("train", "--data", tmp_path / "d.npz", "--hyperparams", "threshold:1.5", ok=False)  # on its own
     assert err == "sb3-bcqq train: error: threshold must lie in [0, 1], got 1.5\n"
+
+
+def test_no_command_replaces_an_earlier_file_without_overwrite(tmp_path, capsys):
+    data, model = tmp_path / "d.npz", tmp_path / "m.zip"
+    main(["collect", "--n", "30", "--out", str(data)])
+    main(["train", "--data", str(data), "--steps", "2", "--policy", "MlpPolicy", "--out", str(model)])
+    (tmp_path / "n_eval").mkdir()
+    (tmp_path / "n_eval" / "evaluations.npz").write_bytes(b"an earlier run's")
+    saved = {p: p.read_bytes() for p in (data, model, tmp_path / "n_eval" / "evaluations.npz")}
+    cases = [
+        (["collect", "--n", "20", "--out", data], f"{data} exists; pass --overwrite to replace it, or choose another --out"),
+        (["collect", "--n", "20", "--out", tmp_path / "d"], f"{data} exists"),  # the file .npz is appended for
+        (["train", "--data", data, "--out", data], f"--out {data}: a model is saved as a .zip file; use --out {data}.zip"),
+        (["train", "--data", data, "--out", tmp_path / "m"], f"{model} exists; pass --overwrite"),
+        (["train", "--data", data, "--out", tmp_path / "n.zip", "--eval-freq", "5"], "n_eval holds earlier output"),
+        (["demo", "--out", model], f"{model} exists; pass --overwrite"),
+    ]
+    for (args, message), (code, err) in zip(cases, run_cli_cases([args for args, _ in cases]), strict=True):
+        assert code == 2 and err.count("\n") == 1 and message in err, (args, code, err)
+    assert {p: p.read_bytes() for p in saved} == saved and not (tmp_path / "n.zip").exists()
+    main(["collect", "--n", "20", "--out", str(data), "--overwrite"])
+    main(["train", "--data", str(data), "--steps", "3", "--policy", "MlpPolicy", "--out", str(model), "--overwrite"])
+    assert BCQQ.load(model).num_timesteps == 3
+    assert __import__("sb3_bcqq").load_npz(data).size() == 20
+    assert f"saved the model to {model}" in capsys.readouterr().out
 
 
 def test_out_without_suffix_reports_the_file_written_and_evaluate_refuses_another_env(tmp_path):

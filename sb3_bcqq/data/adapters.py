@@ -155,13 +155,17 @@ def from_arrays(
     return arrays_to_buffer(data, observation_space, space, device=device)
 
 
+def npz_path(path: str | pathlib.Path) -> pathlib.Path:
+    """The file :func:`save_npz` writes for ``path``: ``path`` itself when it ends in ``.npz``, else ``path.npz``."""
+    path = pathlib.Path(path)
+    return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
+
+
 def save_npz(buffer: ReplayBuffer, path: str | pathlib.Path, env_id: str | None = None) -> pathlib.Path:
     """Write the buffer's transitions to a ``.npz`` file (format in the module docstring); returns the path written
     (``.npz`` is appended when missing). ``env_id`` (default: the buffer's ``env_id``, which the collectors and
     adapters set) is recorded."""
-    path = pathlib.Path(path)
-    if path.suffix != ".npz":
-        path = path.with_suffix(path.suffix + ".npz")
+    path = npz_path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     obs_space = buffer.observation_space
     arrays: dict[str, Any] = dict(buffer_arrays(buffer))
