@@ -77,6 +77,12 @@ def test_arrays_are_refused_with_the_reason():
         from_arrays(obs, action, reward, next_obs=obs, n_actions=3, action_space=spaces.Discrete(4))
     with pytest.raises(ValueError, match="discrete action space"):
         from_arrays(obs, action, reward, next_obs=obs, action_space=spaces.Box(-1, 1, (2,)))
+    with pytest.raises(ValueError, match=r"terminated must hold booleans or 0 / 1, got 0.3 in row 2"):
+        from_arrays(obs, action, reward, next_obs=obs, terminated=[0, 1, 0.3, 0, 1], n_actions=3)
+    with pytest.raises(ValueError, match=r"truncated must hold booleans or 0 / 1, got nan in row 0"):
+        from_arrays(obs, action, reward, next_obs=obs, truncated=np.full(5, np.nan), n_actions=3)
+    flags = buffer_arrays(from_arrays(obs, action, reward, next_obs=obs, terminated=[0.0, 1.0, 1, 0, True], n_actions=3))
+    np.testing.assert_array_equal(flags["terminated"], [False, True, True, False, True])
 
 
 def test_npz_round_trip_and_the_action_count_rule(tmp_path):

@@ -40,6 +40,11 @@ def _column(name: str, values: Any, n: int | None, dtype: Any) -> np.ndarray:
         raise ValueError(f"{name} must have shape (N,) or (N, 1), got {array.shape}")
     if n is not None and array.shape[0] != n:
         raise ValueError(f"{name} has {array.shape[0]} rows, obs has {n}: give one row per transition")
+    if dtype is bool and array.dtype != bool:
+        flags = np.isin(array, (0, 1))  # a flag given as a number: 0 or 1 only, never cast (0.3 would read as True)
+        if not flags.all():
+            row = int(np.flatnonzero(~flags)[0])
+            raise ValueError(f"{name} must hold booleans or 0 / 1, got {array[row].item()!r} in row {row}")
     return array.astype(dtype)
 
 
