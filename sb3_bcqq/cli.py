@@ -86,13 +86,14 @@ def parse_hyperparams(items: list[str]) -> dict:
 def load_conf_file(path: str, env_id: str | None) -> dict:
     """A YAML file of settings: a mapping of BCQQ arguments, or rl-zoo's layout (env id -> settings)."""
     from sb3_bcqq.common.imports import require
+    from sb3_bcqq.common.yaml_files import load_yaml
 
     yaml = require("yaml", "pip install pyyaml (or: pip install 'sb3-bcqq[experiments]')")
     p = pathlib.Path(path)
     if not p.exists():
         raise CliError(f"--conf-file {path}: no such file")
     try:
-        data = yaml.safe_load(p.read_text()) or {}
+        data = load_yaml(p.read_text()) or {}
     except yaml.YAMLError as err:
         raise CliError(f"--conf-file {path}: not valid YAML ({str(err).splitlines()[0]})") from err
     if not isinstance(data, dict):

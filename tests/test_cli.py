@@ -109,7 +109,7 @@ def test_the_cli_defaults_are_the_apis(tmp_path):
 def test_train_options_eval_stop_checkpoints_tensorboard_and_conf_file(tmp_path, capsys):
     main(["collect", "--n", "200", "--policy", "expert", "--epsilon", "0.1", "--out", str(tmp_path / "d.npz")])
     (tmp_path / "conf.yml").write_text(
-        "CartPole-v1:\n  learning_rate: 0.001\n  policy_kwargs: {net_arch: [8], activation_fn: Tanh}\n"
+        "CartPole-v1:\n  learning_rate: 1e-3\n  policy_kwargs: {net_arch: [8], activation_fn: Tanh}\n"
     )
     main(
         [
@@ -142,7 +142,7 @@ def test_train_options_eval_stop_checkpoints_tensorboard_and_conf_file(tmp_path,
     )
     model = BCQQ.load(tmp_path / "run" / "model.zip")
     assert model.num_timesteps == 20  # the first evaluation beats --stop-at 0
-    assert model.learning_rate == 0.001 and model.tau == 0.01 and model.seed == 3
+    assert model.learning_rate == 0.001 and model.tau == 0.01 and model.seed == 3  # 1e-3: a float, as in YAML 1.2
     assert model.policy.activation_fn.__name__ == "Tanh"
     assert sorted(p.name for p in (tmp_path / "run" / "model_checkpoints").iterdir()) == [
         "bcqq_10_steps.zip",

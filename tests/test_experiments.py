@@ -175,6 +175,8 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(datasets=dict(kind="random", size=[25], seeds=[-3])), "'datasets.seeds' must be .* each >= 0"),
         (dict(env="CartPol-v1"), "'env' is not a registered gymnasium id .*Did you mean: `CartPole`"),
         (dict(env="no_such_module:Env-v0"), "'env' is not a registered gymnasium id .*No module named 'no_such_module'"),
+        (dict(agents=dict(a=dict(policy="MlpPolicy", gamma="0.9"))), "'agents.a.gamma' must be a number, got the string"),
+        (dict(search=dict(grid=dict(threshold=[0.3, "0.1"]))), "'search.grid.threshold' must be a number, got the string"),
     ]
     for changes, message in cases:
         path = write_spec(tmp_path / "spec.yml", **changes)
@@ -185,6 +187,16 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
     missing.write_text(yaml.safe_dump({k: v for k, v in SPEC.items() if k != "env"}))
     with pytest.raises(SpecError, match="'env' is required"):
         load_spec(missing)
+
+
+def test_exponent_floats_in_a_spec_are_numbers(tmp_path):
+    """PyYAML alone reads ``1e-3`` (no dot: a YAML 1.1 string) as text; a spec reads it as YAML 1.2 and JSON do."""
+    text = write_spec(tmp_path / "spec.yml").read_text().replace("learning_rate: 0.001", "learning_rate: 1e-3")
+    assert "learning_rate: 1e-3" in text and yaml.safe_load(text)["agents"]["vqc"]["learning_rate"] == "1e-3"
+    (tmp_path / "spec.yml").write_text(text + "search: {grid: {tau: [5e-3, 1E-2]}, agents: [mlp]}\n")
+    spec = load_spec(tmp_path / "spec.yml")
+    assert spec.agents["vqc"]["learning_rate"] == 0.001 and spec.search["grid"]["tau"] == [0.005, 0.01]
+    assert yaml.safe_load("x: 1e-3") == {"x": "1e-3"}  # PyYAML's own loader is left as it is
 
 
 def test_the_summary_counts_runs_solved_at_the_envs_registered_threshold(tmp_path):

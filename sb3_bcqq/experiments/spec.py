@@ -46,6 +46,8 @@ from typing import Any
 
 import yaml
 
+from sb3_bcqq.common.yaml_files import load_yaml
+
 DATASET_KINDS = ("random", "noisy_expert", "minari", "file")
 EARLY_STOPPING_RULES = ("paper", "authors")
 TOP_KEYS = {
@@ -308,7 +310,14 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
 
     from sb3_bcqq.bcqq.bcqq import BCQQ  # the keyword arguments the agents may set
 
-    bcqq_args = set(inspect.signature(BCQQ.__init__).parameters) - {"self", "env", "replay_buffer", "_init_setup_model"}
+    parameters = inspect.signature(BCQQ.__init__).parameters
+    bcqq_args = set(parameters) - {"self", "env", "replay_buffer", "_init_setup_model"}
+    numeric = {k for k, p in parameters.items() if isinstance(p.default, (int, float)) and not isinstance(p.default, bool)}
+
+    def check_number(key: str, argument: str, value: Any) -> None:
+        if argument in numeric and isinstance(value, str):  # e.g. a quoted "0.001", which BCQQ would get as text
+            raise _fail(source, key, f"must be a number, got the string {value!r}")
+
     for name, settings in agents.items():
         if not isinstance(settings, dict) or "policy" not in settings:
             raise _fail(source, f"agents.{name}", "must be a mapping with a 'policy' (MlpPolicy or VQCPolicy)")
@@ -317,6 +326,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         for key in settings:
             if key not in bcqq_args | {"dataset_seeds", "steps"}:
                 raise _fail(source, f"agents.{name}.{key}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
+            check_number(f"agents.{name}.{key}", key, settings[key])
         if "dataset_seeds" in settings:
             seeds = _int_list(source, f"agents.{name}.dataset_seeds", settings["dataset_seeds"])
             if set(seeds) - set(all_seeds):
@@ -354,6 +364,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
                 raise _fail(source, f"search.grid.{dotted}", "must be a non-empty list of values")
             if dotted.split(".")[0] not in bcqq_args:
                 raise _fail(source, f"search.grid.{dotted}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
+            for value in values:
+                check_number(f"search.grid.{dotted}", dotted, value)
         names = search.get("agents", list(agents))
         if not isinstance(names, list) or set(names) - set(agents):
             raise _fail(source, "search.agents", f"must list agents of the spec ({sorted(agents)})")
@@ -399,7 +411,7 @@ def load_spec(path_or_name: str | pathlib.Path) -> ExperimentSpec:
     """Read and validate a spec file (or a shipped spec by name)."""
     path = resolve(path_or_name)
     try:
-        raw = yaml.safe_load(path.read_text())
+        raw = load_yaml(path.read_text())
     except yaml.YAMLError as err:
         raise SpecError(f"{path}: not valid YAML ({err})") from err
     return validate(raw, str(path), path.parent)
