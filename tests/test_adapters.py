@@ -86,6 +86,9 @@ def test_arrays_are_refused_with_the_reason():
 
 
 def test_npz_round_trip_and_the_action_count_rule(tmp_path):
+    (tmp_path / "notes.npz").write_text("not arrays")
+    with pytest.raises(ValueError, match=r"notes.npz is not an .npz file \(a zip archive of arrays"):
+        load_npz(tmp_path / "notes.npz")
     buffer = collect_transitions("Acrobot-v1", 50, seed=0)
     path = save_npz(buffer, tmp_path / "acrobot")
     assert path.name == "acrobot.npz"

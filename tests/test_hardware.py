@@ -36,6 +36,8 @@ def test_qiskit_statevector_equals_our_simulator(n_qubits, n_outputs, encoding, 
 def test_the_papers_readout_in_qiskit_labels():
     exported = to_qiskit(VQC())
     assert [op.paulis[0].to_label() for op in exported.observables] == ["IIZZ", "ZZII"]  # Z0Z1, Z2Z3 little-endian
+    with pytest.raises(TypeError, match=r"to_qiskit exports one VQC: pass a VQC or a VQC network, .* got Linear"):
+        to_qiskit(th.nn.Linear(4, 2))
 
 
 def test_missing_extra_names_what_to_install(monkeypatch):

@@ -8,6 +8,7 @@ import torch as th
 from sb3_bcqq.quantum import VQC, CircuitKernel, build_circuit, parameter_shift_jacobian, spsa_gradient
 from sb3_bcqq.quantum.circuit import Circuit, Gate
 from sb3_bcqq.quantum.estimators import SPSAPerturbation, sample_expectations
+from sb3_bcqq.quantum.noise import NoiseModel
 
 
 def test_the_paper_configuration_has_42_parameters_and_the_paper_readout():
@@ -23,6 +24,23 @@ def test_the_paper_configuration_has_42_parameters_and_the_paper_readout():
         VQC(encoding="diagonal")
     with pytest.raises(ValueError, match="gradient_method"):
         VQC(gradient_method="adjoint")
+
+
+def test_estimator_settings_are_refused_when_they_cannot_mean_what_they_say():
+    vqc, noise = VQC(gradient_method="spsa"), NoiseModel(depolarizing_1q=0.01)
+    cases = [
+        (dict(shots=2.5), ValueError, r"shots must be None \(exact\) or a positive integer, got 2.5"),
+        (dict(shots=True), ValueError, "positive integer, got True"),
+        (dict(noise=0.01), TypeError, r"noise must be a NoiseModel, e.g. NoiseModel\(depolarizing_1q=0.01"),
+        (dict(noise=noise, zne_scales=(0, 1)), ValueError, r"each >= 1 \(1: the noise as it is\), got \[0, 1\]"),
+        (dict(noise=noise, zne_scales=(1, 1)), ValueError, "at least two distinct noise amplifications"),
+        (dict(zne_scales=(1, 3)), ValueError, "give a noise= model as well"),
+    ]
+    for settings, error, message in cases:
+        with pytest.raises(error, match=message):
+            vqc.set_estimator(**settings)
+    vqc.set_estimator(shots=th.tensor(64).item(), noise=noise, zne_scales=(3, 1))
+    assert vqc.shots == 64 and vqc.zne_scales == (3.0, 1.0)
 
 
 @pytest.mark.parametrize("n_qubits", [3, 7])

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import pathlib
 import warnings
+import zipfile
 from typing import Any, cast
 
 import numpy as np
@@ -200,6 +201,8 @@ def load_npz(
     """Read a ``.npz`` dataset (format in the module docstring) into an SB3 ``ReplayBuffer``. A file without
     ``n_actions`` needs ``n_actions=`` or ``action_space=``; without ``next_obs`` the episode order is used
     (:func:`from_arrays`)."""
+    if pathlib.Path(path).is_file() and not zipfile.is_zipfile(path):  # np.load would try it as a pickle
+        raise ValueError(f"{path} is not an .npz file (a zip archive of arrays, as save_npz and numpy.savez write)")
     with np.load(path) as f:
         missing = {"obs", "action", "reward"} - set(f.files)
         if missing:

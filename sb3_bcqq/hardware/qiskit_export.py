@@ -15,6 +15,7 @@ import numpy as np
 
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.quantum.circuit import Circuit
+from sb3_bcqq.quantum.vqc import VQC
 
 _EXTRA = "pip install 'sb3-bcqq[hardware]' (or: pip install qiskit qiskit-aer)"
 
@@ -89,6 +90,11 @@ def to_qiskit(vqc, bind_weights: bool = True, include_output_weights: bool = Tru
         module's output
     """
     vqc = getattr(vqc, "vqc", vqc)
+    if not isinstance(vqc, VQC):
+        raise TypeError(
+            f"to_qiskit exports one VQC: pass a VQC or a VQC network, e.g. model.q_net or model.generator of a "
+            f"VQCPolicy model, got {type(vqc).__name__}"
+        )
     weights = vqc.weights.detach().double().reshape(-1).cpu().numpy()
     qc, inputs, trainable = circuit_to_qiskit(vqc.circuit, weights if bind_weights else None)
     coefficients = None

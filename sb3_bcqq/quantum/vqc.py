@@ -102,10 +102,21 @@ class VQC(nn.Module):
         """Change how values are estimated (e.g. to evaluate a trained model realistically): exact (no arguments),
         ``shots`` on this simulator, a ``noise`` model (with ``zne_scales`` for zero-noise extrapolation), or a
         ``backend_estimator`` (:class:`~sb3_bcqq.hardware.backends.BackendEstimator`: a Qiskit backend)."""
-        if shots is not None and int(shots) < 1:
-            raise ValueError(f"shots must be None (exact) or a positive integer, got {shots}")
-        if zne_scales is not None and noise is None:
-            raise ValueError("zne_scales extrapolates noisy values to zero noise: give a noise= model as well")
+        if shots is not None and (isinstance(shots, bool) or not float(shots).is_integer() or int(shots) < 1):
+            raise ValueError(f"shots must be None (exact) or a positive integer, got {shots!r}")
+        if noise is not None and not isinstance(noise, NoiseModel):
+            raise TypeError(
+                f"noise must be a NoiseModel, e.g. NoiseModel(depolarizing_1q=0.01, depolarizing_2q=0.02), got {noise!r}"
+            )
+        if zne_scales is not None:
+            if noise is None:
+                raise ValueError("zne_scales extrapolates noisy values to zero noise: give a noise= model as well")
+            scales = [float(c) for c in zne_scales]
+            if len(set(scales)) < 2 or min(scales) < 1:
+                raise ValueError(
+                    "zne_scales must be at least two distinct noise amplifications, each >= 1 (1: the noise as it is), "
+                    f"got {list(zne_scales)}"
+                )
         if noise is not None:
             check_qubit_budget(self.circuit.n_qubits, density_matrix=True)
         self.shots = None if shots is None else int(shots)
