@@ -5,6 +5,7 @@ import csv
 import json
 import os
 import pathlib
+import shutil
 import signal
 import socket
 import subprocess
@@ -155,6 +156,11 @@ def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
     with open(tmp_path / "out" / "failures.csv", "a", newline="") as fh:
         csv.writer(fh).writerow(["good__default__n25__d0__s0", "did not finish (interrupted: continue with --resume)"])
     assert "good__" not in write_report(tmp_path / "out", plots=False).split("Trials not complete:")[1]
+    # with no trial complete the summary still lists why
+    shutil.rmtree(tmp_path / "out" / "trials" / "good__default__n25__d0__s0")
+    text = write_report(tmp_path / "out", plots=False)
+    assert "0 of 2 trials complete" in text and "No trial is complete yet." in text
+    assert "bad__default__n25__d0__s0: " in text.split("Trials not complete:")[1] and "no_such_option" in text
 
 
 def test_spec_errors_name_the_file_and_the_key(tmp_path):

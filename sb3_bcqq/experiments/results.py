@@ -284,8 +284,11 @@ def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
     reps = int(summary.get("bootstrap", 2000))
     complete = sum(is_complete(out, t) for t in trials)
     header = f"# {spec['name']}\n\n{complete} of {len(trials)} trials complete; {len(rows)} evaluation rows.\n\n"
+    # from the folder, not from failures.csv: a trial completed on a later --resume is not listed
+    unfinished = [f"* {t.key}: {why_incomplete(out, t)}\n" for t in trials if not is_complete(out, t)]
+    failed = "\nTrials not complete:\n\n" + "".join(unfinished) if unfinished else ""
     if not rows:
-        text = header + "No trial is complete yet.\n"
+        text = header + "No trial is complete yet.\n" + failed
         (out / "summary.md").write_text(text)
         return text
     table, records = summary_table(rows, trials, threshold, reps)
@@ -294,9 +297,6 @@ def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
         f"(last quarter); IQM and mean over the runs (datasets x seeds) with 95% stratified-bootstrap intervals "
         f"({reps} resamples, rliable).\n\n"
     )
-    # from the folder, not from failures.csv: a trial completed on a later --resume is not listed
-    unfinished = [f"* {t.key}: {why_incomplete(out, t)}\n" for t in trials if not is_complete(out, t)]
-    failed = "\nTrials not complete:\n\n" + "".join(unfinished) if unfinished else ""
     spread = dataset_seed_table(rows, threshold)
     if spread:
         spread = (
