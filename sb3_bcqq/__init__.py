@@ -12,7 +12,7 @@ from sb3_bcqq.data import (
     save_npz,
     to_minari,
 )
-from sb3_bcqq.evaluation import evaluate_seeded
+from sb3_bcqq.evaluation import SeededEvalCallback, evaluate_seeded
 from sb3_bcqq.quantum import VQC, set_estimates
 
 __version__ = "0.2.0"
@@ -23,6 +23,7 @@ __all__ = [
     "BCQQPolicy",
     "CartPoleExpert",
     "MlpPolicy",
+    "SeededEvalCallback",
     "VQCPolicy",
     "collect_transitions",
     "evaluate_seeded",

@@ -225,25 +225,111 @@ def training_settings(args: argparse.Namespace, env_id: str | None) -> tuple[str
     return policy, settings
 
 
+RUN_RECORD = "run.json"  # in OUT_checkpoints/: what a run was started with, for --resume
+
+
+def _latest_state(out: pathlib.Path, checkpoint_dir: pathlib.Path) -> tuple[pathlib.Path, int] | None:
+    """The saved state of a run with the most steps: its final model or its newest checkpoint."""
+    from sb3_bcqq.common.models import saved_data
+
+    states = [(p, int(p.stem.split("_")[-2])) for p in checkpoint_dir.glob("bcqq_*_steps.zip")]
+    if out.exists():
+        states.append((out, int(saved_data(out)["num_timesteps"])))
+    return max(states, key=lambda state: state[1]) if states else None
+
+
+def _state_to_resume(
+    record: dict, out: pathlib.Path, checkpoint_dir: pathlib.Path, steps: int
+) -> tuple[pathlib.Path, int] | None:
+    """The saved state ``--resume`` continues from and its step, after checking that the command is the run's;
+    ``None`` (and a line saying why) where there is nothing to train."""
+    import json
+
+    saved = json.loads((checkpoint_dir / RUN_RECORD).read_text())
+    changed = [key for key in record if saved.get(key) != record[key]]
+    if changed:
+        what = "; ".join(
+            "the data (another file, or other transitions)"
+            if key == "data"
+            else f"{key}: the run's {saved.get(key)!r}, this command's {record[key]!r}"
+            for key in changed
+        )
+        raise CliError(f"--resume: this command differs from the run in {checkpoint_dir} in {what}; give the run's")
+    if saved.get("stopped_at") is not None:
+        print(f"the run in {out} stopped at {saved['stopped_at']} steps on its --stop-at: nothing to train")
+        return None
+    state = _latest_state(out, checkpoint_dir)
+    if state is None:
+        raise CliError(f"--resume: {checkpoint_dir} holds no checkpoint yet; start the run again with --overwrite")
+    if state[1] >= steps:
+        print(f"the run in {out} is at {state[1]} steps (--steps {steps}): nothing to train")
+        return None
+    return state
+
+
+def _train_callbacks(
+    args: argparse.Namespace,
+    buffer: Any,
+    eval_id: str | None,
+    eval_dir: pathlib.Path,
+    checkpoint_dir: pathlib.Path,
+    resumed_at: int,
+) -> list:
+    """Seeded evaluation (with --stop-at) and checkpoints, on the schedule of a run from step 0."""
+    from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, StopTrainingOnRewardThreshold
+
+    from sb3_bcqq.data import check_matching_spaces
+    from sb3_bcqq.evaluation import SeededEvalCallback
+
+    callbacks: list[BaseCallback] = []
+    if eval_id is not None:
+        import gymnasium as gym
+
+        eval_env = gym.make(eval_id)
+        check_matching_spaces(buffer, eval_env.observation_space, eval_env.action_space, owner=f"eval env {eval_id}")
+        stop = None if args.stop_at is None else StopTrainingOnRewardThreshold(args.stop_at, verbose=args.verbose)
+        evaluation = SeededEvalCallback(
+            eval_env,
+            seed=args.eval_seed,
+            callback_on_new_best=stop,
+            n_eval_episodes=args.eval_episodes,
+            eval_freq=args.eval_freq or 1000,
+            log_path=str(eval_dir),
+            best_model_save_path=str(eval_dir),
+            deterministic=True,
+            verbose=args.verbose,
+        )
+        evaluation.continue_from(resumed_at)
+        callbacks.append(evaluation)
+    if args.save_freq:
+        checkpoints = CheckpointCallback(args.save_freq, str(checkpoint_dir), name_prefix="bcqq")
+        checkpoints.n_calls = resumed_at  # one call per gradient step: the run's own schedule
+        callbacks.append(checkpoints)
+    return callbacks
+
+
 def cmd_train(args: argparse.Namespace) -> None:
-    from stable_baselines3.common.callbacks import (
-        BaseCallback,
-        CheckpointCallback,
-        EvalCallback,
-        StopTrainingOnRewardThreshold,
-    )
+    import json
 
     from sb3_bcqq.bcqq.bcqq import BCQQ
-    from sb3_bcqq.data import check_matching_spaces, npz_env_id
-    from sb3_bcqq.data.buffers import env_id_of
+    from sb3_bcqq.data import npz_env_id
+    from sb3_bcqq.data.buffers import buffer_fingerprint, env_id_of
 
-    out = model_file(args.out, args.overwrite)
+    if args.resume and args.overwrite:
+        raise CliError("--resume continues the run in --out and --overwrite starts it again: give one of them")
+    if args.resume:
+        out = model_file(args.out, overwrite=True)
+    else:
+        out = model_file(args.out, args.overwrite)
     stem = out.with_suffix("")
     eval_dir, checkpoint_dir = stem.parent / f"{stem.name}_eval", stem.parent / f"{stem.name}_checkpoints"
     evaluating = bool(args.eval_freq or args.stop_at is not None or args.eval_env)
-    for folder, used in ((eval_dir, evaluating), (checkpoint_dir, bool(args.save_freq))):
-        if used:
-            output_folder(folder, args.overwrite)
+    if args.resume and not (checkpoint_dir / RUN_RECORD).exists():
+        raise CliError(f"--resume: {checkpoint_dir} holds no run to continue (a run saves one with --save-freq N)")
+    if not args.resume:
+        for folder, used in ((eval_dir, evaluating), (checkpoint_dir, bool(args.save_freq))):
+            if used:
+                output_folder(folder, args.overwrite)
     buffer = load_data(args.data, args.n_actions)
     env_id = args.env or env_id_of(buffer)
     if env_id is None and str(args.data).endswith(".npz"):
@@ -252,46 +338,60 @@ def cmd_train(args: argparse.Namespace) -> None:
     steps = args.steps if args.steps is not None else 10_000
     if steps < 1:
         raise CliError(f"--steps must be >= 1, got {steps}")
-    model = BCQQ(
-        policy,
-        None,
-        replay_buffer=buffer,
-        env_id=env_id,
-        tensorboard_log=args.tensorboard_log,
-        verbose=args.verbose,
+    eval_id = (args.eval_env or env_id) if evaluating else None
+    if evaluating and eval_id is None:
+        raise CliError("evaluation needs an env: pass --eval-env ID (the data records none)")
+    # everything that decides the run's models and evaluations, compared by --resume (not --steps: a run may go on)
+    record = dict(
+        data=buffer_fingerprint(buffer),
+        env=env_id,
+        policy=policy,
+        settings=json.loads(json.dumps(settings, sort_keys=True, default=repr)),
         seed=args.seed,
-        device=args.device,
-        **settings,
-    )
-    callbacks: list[BaseCallback] = []
-    if evaluating:
-        import gymnasium as gym
-        from stable_baselines3.common.monitor import Monitor
-
-        eval_id = args.eval_env or env_id
-        if eval_id is None:
-            raise CliError("evaluation needs an env: pass --eval-env ID (the data records none)")
-        eval_env = Monitor(gym.make(eval_id))
-        check_matching_spaces(buffer, eval_env.observation_space, eval_env.action_space, owner=f"eval env {eval_id}")
-        stop = None if args.stop_at is None else StopTrainingOnRewardThreshold(args.stop_at, verbose=args.verbose)
-        callbacks.append(
-            EvalCallback(
-                eval_env,
-                callback_on_new_best=stop,
-                n_eval_episodes=args.eval_episodes,
-                eval_freq=args.eval_freq or 1000,
-                log_path=str(eval_dir),
-                best_model_save_path=str(eval_dir),
-                deterministic=True,
-                verbose=args.verbose,
-            )
+        evaluation=dict(
+            env=eval_id, every=args.eval_freq or 1000, episodes=args.eval_episodes, seed=args.eval_seed, stop_at=args.stop_at
         )
+        if evaluating
+        else None,
+    )
+    resumed_at = 0
+    if args.resume:
+        state = _state_to_resume(record, out, checkpoint_dir, steps)
+        if state is None:
+            return
+        path, resumed_at = state
+        model = BCQQ.load(path, replay_buffer=buffer, device=args.device, tensorboard_log=args.tensorboard_log)
+        model.verbose = args.verbose
+    else:
+        model = BCQQ(
+            policy,
+            None,
+            replay_buffer=buffer,
+            env_id=env_id,
+            tensorboard_log=args.tensorboard_log,
+            verbose=args.verbose,
+            seed=args.seed,
+            device=args.device,
+            **settings,
+        )
+    callbacks = _train_callbacks(args, buffer, eval_id, eval_dir, checkpoint_dir, resumed_at)
     if args.save_freq:
-        callbacks.append(CheckpointCallback(args.save_freq, str(checkpoint_dir), name_prefix="bcqq"))
+        if not args.resume:
+            checkpoint_dir.mkdir(parents=True, exist_ok=True)
+            (checkpoint_dir / RUN_RECORD).write_text(json.dumps(record, indent=1) + "\n")
     start = time.perf_counter()
-    model.learn(steps, callback=callbacks or None, progress_bar=args.progress, log_interval=args.log_interval)
+    model.learn(
+        steps - resumed_at,
+        callback=callbacks or None,
+        progress_bar=args.progress,
+        log_interval=args.log_interval,
+        reset_num_timesteps=not args.resume,
+    )
     model.save(out)
-    print(f"trained {model.num_timesteps} gradient steps in {time.perf_counter() - start:.0f} s; saved the model to {out}")
+    if args.save_freq and model.num_timesteps < steps:  # ended by --stop-at: a --resume does not train it on
+        (checkpoint_dir / RUN_RECORD).write_text(json.dumps(dict(record, stopped_at=model.num_timesteps), indent=1) + "\n")
+    done = f"{model.num_timesteps - resumed_at} gradient steps" + (f" (from step {resumed_at})" if resumed_at else "")
+    print(f"trained {done} in {time.perf_counter() - start:.0f} s; saved the model to {out}")
 
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
@@ -464,6 +564,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-env", default=None, help="evaluate during training in this env (default: the data's env)")
     p.add_argument("--eval-freq", type=int, default=0, help="evaluate every this many steps (EvalCallback)")
     p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument(
+        "--eval-seed", type=int, default=1000, help="every evaluation resets episode i with this seed + i (default 1000)"
+    )
     p.add_argument("--stop-at", type=float, default=None, help="stop when an evaluation's mean return reaches this")
     p.add_argument("--tensorboard-log", default=None)
     p.add_argument("--log-interval", type=int, default=1000, help="dump the logs every this many steps")
@@ -478,6 +581,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="the model's .zip; evaluation writes OUT_eval/ (evaluations.npz, best_model.zip), --save-freq OUT_checkpoints/",
     )
     p.add_argument("--overwrite", action="store_true", help="replace existing output files (refused without it)")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue the run of --out (the same command, started with --save-freq) from its last saved state, "
+        "exactly as if it had not stopped; a larger --steps trains it on",
+    )
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="evaluate a saved model on seeded episodes")

@@ -1,11 +1,16 @@
-"""Seeded evaluation of a policy: the paper's "10 validation environments"."""
+"""Seeded evaluation of a policy: the paper's "10 validation environments", once (:func:`evaluate_seeded`) or during
+training (:class:`SeededEvalCallback`)."""
 
 from __future__ import annotations
 
+import pathlib
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.callbacks import EvalCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_bcqq.common.actions import action_function
 from sb3_bcqq.common.spaces import spaces_match
@@ -115,3 +120,64 @@ def run_until_failure(
         if own:
             environment.close()
     return total, steps, bool(terminated)
+
+
+class _ConsecutiveSeeds(gym.Wrapper):
+    """Resets with consecutive seeds: a reset given a seed starts there, each later one without a seed takes the
+    next (``seed + 1``, ``seed + 2``, ...), as :func:`evaluate_seeded` resets episode ``i`` with ``seed + i``."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self._next_seed: int | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> Any:
+        if seed is not None:
+            self._next_seed = seed
+        if self._next_seed is not None:
+            seed, self._next_seed = self._next_seed, self._next_seed + 1
+        return self.env.reset(seed=seed, options=options)
+
+
+class SeededEvalCallback(EvalCallback):
+    """SB3's :class:`~stable_baselines3.common.callbacks.EvalCallback` with seeded episodes: every evaluation resets
+    its env with the seeds ``seed, seed + 1, ...`` (episode ``i`` with ``seed + i``, the episodes of
+    :func:`evaluate_seeded`). Evaluations are then reproducible, compare the same start states all through training
+    (so ``callback_on_new_best``, e.g. ``StopTrainingOnRewardThreshold``, stops a seeded run at the same step every
+    time), and a run continued from a checkpoint (:meth:`continue_from`) evaluates as the uninterrupted run would.
+
+    :param eval_env: the evaluation env or its id (one env: it is monitored and wrapped in a ``DummyVecEnv``)
+    :param seed: reset seed of every evaluation's first episode
+    :param kwargs: :class:`~stable_baselines3.common.callbacks.EvalCallback`'s other arguments (``n_eval_episodes``,
+        ``eval_freq``, ``log_path``, ``best_model_save_path``, ``callback_on_new_best``, ``deterministic``, ...)
+    """
+
+    def __init__(self, eval_env: str | gym.Env, seed: int = 0, **kwargs: Any) -> None:
+        env = gym.make(eval_env) if isinstance(eval_env, str) else eval_env
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+        super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)
+        self.reset_seed = int(seed)
+
+    def _on_step(self) -> bool:
+        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            self.eval_env.seed(self.reset_seed)  # the evaluation's first reset takes it, the others follow it
+        return super()._on_step()
+
+    def continue_from(self, num_timesteps: int) -> None:
+        """Take up a run at ``num_timesteps`` steps (a checkpoint's model): evaluate on the same steps as the run
+        from its start, and keep the run's earlier evaluations from ``log_path`` (those after ``num_timesteps``
+        are evaluated again), with the best mean return among them for ``best_model_save_path``."""
+        self.n_calls = int(num_timesteps)  # one call per gradient step: the schedule of a run from step 0
+        path = None if self.log_path is None else pathlib.Path(f"{self.log_path}.npz")  # EvalCallback's np.savez
+        if path is None or not path.exists():
+            return
+        with np.load(path) as saved:
+            keep = saved["timesteps"] <= num_timesteps
+            self.evaluations_timesteps = [int(t) for t in saved["timesteps"][keep]]
+            self.evaluations_results = [list(r) for r in saved["results"][keep]]
+            self.evaluations_length = [list(n) for n in saved["ep_lengths"][keep]]
+            if "successes" in saved.files:
+                self.evaluations_successes = [list(s) for s in saved["successes"][keep]]
+        if self.evaluations_results:
+            self.best_mean_reward = max(float(np.mean(r)) for r in self.evaluations_results)
+            self.last_mean_reward = float(np.mean(self.evaluations_results[-1]))

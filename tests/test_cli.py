@@ -4,10 +4,12 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
+import torch as th
 from stable_baselines3 import DQN, PPO
 
-from sb3_bcqq import BCQQ
+from sb3_bcqq import BCQQ, evaluate_seeded
 from sb3_bcqq.cli import main, parse_hyperparams
 
 
@@ -147,6 +149,7 @@ def test_train_options_eval_stop_checkpoints_tensorboard_and_conf_file(tmp_path,
     assert sorted(p.name for p in (tmp_path / "run" / "model_checkpoints").iterdir()) == [
         "bcqq_10_steps.zip",
         "bcqq_20_steps.zip",
+        "run.json",  # what --resume checks
     ]
     assert sorted(p.name for p in (tmp_path / "run" / "model_eval").iterdir()) == ["best_model.zip", "evaluations.npz"]
     assert list((tmp_path / "tb").iterdir())
@@ -209,6 +212,37 @@ def test_no_command_replaces_an_earlier_file_without_overwrite(tmp_path, capsys)
     assert BCQQ.load(model).num_timesteps == 3
     assert __import__("sb3_bcqq").load_npz(data).size() == 20
     assert f"saved the model to {model}" in capsys.readouterr().out
+
+
+def test_train_resume_continues_exactly_and_evaluations_are_seeded(tmp_path, capsys):
+    data = tmp_path / "d.npz"
+    main(["collect", "--n", "200", "--policy", "expert", "--epsilon", "0.3", "--out", str(data)])
+    common = ["train", "--data", str(data), "--policy", "MlpPolicy", "--hyperparams", "policy_kwargs.net_arch:[8]"]
+    common += ["--eval-freq", "20", "--eval-episodes", "2", "--save-freq", "20", "--seed", "1"]
+    main([*common, "--steps", "60", "--out", str(tmp_path / "full.zip")])
+    main([*common, "--steps", "40", "--out", str(tmp_path / "part.zip")])  # stopped at 40 ...
+    (tmp_path / "part.zip").unlink()
+    (tmp_path / "part_checkpoints" / "bcqq_40_steps.zip").unlink()  # ... before its last checkpoint was written
+    main([*common, "--steps", "60", "--out", str(tmp_path / "part.zip"), "--resume"])
+    assert "trained 40 gradient steps (from step 20)" in capsys.readouterr().out
+    full, part = BCQQ.load(tmp_path / "full.zip"), BCQQ.load(tmp_path / "part.zip")
+    assert part.num_timesteps == 60
+    weights = full.policy.state_dict(), part.policy.state_dict()
+    assert weights[0].keys() == weights[1].keys() and all(th.equal(weights[0][k], weights[1][k]) for k in weights[0])
+    logs = [np.load(tmp_path / f"{name}_eval" / "evaluations.npz") for name in ("full", "part")]
+    assert logs[0]["timesteps"].tolist() == logs[1]["timesteps"].tolist() == [20, 40, 60]
+    np.testing.assert_array_equal(logs[0]["results"], logs[1]["results"])
+    # each evaluation's episodes are evaluate_seeded's: reset seeds 1000, 1001 (--eval-seed's default)
+    np.testing.assert_array_equal(logs[0]["results"][-1], evaluate_seeded(full, "CartPole-v1", 2, seed=1000))
+    main([*common, "--steps", "60", "--out", str(tmp_path / "part.zip"), "--resume"])
+    assert "is at 60 steps (--steps 60): nothing to train" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exit_info:
+        main([*common[:-1], "2", "--steps", "80", "--out", str(tmp_path / "part.zip"), "--resume"])
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and "differs from the run in" in err and "seed: the run's 1, this command's 2" in err
+    main([*common, "--stop-at", "0", "--steps", "60", "--out", str(tmp_path / "stop.zip")])
+    main([*common, "--stop-at", "0", "--steps", "60", "--out", str(tmp_path / "stop.zip"), "--resume"])
+    assert "stopped at 20 steps on its --stop-at: nothing to train" in capsys.readouterr().out
 
 
 def test_out_without_suffix_reports_the_file_written_and_evaluate_refuses_another_env(tmp_path):

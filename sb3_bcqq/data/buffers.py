@@ -19,6 +19,7 @@ key            dtype, shape   meaning
 from __future__ import annotations
 
 import copy
+import hashlib
 import math
 from typing import Any, NamedTuple, cast
 
@@ -81,6 +82,16 @@ def buffer_arrays(buffer: ReplayBuffer) -> dict[str, np.ndarray]:
         terminated=dones & ~timeouts,
         truncated=timeouts,
     )
+
+
+def buffer_fingerprint(buffer: ReplayBuffer) -> str:
+    """A SHA-256 of the stored transitions (:func:`buffer_arrays`: values, shapes and dtypes), to tell whether two
+    buffers hold the same data, e.g. that a run is continued on the data it started on."""
+    digest = hashlib.sha256()
+    for name, array in sorted(buffer_arrays(buffer).items()):
+        digest.update(f"{name}:{array.dtype.str}:{array.shape};".encode())
+        digest.update(np.ascontiguousarray(array).tobytes())
+    return digest.hexdigest()
 
 
 def check_matching_spaces(

@@ -1,0 +1,39 @@
+"""Seeded evaluation during training: SeededEvalCallback's episodes are evaluate_seeded's, the same in every run."""
+
+import numpy as np
+import pytest
+
+from sb3_bcqq import BCQQ, SeededEvalCallback, evaluate_seeded, noisy_expert_transitions
+
+
+def test_every_evaluation_resets_the_same_seeded_episodes(tmp_path):
+    buffer = noisy_expert_transitions(100, epsilon=0.1, seed=0)
+    runs = []
+    for run in range(2):
+        model = BCQQ("MlpPolicy", None, replay_buffer=buffer, seed=0, learning_rate=3e-3, policy_kwargs=dict(net_arch=[16]))
+        callback = SeededEvalCallback(
+            "CartPole-v1", seed=7, eval_freq=100, n_eval_episodes=3, log_path=str(tmp_path / str(run)), verbose=0
+        )
+        model.learn(300, callback=callback)
+        assert callback.evaluations_timesteps == [100, 200, 300]
+        # the last evaluation saw the final model on the episodes reset with seeds 7, 8, 9 (and not 8, 9, 10)
+        last = np.array(callback.evaluations_results[-1])
+        np.testing.assert_array_equal(last, evaluate_seeded(model, "CartPole-v1", 3, seed=7))
+        assert not np.array_equal(last, evaluate_seeded(model, "CartPole-v1", 3, seed=8))
+        runs.append(np.array(callback.evaluations_results))
+    np.testing.assert_array_equal(runs[0], runs[1])
+    with pytest.raises(ValueError, match="seed must be a non-negative integer, got -1"):
+        SeededEvalCallback("CartPole-v1", seed=-1)
+
+
+def test_a_continued_run_keeps_the_earlier_evaluations_and_the_schedule(tmp_path):
+    buffer = noisy_expert_transitions(50, epsilon=0.1, seed=0)
+    model = BCQQ("MlpPolicy", None, replay_buffer=buffer, seed=0, policy_kwargs=dict(net_arch=[8]))
+    settings = dict(eval_freq=10, n_eval_episodes=2, log_path=str(tmp_path), verbose=0)
+    model.learn(30, callback=SeededEvalCallback("CartPole-v1", **settings))
+    logged = np.load(tmp_path / "evaluations.npz")
+    callback = SeededEvalCallback("CartPole-v1", **settings)
+    callback.continue_from(20)  # the step-30 evaluation is dropped, to be made again
+    assert callback.n_calls == 20 and callback.evaluations_timesteps == [10, 20]
+    assert callback.best_mean_reward == max(float(np.mean(r)) for r in logged["results"][:2])
+    np.testing.assert_array_equal(callback.evaluations_results, logged["results"][:2])
