@@ -228,13 +228,14 @@ def training_settings(args: argparse.Namespace, env_id: str | None) -> tuple[str
 RUN_RECORD = "run.json"  # in OUT_checkpoints/: what a run was started with, for --resume
 
 
-def _latest_state(out: pathlib.Path, checkpoint_dir: pathlib.Path) -> tuple[pathlib.Path, int] | None:
-    """The saved state of a run with the most steps: its final model or its newest checkpoint."""
+def _latest_state(out: pathlib.Path, checkpoint_dir: pathlib.Path, final: int | None) -> tuple[pathlib.Path, int] | None:
+    """The saved state of a run with the most steps: its newest checkpoint, or its model ``out`` where the run's
+    record says the run saved it (``final``: its step; a model left by a run that --overwrite replaced is not it)."""
     from sb3_bcqq.common.models import saved_data
 
     states = [(p, int(p.stem.split("_")[-2])) for p in checkpoint_dir.glob("bcqq_*_steps.zip")]
-    if out.exists():
-        states.append((out, int(saved_data(out)["num_timesteps"])))
+    if final is not None and out.exists() and int(saved_data(out)["num_timesteps"]) == final:
+        states.append((out, final))
     return max(states, key=lambda state: state[1]) if states else None
 
 
@@ -258,7 +259,7 @@ def _state_to_resume(
     if saved.get("stopped_at") is not None:
         print(f"the run in {out} stopped at {saved['stopped_at']} steps on its --stop-at: nothing to train")
         return None
-    state = _latest_state(out, checkpoint_dir)
+    state = _latest_state(out, checkpoint_dir, saved.get("final"))
     if state is None:
         raise CliError(f"--resume: {checkpoint_dir} holds no checkpoint yet; start the run again with --overwrite")
     if state[1] >= steps:
@@ -308,6 +309,29 @@ def _train_callbacks(
     return callbacks
 
 
+def _train_outputs(args: argparse.Namespace, evaluating: bool) -> tuple[pathlib.Path, pathlib.Path, pathlib.Path]:
+    """The model's file, the evaluation folder and the checkpoint folder of ``train``, checked before any work: a new
+    run replaces an earlier one's files only with --overwrite (and then removes them all, so that no later --resume
+    takes one up); --resume needs the run's record."""
+    if args.resume and args.overwrite:
+        raise CliError("--resume continues the run in --out and --overwrite starts it again: give one of them")
+    out = model_file(args.out, overwrite=args.overwrite or args.resume)
+    stem = out.with_suffix("")
+    eval_dir, checkpoint_dir = stem.parent / f"{stem.name}_eval", stem.parent / f"{stem.name}_checkpoints"
+    if args.resume:
+        if not (checkpoint_dir / RUN_RECORD).exists():
+            raise CliError(f"--resume: {checkpoint_dir} holds no run to continue (a run saves one with --save-freq N)")
+        return out, eval_dir, checkpoint_dir
+    for folder, used in ((eval_dir, evaluating), (checkpoint_dir, bool(args.save_freq))):
+        if used:
+            output_folder(folder, args.overwrite)
+    if args.overwrite:
+        stale = [*checkpoint_dir.glob("bcqq_*_steps.zip"), checkpoint_dir / RUN_RECORD]
+        for path in [*stale, eval_dir / "evaluations.npz", eval_dir / "best_model.zip"]:
+            path.unlink(missing_ok=True)
+    return out, eval_dir, checkpoint_dir
+
+
 def cmd_train(args: argparse.Namespace) -> None:
     import json
 
@@ -315,21 +339,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     from sb3_bcqq.data import npz_env_id
     from sb3_bcqq.data.buffers import buffer_fingerprint, env_id_of
 
-    if args.resume and args.overwrite:
-        raise CliError("--resume continues the run in --out and --overwrite starts it again: give one of them")
-    if args.resume:
-        out = model_file(args.out, overwrite=True)
-    else:
-        out = model_file(args.out, args.overwrite)
-    stem = out.with_suffix("")
-    eval_dir, checkpoint_dir = stem.parent / f"{stem.name}_eval", stem.parent / f"{stem.name}_checkpoints"
     evaluating = bool(args.eval_freq or args.stop_at is not None or args.eval_env)
-    if args.resume and not (checkpoint_dir / RUN_RECORD).exists():
-        raise CliError(f"--resume: {checkpoint_dir} holds no run to continue (a run saves one with --save-freq N)")
-    if not args.resume:
-        for folder, used in ((eval_dir, evaluating), (checkpoint_dir, bool(args.save_freq))):
-            if used:
-                output_folder(folder, args.overwrite)
+    out, eval_dir, checkpoint_dir = _train_outputs(args, evaluating)
     buffer = load_data(args.data, args.n_actions)
     env_id = args.env or env_id_of(buffer)
     if env_id is None and str(args.data).endswith(".npz"):
@@ -388,8 +399,11 @@ def cmd_train(args: argparse.Namespace) -> None:
         reset_num_timesteps=not args.resume,
     )
     model.save(out)
-    if args.save_freq and model.num_timesteps < steps:  # ended by --stop-at: a --resume does not train it on
-        (checkpoint_dir / RUN_RECORD).write_text(json.dumps(dict(record, stopped_at=model.num_timesteps), indent=1) + "\n")
+    if (checkpoint_dir / RUN_RECORD).exists():  # the model's step; ended by --stop-at, a --resume does not train on
+        ended = dict(record, final=model.num_timesteps)
+        if model.num_timesteps < steps:
+            ended["stopped_at"] = model.num_timesteps
+        (checkpoint_dir / RUN_RECORD).write_text(json.dumps(ended, indent=1) + "\n")
     done = f"{model.num_timesteps - resumed_at} gradient steps" + (f" (from step {resumed_at})" if resumed_at else "")
     print(f"trained {done} in {time.perf_counter() - start:.0f} s; saved the model to {out}")
 

@@ -1,6 +1,7 @@
 """The command line as an experiment tool (rl-zoo's conventions): collect -> train -> evaluate, options, errors."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -240,6 +241,14 @@ def test_train_resume_continues_exactly_and_evaluations_are_seeded(tmp_path, cap
         main([*common[:-1], "2", "--steps", "80", "--out", str(tmp_path / "part.zip"), "--resume"])
     err = capsys.readouterr().err
     assert exit_info.value.code == 2 and "differs from the run in" in err and "seed: the run's 1, this command's 2" in err
+    main([*common, "--steps", "20", "--out", str(tmp_path / "full.zip"), "--overwrite"])  # a new, shorter run
+    assert sorted(p.name for p in (tmp_path / "full_checkpoints").iterdir()) == ["bcqq_20_steps.zip", "run.json"]
+    # as if it had stopped before saving its model, and the 60-step model of the run it replaced were still there
+    shutil.copy(tmp_path / "part.zip", tmp_path / "full.zip")
+    record = json.loads((tmp_path / "full_checkpoints" / "run.json").read_text())
+    (tmp_path / "full_checkpoints" / "run.json").write_text(json.dumps({k: v for k, v in record.items() if k != "final"}))
+    main([*common, "--steps", "60", "--out", str(tmp_path / "full.zip"), "--resume"])
+    assert "trained 40 gradient steps (from step 20)" in capsys.readouterr().out
     main([*common, "--stop-at", "0", "--steps", "60", "--out", str(tmp_path / "stop.zip")])
     main([*common, "--stop-at", "0", "--steps", "60", "--out", str(tmp_path / "stop.zip"), "--resume"])
     assert "stopped at 20 steps on its --stop-at: nothing to train" in capsys.readouterr().out
