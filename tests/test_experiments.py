@@ -195,6 +195,25 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         load_spec(missing)
 
 
+def test_a_stored_dataset_is_checked_against_the_env_when_the_spec_loads(tmp_path, monkeypatch):
+    from sb3_bcqq import collect_transitions, save_npz
+
+    save_npz(collect_transitions("Acrobot-v1", 30, seed=0), tmp_path / "acrobot.npz")
+    monkeypatch.chdir(tmp_path)
+    file_data = dict(kind="file", path="acrobot.npz", size=[20])
+    spec = load_spec(write_spec(tmp_path / "spec.yml", env="Acrobot-v1", datasets=file_data))
+    assert spec.datasets["path"] == str(tmp_path / "acrobot.npz")  # absolute: trials run in other folders
+    cases = [
+        (dict(datasets=file_data), r"'datasets.path' holds data of the spaces Box.*not those of env CartPole-v1"),
+        (dict(env="Acrobot-v1", datasets=dict(file_data, size=[40])), "'datasets.size' asks for 40 transitions; .* 30"),
+        (dict(datasets=dict(kind="minari", id="cartpole/none-v0")), "'datasets.id' cannot be read: Dataset cartpole/none"),
+    ]
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    for changes, message in cases:
+        with pytest.raises(SpecError, match=message):
+            load_spec(write_spec(tmp_path / "spec.yml", **changes))
+
+
 def test_exponent_floats_in_a_spec_are_numbers(tmp_path):
     """PyYAML alone reads ``1e-3`` (no dot: a YAML 1.1 string) as text; a spec reads it as YAML 1.2 and JSON do."""
     text = write_spec(tmp_path / "spec.yml").read_text().replace("learning_rate: 0.001", "learning_rate: 1e-3")

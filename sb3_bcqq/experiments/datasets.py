@@ -11,7 +11,7 @@ import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.data.adapters import from_arrays, from_minari, load_npz, save_npz
-from sb3_bcqq.data.buffers import buffer_arrays, record_env_id
+from sb3_bcqq.data.buffers import buffer_arrays, check_matching_spaces, record_env_id
 from sb3_bcqq.data.collect import collect_transitions
 from sb3_bcqq.data.experts import CartPoleExpert
 
@@ -47,10 +47,16 @@ def build_dataset(dataset: dict, env_id: str) -> ReplayBuffer:
         return collect_transitions(env_id, int(size), policy="random", seed=seed)
     if kind == "noisy_expert":
         return collect_transitions(env_id, int(size), policy=CartPoleExpert(), epsilon=float(dataset["epsilon"]), seed=seed)
-    if kind == "minari":
-        return _first(from_minari(dataset["id"]), size)
-    if kind == "file":
-        return _first(load_npz(dataset["path"]), size)
+    if kind in ("minari", "file"):
+        import gymnasium as gym
+
+        buffer = from_minari(dataset["id"]) if kind == "minari" else load_npz(dataset["path"])
+        env = gym.make(env_id)
+        try:
+            check_matching_spaces(buffer, env.observation_space, env.action_space, owner=f"env {env_id}")
+        finally:
+            env.close()
+        return _first(buffer, size)
     raise ValueError(f"Unknown dataset kind {kind!r}")
 
 

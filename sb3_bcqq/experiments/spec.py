@@ -246,6 +246,49 @@ def _check_registered(source: str, env_id: str) -> None:
         raise _fail(source, "env", f"is not a registered gymnasium id ({reason}); give an id from gymnasium.registry") from err
 
 
+def _check_stored_dataset(source: str, env_id: str, datasets: dict) -> None:
+    """Refuse a ``minari`` or ``file`` dataset that is not there, whose spaces are not the env's, or that is smaller
+    than a size asked for, before any trial starts. A Minari dataset is opened, not read (its spaces and size are
+    metadata)."""
+    import gymnasium as gym
+
+    from sb3_bcqq.common.imports import require
+    from sb3_bcqq.common.spaces import spaces_match
+    from sb3_bcqq.data.adapters import load_npz
+    from sb3_bcqq.data.buffers import n_transitions
+
+    key = "datasets.id" if datasets["kind"] == "minari" else "datasets.path"
+    try:
+        if datasets["kind"] == "file":
+            buffer = load_npz(datasets["path"])
+            spaces, rows = (buffer.observation_space, buffer.action_space), n_transitions(buffer)
+        else:
+            minari = require("minari", "pip install 'sb3-bcqq[data]' (or: pip install 'minari[hdf5,create]')")
+            path = pathlib.Path(datasets["id"])
+            if path.is_dir():
+                dataset = minari.MinariDataset(path / "data" if (path / "data").is_dir() else path)
+            else:
+                dataset = minari.load_dataset(datasets["id"])
+            spaces, rows = (dataset.observation_space, dataset.action_space), int(dataset.total_steps)
+    except (ValueError, FileNotFoundError, ImportError, OSError) as err:
+        raise _fail(source, key, f"cannot be read: {str(err).strip().splitlines()[0]}") from err
+    env = gym.make(env_id)
+    try:
+        if not spaces_match(*spaces, env.observation_space, env.action_space):
+            raise _fail(
+                source,
+                key,
+                f"holds data of the spaces {spaces[0]}, {spaces[1]}, not those of env {env_id} "
+                f"({env.observation_space}, {env.action_space}); give the env the data was collected in",
+            )
+    finally:
+        env.close()
+    sizes = datasets.get("size")
+    largest = max(sizes) if isinstance(sizes, list) else sizes
+    if largest is not None and largest > rows:
+        raise _fail(source, "datasets.size", f"asks for {largest} transitions; the dataset holds {rows}")
+
+
 def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None) -> ExperimentSpec:  # noqa: C901
     """Check a spec's keys and values; raise :class:`SpecError` naming the file and the key."""
     if not isinstance(raw, dict):
@@ -302,7 +345,9 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
             path = base / path
         if not path.exists():
             raise _fail(source, "datasets.path", f"names {path}, which does not exist")
-        datasets["path"] = str(path)
+        datasets["path"] = str(path.resolve())  # the trials run in other working directories
+    if kind in ("minari", "file"):
+        _check_stored_dataset(source, raw["env"], datasets)
     agents = raw["agents"]
     if not isinstance(agents, dict) or not agents:
         raise _fail(source, "agents", "must map agent names to BCQQ settings")
