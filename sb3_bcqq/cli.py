@@ -386,10 +386,9 @@ def cmd_train(args: argparse.Namespace) -> None:
             **settings,
         )
     callbacks = _train_callbacks(args, buffer, eval_id, eval_dir, checkpoint_dir, resumed_at)
-    if args.save_freq:
-        if not args.resume:
-            checkpoint_dir.mkdir(parents=True, exist_ok=True)
-            (checkpoint_dir / RUN_RECORD).write_text(json.dumps(record, indent=1) + "\n")
+    if args.save_freq and not args.resume:
+        checkpoint_dir.mkdir(parents=True, exist_ok=True)
+        (checkpoint_dir / RUN_RECORD).write_text(json.dumps(record, indent=1) + "\n")
     start = time.perf_counter()
     model.learn(
         steps - resumed_at,
