@@ -575,7 +575,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--env", default=None, help="the env id to record with the model (default: the data's)")
     p.add_argument("--n-actions", type=int, default=None, help="number of actions, for data that does not record it")
     p.add_argument("--eval-env", default=None, help="evaluate during training in this env (default: the data's env)")
-    p.add_argument("--eval-freq", type=int, default=0, help="evaluate every this many steps (EvalCallback)")
+    p.add_argument("--eval-freq", type=int, default=0, help="evaluate every this many steps (SeededEvalCallback)")
     p.add_argument("--eval-episodes", type=int, default=10)
     p.add_argument(
         "--eval-seed", type=int, default=1000, help="every evaluation resets episode i with this seed + i (default 1000)"
