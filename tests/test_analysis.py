@@ -8,6 +8,7 @@ import reference
 import torch as th
 from torch import nn
 
+from sb3_bcqq import BCQQ
 from sb3_bcqq.analysis import (
     effective_dimension,
     fisher_information,
@@ -99,6 +100,10 @@ def test_bad_inputs_are_named():
         effective_dimension(th.eye(2).expand(2, 2, 2), 10)
     with pytest.raises(ValueError, match="n must be > 1"):
         effective_dimension(th.eye(2).expand(2, 2, 2), 1)
+    model = BCQQ("VQCPolicy", "CartPole-v1")  # the algorithm, not one of its networks
+    for call in (lambda: sample_parameters(model, 2), lambda: fisher_information(model, th.zeros(2, 4), th.zeros(2, 42))):
+        with pytest.raises(TypeError, match=r"one network .* e.g. model.q_net or model.q_net.vqc .* got BCQQ"):
+            call()
 
 
 def test_effective_dimension_equals_qiskit_machine_learning_on_the_same_circuit():

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -45,9 +46,19 @@ def output_probabilities(outputs: th.Tensor, output_map: str = "softmax", temper
     raise ValueError(f"output_map must be one of {OUTPUT_MAPS}, got {output_map!r}")
 
 
+def _network(model: Any) -> nn.Module:
+    """``model`` itself where it is a torch module; anything else is refused with what to pass instead."""
+    if not isinstance(model, nn.Module):
+        raise TypeError(
+            f"The Fisher information is taken over one network (a torch module), e.g. model.q_net or model.q_net.vqc "
+            f"of a BCQQ model, or a VQC; got {type(model).__name__}"
+        )
+    return model
+
+
 def parameter_names(model: nn.Module) -> list[str]:
     """The trainable parameters the Fisher information is taken over, in the order of the flat vector."""
-    return [name for name, p in model.named_parameters() if p.requires_grad]
+    return [name for name, p in _network(model).named_parameters() if p.requires_grad]
 
 
 def sample_parameters(model: nn.Module, n_sets: int, generator: th.Generator | None = None) -> th.Tensor:
@@ -55,6 +66,7 @@ def sample_parameters(model: nn.Module, n_sets: int, generator: th.Generator | N
     output weights at their initial value 1, every other parameter uniform in ``[-1, 1]`` (Abbas et al.)."""
     if n_sets < 1:
         raise ValueError(f"n_sets must be >= 1, got {n_sets}")
+    model = _network(model)
     columns = []
     params = dict(model.named_parameters())
     vqcs = [m for m in model.modules() if isinstance(m, VQC)]
@@ -106,6 +118,7 @@ def fisher_information(
     :param temperature: softmax temperature
     :param chunk_size: parameter sets per vectorised chunk (bounds the memory)
     """
+    model = _network(model)
     x = th.as_tensor(inputs, dtype=parameter_sets.dtype, device=parameter_sets.device)
     d = sum(p.numel() for n, p in model.named_parameters() if n in set(parameter_names(model)))
     if parameter_sets.dim() != 2 or parameter_sets.shape[1] != d:
