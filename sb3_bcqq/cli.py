@@ -339,6 +339,9 @@ def cmd_train(args: argparse.Namespace) -> None:
     from sb3_bcqq.data import npz_env_id
     from sb3_bcqq.data.buffers import buffer_fingerprint, env_id_of
 
+    for option, least in (("eval_freq", 0), ("save_freq", 0), ("log_interval", 0), ("eval_episodes", 1), ("eval_seed", 0)):
+        if getattr(args, option) < least:
+            raise CliError(f"--{option.replace('_', '-')} must be >= {least}, got {getattr(args, option)}")
     evaluating = bool(args.eval_freq or args.stop_at is not None or args.eval_env)
     out, eval_dir, checkpoint_dir = _train_outputs(args, evaluating)
     buffer = load_data(args.data, args.n_actions)
