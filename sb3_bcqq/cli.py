@@ -428,6 +428,8 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         )
     if args.episodes < 1:
         raise CliError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.seed < 0:
+        raise CliError(f"--seed must be >= 0 (episode i is reset with seed + i), got {args.seed}")
     returns = evaluate_seeded(model, env_id, args.episodes, args.seed)
     print(
         f"{env_id}, {args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1}): mean "
@@ -461,6 +463,8 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
     if args.data_seed < 0:
         raise CliError(f"--data-seed must be >= 0, got {args.data_seed}")
+    if args.steps < 1:
+        raise CliError(f"--steps must be >= 1, got {args.steps}")
     out = model_file(args.out, args.overwrite)
     d = replace(DEMO, data_seed=args.data_seed)
     print(f"1/3 collecting {d.n} transitions of the CartPole expert (epsilon {d.epsilon}, data seed {d.data_seed})")

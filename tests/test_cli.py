@@ -176,6 +176,7 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
         (["collect", "--n", "0"], "--n must be >= 1"),
         (["collect", "--n", "5", "--seed", "-1"], "seed must be a non-negative integer"),
         (["demo", "--data-seed", "-1"], "--data-seed must be >= 0, got -1"),
+        (["demo", "--steps", "0"], "--steps must be >= 1, got 0"),
         (["collect", "--policy", "missing.zip"], "no file 'missing.zip'"),
         (["evaluate", "--model", tmp_path / "none.zip"], "no model at"),
         (["train", "--data", tmp_path / "d.npz", "--steps", "x"], "invalid int value: 'x'"),
@@ -264,8 +265,11 @@ def test_out_without_suffix_reports_the_file_written_and_evaluate_refuses_anothe
         "train", "--data", tmp_path / "a.npz", "--steps", "3", "--policy", "MlpPolicy", "--out", tmp_path / "noext"
     )
     assert f"saved the model to {tmp_path / 'noext.zip'}" in out and (tmp_path / "noext.zip").exists()
-    _, err = run_cli("evaluate", "--model", tmp_path / "noext.zip", "--env", "CartPole-v1", ok=False)
-    assert "was trained on data of Acrobot-v1, not CartPole-v1" in err and err.count("\n") == 1
+    model = tmp_path / "noext.zip"
+    cases = [["evaluate", "--model", model, "--env", "CartPole-v1"], ["evaluate", "--model", model, "--seed", "-1"]]
+    (code, err), (seed_code, seed_err) = run_cli_cases(cases)
+    assert code == 2 and "was trained on data of Acrobot-v1, not CartPole-v1" in err and err.count("\n") == 1
+    assert seed_code == 2 and "--seed must be >= 0 (episode i is reset with seed + i), got -1" in seed_err
 
 
 def test_the_demo_runs_end_to_end(tmp_path, capsys):
