@@ -182,6 +182,13 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(env="CartPol-v1"), "'env' is not a registered gymnasium id .*Did you mean: `CartPole`"),
         (dict(env="no_such_module:Env-v0"), "'env' is not a registered gymnasium id .*No module named 'no_such_module'"),
         (dict(agents=dict(a=dict(policy="MlpPolicy", gamma="0.9"))), "'agents.a.gamma' must be a number, got the string"),
+        (dict(name="runs/tiny"), r"'name' must be letters, digits, '-', '_' and '.' \(it names folders\)"),
+        (dict(agents={"my agent": dict(policy="MlpPolicy")}), r"'agents.my agent' must be named with letters"),
+        (dict(agents={"a__b": dict(policy="MlpPolicy")}), r"no '__': it names trials"),
+        (dict(agents=dict(a=dict(policy="MlpPolicy", policy_kwargs=[4]))), "'agents.a.policy_kwargs' must be a mapping"),
+        (dict(evaluation=dict(seed=-1)), r"'evaluation.seed' must be an integer >= 0 \(a reset seed\), got -1"),
+        (dict(early_stopping=dict(rule="paper", threshold="high")), "'early_stopping.threshold' must be a number"),
+        (dict(summary=dict(bootstrap=0)), "'summary.bootstrap' must be a positive integer, got 0"),
         (dict(search=dict(grid=dict(threshold=[0.3, "0.1"]))), "'search.grid.threshold' must be a number, got the string"),
     ]
     for changes, message in cases:

@@ -41,6 +41,7 @@ from __future__ import annotations
 import itertools
 import json
 import pathlib
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -49,6 +50,7 @@ import yaml
 from sb3_bcqq.common.yaml_files import load_yaml
 
 DATASET_KINDS = ("random", "noisy_expert", "minari", "file")
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # a spec's and its agents' names become folder names
 EARLY_STOPPING_RULES = ("paper", "authors")
 TOP_KEYS = {
     "name",
@@ -204,6 +206,12 @@ def _int_list(source: str, key: str, value: Any, minimum: int = 0) -> list[int]:
     return values
 
 
+def _number(source: str, key: str, value: Any) -> float:
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        raise _fail(source, key, f"must be a number, got {value!r}")
+    return float(value)
+
+
 def _positive_int(source: str, key: str, value: Any) -> int:
     if not isinstance(value, int) or isinstance(value, bool) or value < 1:
         raise _fail(source, key, f"must be a positive integer, got {value!r}")
@@ -299,8 +307,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     for key in ("name", "env", "datasets", "agents", "seeds", "steps"):
         if key not in raw:
             raise _fail(source, key, "is required")
-    if not isinstance(raw["name"], str) or not raw["name"]:
-        raise _fail(source, "name", f"must be a non-empty string, got {raw['name']!r}")
+    if not isinstance(raw["name"], str) or not _SAFE_NAME.match(raw["name"]):
+        raise _fail(source, "name", f"must be letters, digits, '-', '_' and '.' (it names folders), got {raw['name']!r}")
     if not isinstance(raw["env"], str):
         raise _fail(source, "env", f"must be a gymnasium id, got {raw['env']!r}")
     _check_registered(source, raw["env"])
@@ -364,8 +372,14 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
             raise _fail(source, key, f"must be a number, got the string {value!r}")
 
     for name, settings in agents.items():
+        if not isinstance(name, str) or not _SAFE_NAME.match(name) or "__" in name:
+            raise _fail(
+                source, f"agents.{name}", "must be named with letters, digits, '-', '_' and '.' (no '__': it names trials)"
+            )
         if not isinstance(settings, dict) or "policy" not in settings:
             raise _fail(source, f"agents.{name}", "must be a mapping with a 'policy' (MlpPolicy or VQCPolicy)")
+        if not isinstance(settings.get("policy_kwargs", {}), dict):
+            raise _fail(source, f"agents.{name}.policy_kwargs", f"must be a mapping, got {settings['policy_kwargs']!r}")
         if settings["policy"] not in ("MlpPolicy", "VQCPolicy"):
             raise _fail(source, f"agents.{name}.policy", f"must be MlpPolicy or VQCPolicy, got {settings['policy']!r}")
         for key in settings:
@@ -390,8 +404,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     evaluation.update(given)
     for key in ("every", "episodes"):
         _positive_int(source, f"evaluation.{key}", evaluation[key])
-    if not isinstance(evaluation["seed"], int):
-        raise _fail(source, "evaluation.seed", f"must be an integer, got {evaluation['seed']!r}")
+    if not isinstance(evaluation["seed"], int) or isinstance(evaluation["seed"], bool) or evaluation["seed"] < 0:
+        raise _fail(source, "evaluation.seed", f"must be an integer >= 0 (a reset seed), got {evaluation['seed']!r}")
     early = raw.get("early_stopping")
     if early is not None:
         if not isinstance(early, dict) or early.get("rule") not in EARLY_STOPPING_RULES:
@@ -400,6 +414,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         if set(early) - {"rule", "threshold", "every"}:
             raise _fail(source, "early_stopping", "takes the keys rule, threshold, every")
         _positive_int(source, "early_stopping.every", early["every"])
+        _number(source, "early_stopping.threshold", early["threshold"])
     search = raw.get("search")
     if search is not None:
         if not isinstance(search, dict) or not isinstance(search.get("grid"), dict) or not search["grid"]:
@@ -419,6 +434,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     if not isinstance(given, dict) or set(given) - set(summary):
         raise _fail(source, "summary", f"takes the keys {sorted(summary)}")
     summary.update(given)
+    _number(source, "summary.threshold", summary["threshold"])
+    _positive_int(source, "summary.bootstrap", summary["bootstrap"])
     every = _positive_int(source, "checkpoint_every", raw.get("checkpoint_every", 1))
     spec = ExperimentSpec(
         name=raw["name"],
