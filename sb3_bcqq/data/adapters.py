@@ -282,6 +282,16 @@ def _episode_arrays(
     )
 
 
+def open_minari(dataset: str | pathlib.Path, download: bool = False) -> Any:
+    """The ``minari.MinariDataset`` of a dataset id in the local Minari store or of a dataset folder (the one holding
+    ``data/``), opened: its spaces and sizes are read, its episodes not yet."""
+    minari = require("minari", _MINARI_EXTRA)
+    path = pathlib.Path(dataset)
+    if path.is_dir():
+        return minari.MinariDataset(path / "data" if (path / "data").is_dir() else path)
+    return minari.load_dataset(str(dataset), download=download)
+
+
 def from_minari(dataset: Any, device: str = "cpu", download: bool = False) -> ReplayBuffer:
     """A Minari dataset -> SB3 ``ReplayBuffer`` (every transition of every episode, in order).
 
@@ -290,13 +300,8 @@ def from_minari(dataset: Any, device: str = "cpu", download: bool = False) -> Re
     :param device: device of the buffer
     :param download: for an id not in the local store, download it from the Farama server first
     """
-    minari = require("minari", _MINARI_EXTRA)
     if isinstance(dataset, (str, pathlib.Path)):
-        path = pathlib.Path(dataset)
-        if path.is_dir():
-            dataset = minari.MinariDataset(path / "data" if (path / "data").is_dir() else path)
-        else:
-            dataset = minari.load_dataset(str(dataset), download=download)
+        dataset = open_minari(dataset, download=download)
     check_spaces(dataset.observation_space, dataset.action_space)
     parts = [
         _episode_arrays(

@@ -260,9 +260,8 @@ def _check_stored_dataset(source: str, env_id: str, datasets: dict) -> None:
     metadata)."""
     import gymnasium as gym
 
-    from sb3_bcqq.common.imports import require
     from sb3_bcqq.common.spaces import spaces_match
-    from sb3_bcqq.data.adapters import load_npz
+    from sb3_bcqq.data.adapters import load_npz, open_minari
     from sb3_bcqq.data.buffers import n_transitions
 
     key = "datasets.id" if datasets["kind"] == "minari" else "datasets.path"
@@ -271,12 +270,7 @@ def _check_stored_dataset(source: str, env_id: str, datasets: dict) -> None:
             buffer = load_npz(datasets["path"])
             spaces, rows = (buffer.observation_space, buffer.action_space), n_transitions(buffer)
         else:
-            minari = require("minari", "pip install 'sb3-bcqq[data]' (or: pip install 'minari[hdf5,create]')")
-            path = pathlib.Path(datasets["id"])
-            if path.is_dir():
-                dataset = minari.MinariDataset(path / "data" if (path / "data").is_dir() else path)
-            else:
-                dataset = minari.load_dataset(datasets["id"])
+            dataset = open_minari(datasets["id"])
             spaces, rows = (dataset.observation_space, dataset.action_space), int(dataset.total_steps)
     except (ValueError, FileNotFoundError, ImportError, OSError) as err:
         raise _fail(source, key, f"cannot be read: {str(err).strip().splitlines()[0]}") from err
