@@ -12,14 +12,16 @@
     steps: 60000
     evaluation: {every: 1000, episodes: 10, seed: 1000}
 
-Keys (``*`` required):
+Numbers are read as YAML 1.2 and JSON read them (``1e-3`` is a float; PyYAML alone makes it a string). Keys (``*``
+required):
 
-* ``name`` *: the experiment's name; ``env`` *: the gymnasium id the agents are evaluated in;
+* ``name`` *: the experiment's name (letters, digits, ``-``, ``_``, ``.``: it names folders, as the agents' names do);
+  ``env`` *: the gymnasium id the agents are evaluated in;
 * ``datasets`` *: ``kind`` (``random``, ``noisy_expert``, ``minari``, ``file``), ``size`` (one or a list of
   transition counts; for ``minari`` and ``file`` the first ``size`` transitions, default all), ``seeds`` (dataset
   seeds: the collection seed of ``random`` and ``noisy_expert``; a list, or a mapping size -> list for a different
   number of datasets per size), ``epsilon`` (``noisy_expert``), ``id`` (a Minari id or dataset folder), ``path`` (a
-  ``.npz`` file, relative to the spec);
+  ``.npz`` file, relative to the spec); a ``minari`` or ``file`` dataset must be of the env's spaces;
 * ``agents`` *: name -> the keyword arguments of :class:`~sb3_bcqq.bcqq.bcqq.BCQQ` (``policy`` *, ``learning_rate``,
   ``policy_kwargs``, ...), plus optionally ``dataset_seeds`` (a subset of the datasets' seeds for this agent) and
   ``steps`` (its own budget);
