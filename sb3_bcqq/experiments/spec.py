@@ -15,8 +15,8 @@
 Numbers are read as YAML 1.2 and JSON read them (``1e-3`` is a float; PyYAML alone makes it a string). Keys (``*``
 required):
 
-* ``name`` *: the experiment's name (letters, digits, ``-``, ``_``, ``.``: it names folders, as the agents' names do);
-  ``env`` *: the gymnasium id the agents are evaluated in;
+* ``name`` *: the experiment's name (without ``/``: it names a folder, as the agents' names do); ``env`` *: the
+  gymnasium id the agents are evaluated in;
 * ``datasets`` *: ``kind`` (``random``, ``noisy_expert``, ``minari``, ``file``), ``size`` (one or a list of
   transition counts; for ``minari`` and ``file`` the first ``size`` transitions, default all), ``seeds`` (dataset
   seeds: the collection seed of ``random`` and ``noisy_expert``; a list, or a mapping size -> list for a different
@@ -52,7 +52,7 @@ import yaml
 from sb3_bcqq.common.yaml_files import load_yaml
 
 DATASET_KINDS = ("random", "noisy_expert", "minari", "file")
-_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # a spec's and its agents' names become folder names
+_FOLDER_NAME = re.compile(r"^(?!\.{1,2}$)[^/\\\0]+$")  # a spec's and its agents' names become folder names
 EARLY_STOPPING_RULES = ("paper", "authors")
 TOP_KEYS = {
     "name",
@@ -303,8 +303,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     for key in ("name", "env", "datasets", "agents", "seeds", "steps"):
         if key not in raw:
             raise _fail(source, key, "is required")
-    if not isinstance(raw["name"], str) or not _SAFE_NAME.match(raw["name"]):
-        raise _fail(source, "name", f"must be letters, digits, '-', '_' and '.' (it names folders), got {raw['name']!r}")
+    if not isinstance(raw["name"], str) or not _FOLDER_NAME.match(raw["name"]):
+        raise _fail(source, "name", f"must be a name without '/' (it names a folder), got {raw['name']!r}")
     if not isinstance(raw["env"], str):
         raise _fail(source, "env", f"must be a gymnasium id, got {raw['env']!r}")
     _check_registered(source, raw["env"])
@@ -368,10 +368,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
             raise _fail(source, key, f"must be a number, got the string {value!r}")
 
     for name, settings in agents.items():
-        if not isinstance(name, str) or not _SAFE_NAME.match(name) or "__" in name:
-            raise _fail(
-                source, f"agents.{name}", "must be named with letters, digits, '-', '_' and '.' (no '__': it names trials)"
-            )
+        if not isinstance(name, str) or not _FOLDER_NAME.match(name):
+            raise _fail(source, f"agents.{name}", "must be named without '/' (its name is part of its trials' folders)")
         if not isinstance(settings, dict) or "policy" not in settings:
             raise _fail(source, f"agents.{name}", "must be a mapping with a 'policy' (MlpPolicy or VQCPolicy)")
         if not isinstance(settings.get("policy_kwargs", {}), dict):
