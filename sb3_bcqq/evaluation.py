@@ -153,6 +153,11 @@ class SeededEvalCallback(EvalCallback):
 
     def __init__(self, eval_env: str | gym.Env, seed: int = 0, **kwargs: Any) -> None:
         env = gym.make(eval_env) if isinstance(eval_env, str) else eval_env
+        if not isinstance(env, gym.Env):
+            raise TypeError(
+                f"eval_env must be one gymnasium env or its id (its episodes are seeded one after another), got "
+                f"{type(env).__name__}; for a VecEnv use SB3's EvalCallback"
+            )
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_bcqq import BCQQ, SeededEvalCallback, evaluate_seeded, noisy_expert_transitions
 
@@ -24,6 +25,8 @@ def test_every_evaluation_resets_the_same_seeded_episodes(tmp_path):
     np.testing.assert_array_equal(runs[0], runs[1])
     with pytest.raises(ValueError, match="seed must be a non-negative integer, got -1"):
         SeededEvalCallback("CartPole-v1", seed=-1)
+    with pytest.raises(TypeError, match=r"eval_env must be one gymnasium env or its id .* got DummyVecEnv"):
+        SeededEvalCallback(make_vec_env("CartPole-v1", n_envs=2))
 
 
 def test_a_continued_run_keeps_the_earlier_evaluations_and_the_schedule(tmp_path):
