@@ -393,13 +393,20 @@ def cmd_train(args: argparse.Namespace) -> None:
         checkpoint_dir.mkdir(parents=True, exist_ok=True)
         (checkpoint_dir / RUN_RECORD).write_text(json.dumps(record, indent=1) + "\n")
     start = time.perf_counter()
-    model.learn(
-        steps - resumed_at,
-        callback=callbacks or None,
-        progress_bar=args.progress,
-        log_interval=args.log_interval,
-        reset_num_timesteps=not args.resume,
-    )
+    try:
+        model.learn(
+            steps - resumed_at,
+            callback=callbacks or None,
+            progress_bar=args.progress,
+            log_interval=args.log_interval,
+            reset_num_timesteps=not args.resume,
+        )
+    except KeyboardInterrupt:
+        state = _latest_state(out, checkpoint_dir, None) if args.save_freq or args.resume else None
+        where = "no checkpoint yet (--save-freq N saves them)" if state is None else f"the newest checkpoint {state[0]}"
+        hint = "; the same command with --resume continues from it" if state is not None else ""
+        print(f"\n{PROG} train: interrupted at step {model.num_timesteps}, {where}{hint}", file=sys.stderr)
+        raise SystemExit(130) from None
     model.save(out)
     if (checkpoint_dir / RUN_RECORD).exists():  # the model's step; ended by --stop-at, a --resume does not train on
         ended = dict(record, final=model.num_timesteps)

@@ -259,6 +259,32 @@ def test_train_resume_continues_exactly_and_evaluations_are_seeded(tmp_path, cap
     assert "stopped at 20 steps on its --stop-at: nothing to train" in capsys.readouterr().out
 
 
+def test_an_interrupted_train_names_its_newest_checkpoint_and_resumes(tmp_path, capsys, monkeypatch):
+    data = tmp_path / "d.npz"
+    main(["collect", "--n", "100", "--out", str(data)])
+    command = ["train", "--data", str(data), "--policy", "MlpPolicy", "--save-freq", "10", "--out", str(tmp_path / "m")]
+    original, calls = BCQQ.train_on_batch, []
+
+    def interrupted(self, batch):  # Ctrl-C during the 35th gradient step
+        calls.append(1)
+        if len(calls) == 35:
+            raise KeyboardInterrupt
+        return original(self, batch)
+
+    monkeypatch.setattr(BCQQ, "train_on_batch", interrupted)
+    with pytest.raises(SystemExit) as exit_info:
+        main([*command, "--steps", "60"])
+    checkpoint = tmp_path / "m_checkpoints" / "bcqq_30_steps.zip"
+    assert exit_info.value.code == 130 and not (tmp_path / "m.zip").exists()
+    assert capsys.readouterr().err == (
+        f"\nsb3-bcqq train: interrupted at step 34, the newest checkpoint {checkpoint}; the same command with --resume "
+        "continues from it\n"
+    )
+    main([*command, "--steps", "60", "--resume"])
+    assert "trained 30 gradient steps (from step 30)" in capsys.readouterr().out
+    assert BCQQ.load(tmp_path / "m.zip").num_timesteps == 60
+
+
 def test_out_without_suffix_reports_the_file_written_and_evaluate_refuses_another_env(tmp_path):
     run_cli("collect", "--env", "Acrobot-v1", "--n", "30", "--out", tmp_path / "a.npz")
     out, _ = run_cli(
