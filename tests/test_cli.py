@@ -10,7 +10,7 @@ import pytest
 import torch as th
 from stable_baselines3 import DQN, PPO
 
-from sb3_bcqq import BCQQ, evaluate_seeded
+from sb3_bcqq import BCQQ, cli, evaluate_seeded
 from sb3_bcqq.cli import main, parse_hyperparams
 
 
@@ -283,6 +283,14 @@ def test_an_interrupted_train_names_its_newest_checkpoint_and_resumes(tmp_path, 
     main([*command, "--steps", "60", "--resume"])
     assert "trained 30 gradient steps (from step 30)" in capsys.readouterr().out
     assert BCQQ.load(tmp_path / "m.zip").num_timesteps == 60
+
+    def stopped(args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "cmd_evaluate", stopped)  # any other command: one line
+    with pytest.raises(SystemExit) as exit_info:
+        main(["evaluate", "--model", str(tmp_path / "m.zip")])
+    assert exit_info.value.code == 130 and capsys.readouterr().err == "\nsb3-bcqq evaluate: interrupted\n"
 
 
 def test_out_without_suffix_reports_the_file_written_and_evaluate_refuses_another_env(tmp_path):
