@@ -33,27 +33,64 @@ class _Parser(argparse.ArgumentParser):
 
 
 # ------------------------------------------------------------------------------------------------ values
+def _class_named(name: str) -> Any:
+    """An activation or optimizer class by its name, with or without its module (``Tanh``, ``nn.Tanh``)."""
+    name = name.split(".")[-1]
+    return ACTIVATIONS.get(name) or OPTIMIZERS.get(name)
+
+
+def _expression(node: ast.AST) -> Any:
+    """The value of a settings expression as rl-zoo writes them (``dict(net_arch=[64, 64], activation_fn=nn.ReLU)``):
+    literals, lists, tuples, mappings, ``dict(...)`` with keywords, and activation and optimizer classes by name;
+    nothing is executed."""
+    if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "dict" and not node.args:
+        if any(k.arg is None for k in node.keywords):
+            raise ValueError("dict(**...) is not read")
+        return {k.arg: _expression(k.value) for k in node.keywords}
+    if isinstance(node, (ast.List, ast.Tuple)):
+        values = [_expression(e) for e in node.elts]
+        return values if isinstance(node, ast.List) else tuple(values)
+    if isinstance(node, ast.Dict):
+        return {_expression(k): _expression(v) for k, v in zip(node.keys, node.values, strict=True) if k is not None}
+    if isinstance(node, (ast.Name, ast.Attribute)):
+        cls = _class_named(ast.unparse(node))
+        if cls is None:
+            raise ValueError(f"{ast.unparse(node)} is not an activation or optimizer class known here")
+        return cls
+    return ast.literal_eval(node)
+
+
 def parse_value(text: str) -> Any:
-    """A hyperparameter value: a Python literal (``0.95``, ``[64, 64]``, ``{'net_arch': [8]}``, ``True``), the name of
-    an activation (``Tanh``) or optimizer (``SGD``) class, or else the text itself (``huber``)."""
-    name = text.split(".")[-1]
-    if name in ACTIVATIONS:
-        return ACTIVATIONS[name]
-    if name in OPTIMIZERS:
-        return OPTIMIZERS[name]
+    """A hyperparameter value: a Python literal (``0.95``, ``[64, 64]``, ``{'net_arch': [8]}``, ``True``), rl-zoo's
+    ``dict(...)`` form (:func:`_expression`), the name of an activation (``Tanh``) or optimizer (``SGD``) class, or
+    else the text itself (``huber``)."""
+    cls = _class_named(text)
+    if cls is not None:
+        return cls
     try:
-        return ast.literal_eval(text)
-    except (ValueError, SyntaxError):
+        return _expression(ast.parse(text.strip(), mode="eval").body)
+    except (ValueError, SyntaxError, TypeError):
         return text
 
 
 def _named_classes(value: Any) -> Any:
-    """Activation and optimizer names (from YAML) as classes, inside nested settings."""
+    """Activation and optimizer names (from YAML) as classes, inside nested settings; a ``policy_kwargs`` written as
+    rl-zoo writes it, as a string (``"dict(net_arch=[64, 64])"``), read as its mapping."""
     if isinstance(value, dict):
-        return {
-            k: (parse_value(v) if k in ("activation_fn", "optimizer_class") and isinstance(v, str) else _named_classes(v))
-            for k, v in value.items()
-        }
+        out = {}
+        for k, v in value.items():
+            if k == "policy_kwargs" and isinstance(v, str):
+                try:
+                    v = _expression(ast.parse(v.strip(), mode="eval").body)
+                    if not isinstance(v, dict):
+                        raise ValueError("not a mapping")
+                except (ValueError, SyntaxError, TypeError) as err:
+                    raise CliError(
+                        f"policy_kwargs {value[k]!r} cannot be read ({err}): write a YAML mapping, or dict(...) of "
+                        f"literals and activation ({', '.join(ACTIVATIONS)}) or optimizer ({', '.join(OPTIMIZERS)}) classes"
+                    ) from err
+            out[k] = parse_value(v) if k in ("activation_fn", "optimizer_class") and isinstance(v, str) else _named_classes(v)
+        return out
     return value
 
 

@@ -112,7 +112,7 @@ def test_the_cli_defaults_are_the_apis(tmp_path):
 def test_train_options_eval_stop_checkpoints_tensorboard_and_conf_file(tmp_path, capsys):
     main(["collect", "--n", "200", "--policy", "expert", "--epsilon", "0.1", "--out", str(tmp_path / "d.npz")])
     (tmp_path / "conf.yml").write_text(
-        "CartPole-v1:\n  learning_rate: 1e-3\n  policy_kwargs: {net_arch: [8], activation_fn: Tanh}\n"
+        'CartPole-v1:\n  learning_rate: 1e-3\n  policy_kwargs: "dict(net_arch=[8], activation_fn=nn.Tanh)"\n'  # rl-zoo's form
     )
     main(
         [
@@ -163,6 +163,14 @@ def test_hyperparameter_values_are_python_literals_or_names():
     )
     assert parsed["gamma"] == 0.95 and parsed["loss"] == "huber" and parsed["fast_paths"] is False
     assert parsed["policy_kwargs"]["net_arch"] == [64, 64] and parsed["policy_kwargs"]["activation_fn"].__name__ == "Tanh"
+    # rl-zoo's own form, as its --hyperparams and its hyperparameter files write policy_kwargs: read, never executed
+    zoo = "dict(net_arch=[32], activation_fn=nn.ELU, optimizer_class=th.optim.SGD, optimizer_kwargs=dict(momentum=0.9))"
+    assert parse_hyperparams([f"policy_kwargs:{zoo}"])["policy_kwargs"] == dict(
+        net_arch=[32], activation_fn=th.nn.ELU, optimizer_class=th.optim.SGD, optimizer_kwargs=dict(momentum=0.9)
+    )
+    assert parse_hyperparams(['loss:__import__("os")']) == {"loss": '__import__("os")'}  # text, as any other string
+    with pytest.raises(cli.CliError, match=r"cannot be read \(nn.Mish is not an activation or optimizer class known"):
+        parse_hyperparams(["policy_kwargs:dict(activation_fn=nn.Mish)"])
 
 
 def test_bad_values_give_one_line_and_no_traceback(tmp_path):
