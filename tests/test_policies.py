@@ -1,10 +1,12 @@
 """The policies: acting, the VQC's angles, parameter counts, how evaluation runs its networks."""
 
+import warnings
+
 import numpy as np
 import pytest
 import torch as th
 
-from sb3_bcqq import BCQQ, collect_transitions
+from sb3_bcqq import BCQQ, collect_transitions, noisy_expert_transitions
 from sb3_bcqq.bcqq.losses import allowed_actions
 
 
@@ -78,3 +80,15 @@ def test_joint_evaluation_runs_where_it_applies(cartpole_buffer):
         other = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=kwargs)
         other.policy.prepare(cartpole_buffer.observations[:, 0])
         assert not other.policy.joint_evaluation, kwargs
+
+
+def test_options_for_networks_the_policy_does_not_have_warn():
+    buffer = noisy_expert_transitions(50, epsilon=0.1, seed=0)
+    with pytest.warns(UserWarning, match=r"net_arch shapes networks this policy does not have \(Q-network 'vqc', gen"):
+        BCQQ("VQCPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=[32]))
+    with pytest.warns(UserWarning, match=r"vqc_kwargs, input_map shape networks .* \(Q-network 'mlp', generator 'mlp'\)"):
+        BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(vqc_kwargs=dict(n_qubits=2), input_map="linear"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a mixed policy uses both
+        mixed = BCQQ("VQCPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=[8], generator_network="mlp"))
+    assert [m.out_features for m in mixed.policy.generator.modules() if isinstance(m, th.nn.Linear)] == [8, 2]

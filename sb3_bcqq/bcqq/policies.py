@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
 import numpy as np
@@ -103,6 +104,24 @@ class BCQQPolicy(BasePolicy):
             if kind not in NETWORK_KINDS:
                 raise ValueError(f"Unknown network kind {kind!r}; use one of {NETWORK_KINDS}")
         self.q_network, self.generator_network = q_network, generator_network
+        kinds = {q_network, generator_network}
+        unused = [
+            name
+            for name, given, kind in (
+                ("net_arch", net_arch is not None, "mlp"),
+                ("activation_fn", activation_fn is not nn.ReLU, "mlp"),
+                ("vqc_kwargs", bool(vqc_kwargs), "vqc"),
+                ("input_map", input_map is not None, "vqc"),
+            )
+            if given and kind not in kinds
+        ]
+        if unused:
+            warnings.warn(
+                f"{', '.join(unused)} shape{'s' if len(unused) == 1 else ''} networks this policy does not have (Q-network "
+                f"{q_network!r}, generator {generator_network!r}) and {'is' if len(unused) == 1 else 'are'} ignored; "
+                "mixed policies take q_network= / generator_network=",
+                stacklevel=2,
+            )
         self.net_arch = [256, 256] if net_arch is None else list(net_arch)
         self.activation_fn = activation_fn
         self.angle_scaling = angle_scaling
