@@ -149,6 +149,7 @@ def test_bad_settings_are_refused_with_their_name(cartpole_buffer):
         (dict(target_action_state="previous"), "target_action_state"),
         (dict(seed=-1), r"seed must be an integer in \[0, 2\*\*32\) or None, got -1"),
         (dict(seed=1.5), "seed must be an integer"),
+        (dict(policy_kwargs=dict(threshold=0.5)), r"threshold is an argument of BCQQ: BCQQ\(..., threshold=0.5\), not"),
     ]
     for kwargs, message in cases:
         with pytest.raises(ValueError, match=message):

@@ -161,6 +161,11 @@ class BCQQ(OffPolicyAlgorithm):
             learning_rate, batch_size, gamma, threshold, tau, target_update_interval, loss, target_action_state, seed
         )
         check_replay_buffer(replay_buffer)
+        if policy_kwargs and "threshold" in policy_kwargs:  # the policy's threshold is set from the algorithm's
+            raise ValueError(
+                f"threshold is an argument of BCQQ: BCQQ(..., threshold={policy_kwargs['threshold']!r}), not "
+                "policy_kwargs (the policy takes it from there)"
+            )
         if isinstance(env, str):
             env = gym.make(env)
         if env is not None:
