@@ -189,6 +189,8 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(evaluation=dict(seed=-1)), r"'evaluation.seed' must be an integer >= 0 \(a reset seed\), got -1"),
         (dict(early_stopping=dict(rule="paper", threshold="high")), "'early_stopping.threshold' must be a number"),
         (dict(summary=dict(bootstrap=0)), "'summary.bootstrap' must be a positive integer, got 0"),
+        (dict(agents=dict(a=dict(policy="MlpPolicy", threshold=1.5))), r"'agents.a' threshold must lie in \[0, 1\], got 1.5"),
+        (dict(search=dict(grid=dict(tau=[0.5, 0.0]))), r"'agents.mlp \(search point tau=0.0\)' tau must lie in \(0, 1\]"),
         (dict(search=dict(grid=dict(threshold=[0.3, "0.1"]))), "'search.grid.threshold' must be a number, got the string"),
     ]
     for changes, message in cases:

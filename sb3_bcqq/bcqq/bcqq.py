@@ -223,6 +223,27 @@ class BCQQ(OffPolicyAlgorithm):
         if _init_setup_model and replay_buffer is not None and replay_buffer.size() > 0:
             self.policy.prepare(validate_buffer(replay_buffer, self.observation_space, self.action_space)["obs"])
 
+    @classmethod
+    def check_arguments(cls, **kwargs: Any) -> None:
+        """Refuse keyword arguments of ``BCQQ(...)`` outside their range, naming them, without building anything
+        (what the constructor checks first; arguments left out take their defaults). E.g. an experiment spec's agents
+        are checked so before any trial starts."""
+        import inspect
+
+        defaults = {k: p.default for k, p in inspect.signature(cls.__init__).parameters.items()}
+        values = {**defaults, **kwargs}
+        cls._check_settings(
+            values["learning_rate"],
+            values["batch_size"],
+            values["gamma"],
+            values["threshold"],
+            values["tau"],
+            values["target_update_interval"],
+            values["loss"],
+            values["target_action_state"],
+            values["seed"],
+        )
+
     @staticmethod
     def _check_settings(
         learning_rate: Any,

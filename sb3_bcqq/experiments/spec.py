@@ -447,7 +447,16 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         source=source,
         raw=json.loads(json.dumps(raw)),
     )
-    spec.trials()  # names unique
+    checked = set()
+    for trial in spec.trials():  # names unique; every configuration's BCQQ arguments in their ranges
+        if (trial.agent, trial.config) not in checked:
+            checked.add((trial.agent, trial.config))
+            arguments = {k: v for k, v in trial.kwargs.items() if k not in ("policy", "policy_kwargs")}
+            try:
+                BCQQ.check_arguments(**arguments)
+            except (ValueError, TypeError) as err:
+                where = f"agents.{trial.agent}" + ("" if trial.config == "default" else f" (search point {trial.config})")
+                raise _fail(source, where, str(err)) from err
     return spec
 
 
