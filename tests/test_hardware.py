@@ -94,6 +94,8 @@ def test_backend_estimator_on_aer_matches_exact_within_shot_noise_and_zne_helps_
     )
     with pytest.raises(ValueError, match="odd integer"):
         BackendEstimator(noisy_sim, zne_scales=(1, 2))
+    with pytest.raises(TypeError, match=r"backend must be a Qiskit backend with run\(\), .* got 'ibm_brisbane'"):
+        BackendEstimator("ibm_brisbane")  # a name, not the backend
 
 
 def test_fake_device_without_the_runtime_extra_is_named(monkeypatch):

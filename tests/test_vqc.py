@@ -41,6 +41,10 @@ def test_estimator_settings_are_refused_when_they_cannot_mean_what_they_say():
             vqc.set_estimator(**settings)
     vqc.set_estimator(shots=th.tensor(64).item(), noise=noise, zne_scales=(3, 1))
     assert vqc.shots == 64 and vqc.zne_scales == (3.0, 1.0)
+    with pytest.raises(ValueError, match="spsa_epsilon must be > 0"):
+        VQC(gradient_method="spsa", spsa_epsilon=0)
+    with pytest.raises(ValueError, match="spsa_directions must be a positive integer, got 0"):
+        VQC(gradient_method="spsa", spsa_directions=0)
 
 
 @pytest.mark.parametrize("n_qubits", [3, 7])

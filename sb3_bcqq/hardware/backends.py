@@ -146,6 +146,11 @@ class BackendEstimator:
         optimization_level: int = 1,
         seed: int | None = 0,
     ):
+        if not callable(getattr(backend, "run", None)):
+            raise TypeError(
+                f"backend must be a Qiskit backend with run(), e.g. noisy_simulator('FakeMumbaiV2') or "
+                f"QiskitRuntimeService().backend(name), got {backend!r}"
+            )
         if shots < 1:
             raise ValueError(f"shots must be a positive integer, got {shots}")
         if zne_scales is not None and any(int(c) != c or c < 1 or int(c) % 2 == 0 for c in zne_scales):

@@ -84,6 +84,10 @@ class VQC(nn.Module):
         self.n_inputs = self.circuit.n_features
         self.encoding, self.entanglement, self.output_scaling = encoding, entanglement, output_scaling
         self.gradient_method = gradient_method
+        if not spsa_epsilon > 0:
+            raise ValueError(f"spsa_epsilon must be > 0 (the perturbation size), got {spsa_epsilon}")
+        if isinstance(spsa_directions, bool) or int(spsa_directions) != spsa_directions or spsa_directions < 1:
+            raise ValueError(f"spsa_directions must be a positive integer, got {spsa_directions!r}")
         self.spsa_epsilon, self.spsa_directions = float(spsa_epsilon), int(spsa_directions)
         self.generator = generator
         self.weights = nn.Parameter(th.rand(n_layers, n_qubits, 2) * math.pi)
