@@ -192,6 +192,7 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
         (["experiment", "run", "noisy-expert", "--out", tmp_path / "x", "--agents", "vqc,dqn"], "has no agent dqn"),
         (["collect", "--env", "CartPole-v9", "--n", "5"], "Environment version `v9` for environment `CartPole`"),
         (["train", "--data", tmp_path / "d.npz", "--eval-env", "cartpole-v1"], "Did you mean: `CartPole`?"),
+        (["train", "--data", tmp_path / "d.npz", "--env", "Acrobot-v1"], "do not match the --env Acrobot-v1's"),
         (["train", "--data", tmp_path / "d.npz", "--eval-freq", "-5"], "--eval-freq must be >= 0, got -5"),
         (["train", "--data", tmp_path / "d.npz", "--save-freq", "-5"], "--save-freq must be >= 0, got -5"),
         (["train", "--data", tmp_path / "d.npz", "--eval-episodes", "0"], "--eval-episodes must be >= 1, got 0"),
