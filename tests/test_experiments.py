@@ -202,6 +202,12 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
     missing.write_text(yaml.safe_dump({k: v for k, v in SPEC.items() if k != "env"}))
     with pytest.raises(SpecError, match="'env' is required"):
         load_spec(missing)
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "summary.md").write_text("a file of the user's")
+    with pytest.raises(ExperimentError, match="mine holds other files and no experiment; give --out an empty or new"):
+        run_experiment(write_spec(tmp_path / "spec.yml"), tmp_path / "mine")
+    assert (tmp_path / "mine" / "summary.md").read_text() == "a file of the user's"
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["summary.md"]
 
 
 def test_a_stored_dataset_is_checked_against_the_env_when_the_spec_loads(tmp_path, monkeypatch):

@@ -87,9 +87,16 @@ def _tune_trial(config: dict) -> None:
 
 
 def prepare_folder(spec: ExperimentSpec, out: pathlib.Path, resume: bool) -> None:
-    """Record the spec in ``out`` on the first run; refuse to mix runs of two different specs in one folder."""
+    """Record the spec in ``out`` on the first run; refuse to mix runs of two different specs in one folder, and to
+    write a run into a folder that holds other files (its ``summary.md``, ``evaluations.csv``, ... would replace
+    theirs)."""
     out.mkdir(parents=True, exist_ok=True)
     recorded = out / "spec.json"
+    if not recorded.exists() and any(out.iterdir()):
+        raise ExperimentError(
+            f"{out} holds other files and no experiment; give --out an empty or new folder (the run writes its "
+            "checkpoints, evaluations.csv, summary.md and plots there)"
+        )
     if recorded.exists():
         saved = json.loads(recorded.read_text())
         if not resume:
