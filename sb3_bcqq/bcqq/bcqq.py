@@ -230,19 +230,8 @@ class BCQQ(OffPolicyAlgorithm):
         are checked so before any trial starts."""
         import inspect
 
-        defaults = {k: p.default for k, p in inspect.signature(cls.__init__).parameters.items()}
-        values = {**defaults, **kwargs}
-        cls._check_settings(
-            values["learning_rate"],
-            values["batch_size"],
-            values["gamma"],
-            values["threshold"],
-            values["tau"],
-            values["target_update_interval"],
-            values["loss"],
-            values["target_action_state"],
-            values["seed"],
-        )
+        values = {**{k: p.default for k, p in inspect.signature(cls.__init__).parameters.items()}, **kwargs}
+        cls._check_settings(**{k: values[k] for k in inspect.signature(cls._check_settings).parameters})
 
     @staticmethod
     def _check_settings(
