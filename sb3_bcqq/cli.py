@@ -346,18 +346,6 @@ def _train_callbacks(
     return callbacks
 
 
-def _check_env_fits(buffer: Any, env_id: str, option: str) -> None:
-    import gymnasium as gym
-
-    from sb3_bcqq.data import check_matching_spaces
-
-    env = gym.make(env_id)
-    try:
-        check_matching_spaces(buffer, env.observation_space, env.action_space, owner=f"{option} {env_id}")
-    finally:
-        env.close()
-
-
 def _train_outputs(args: argparse.Namespace, evaluating: bool) -> tuple[pathlib.Path, pathlib.Path, pathlib.Path]:
     """The model's file, the evaluation folder and the checkpoint folder of ``train``, checked before any work: a new
     run replaces an earlier one's files only with --overwrite (and then removes them all, so that no later --resume
@@ -385,7 +373,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     import json
 
     from sb3_bcqq.bcqq.bcqq import BCQQ
-    from sb3_bcqq.data import npz_env_id
+    from sb3_bcqq.common.spaces import env_spaces
+    from sb3_bcqq.data import check_matching_spaces, npz_env_id
     from sb3_bcqq.data.buffers import buffer_fingerprint, env_id_of
 
     for option, least in (("eval_freq", 0), ("save_freq", 0), ("log_interval", 0), ("eval_episodes", 1), ("eval_seed", 0)):
@@ -395,7 +384,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     out, eval_dir, checkpoint_dir = _train_outputs(args, evaluating)
     buffer = load_data(args.data, args.n_actions)
     if args.env is not None:  # recorded with the model for evaluate: it must be an env the data fits
-        _check_env_fits(buffer, args.env, "--env")
+        check_matching_spaces(buffer, *env_spaces(args.env), owner=f"--env {args.env}")
     env_id = args.env or env_id_of(buffer)
     if env_id is None and str(args.data).endswith(".npz"):
         env_id = npz_env_id(args.data)

@@ -77,6 +77,17 @@ def spaces_match(
     )
 
 
+def env_spaces(env_id: str) -> tuple[spaces.Space, spaces.Space]:
+    """The observation and action spaces of a gymnasium id (the env is made for them and closed)."""
+    import gymnasium as gym
+
+    env = gym.make(env_id)
+    try:
+        return env.observation_space, env.action_space
+    finally:
+        env.close()
+
+
 def invalid_observation_rows(observations: np.ndarray, observation_space: spaces.Space) -> np.ndarray:
     """The rows of stored observations ``(N, *stored_shape)`` that are no state of a ``Discrete``, ``MultiDiscrete``
     or ``MultiBinary`` space (not an integer in range, or not 0/1); a ``Box`` has none (its bounds are not

@@ -10,6 +10,7 @@ from typing import Any, cast
 import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 
+from sb3_bcqq.common.spaces import env_spaces
 from sb3_bcqq.data.adapters import from_arrays, from_minari, load_npz, save_npz
 from sb3_bcqq.data.buffers import buffer_arrays, check_matching_spaces, record_env_id
 from sb3_bcqq.data.collect import collect_transitions
@@ -48,14 +49,8 @@ def build_dataset(dataset: dict, env_id: str) -> ReplayBuffer:
     if kind == "noisy_expert":
         return collect_transitions(env_id, int(size), policy=CartPoleExpert(), epsilon=float(dataset["epsilon"]), seed=seed)
     if kind in ("minari", "file"):
-        import gymnasium as gym
-
         buffer = from_minari(dataset["id"]) if kind == "minari" else load_npz(dataset["path"])
-        env = gym.make(env_id)
-        try:
-            check_matching_spaces(buffer, env.observation_space, env.action_space, owner=f"env {env_id}")
-        finally:
-            env.close()
+        check_matching_spaces(buffer, *env_spaces(env_id), owner=f"env {env_id}")
         return _first(buffer, size)
     raise ValueError(f"Unknown dataset kind {kind!r}")
 

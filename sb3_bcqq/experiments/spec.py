@@ -260,9 +260,7 @@ def _check_stored_dataset(source: str, env_id: str, datasets: dict) -> None:
     """Refuse a ``minari`` or ``file`` dataset that is not there, whose spaces are not the env's, or that is smaller
     than a size asked for, before any trial starts. A Minari dataset is opened, not read (its spaces and size are
     metadata)."""
-    import gymnasium as gym
-
-    from sb3_bcqq.common.spaces import spaces_match
+    from sb3_bcqq.common.spaces import env_spaces, spaces_match
     from sb3_bcqq.data.adapters import load_npz, open_minari
     from sb3_bcqq.data.buffers import n_transitions
 
@@ -276,17 +274,14 @@ def _check_stored_dataset(source: str, env_id: str, datasets: dict) -> None:
             spaces, rows = (dataset.observation_space, dataset.action_space), int(dataset.total_steps)
     except (ValueError, FileNotFoundError, ImportError, OSError) as err:
         raise _fail(source, key, f"cannot be read: {str(err).strip().splitlines()[0]}") from err
-    env = gym.make(env_id)
-    try:
-        if not spaces_match(*spaces, env.observation_space, env.action_space):
-            raise _fail(
-                source,
-                key,
-                f"holds data of the spaces {spaces[0]}, {spaces[1]}, not those of env {env_id} "
-                f"({env.observation_space}, {env.action_space}); give the env the data was collected in",
-            )
-    finally:
-        env.close()
+    env = env_spaces(env_id)
+    if not spaces_match(*spaces, *env):
+        raise _fail(
+            source,
+            key,
+            f"holds data of the spaces {spaces[0]}, {spaces[1]}, not those of env {env_id} ({env[0]}, {env[1]}); give "
+            "the env the data was collected in",
+        )
     sizes = datasets.get("size")
     largest = max(sizes) if isinstance(sizes, list) else sizes
     if largest is not None and largest > rows:
