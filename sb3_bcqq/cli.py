@@ -51,6 +51,8 @@ def _expression(node: ast.AST) -> Any:
         values = [_expression(e) for e in node.elts]
         return values if isinstance(node, ast.List) else tuple(values)
     if isinstance(node, ast.Dict):
+        if any(k is None for k in node.keys):
+            raise ValueError("{**...} is not read")
         return {_expression(k): _expression(v) for k, v in zip(node.keys, node.values, strict=True) if k is not None}
     if isinstance(node, (ast.Name, ast.Attribute)):
         cls = _class_named(ast.unparse(node))
@@ -58,6 +60,11 @@ def _expression(node: ast.AST) -> Any:
             raise ValueError(f"{ast.unparse(node)} is not an activation or optimizer class known here")
         return cls
     return ast.literal_eval(node)
+
+
+def _read_expression(text: str) -> Any:
+    """The value of a settings expression in ``text`` (:func:`_expression`)."""
+    return _expression(ast.parse(text.strip(), mode="eval").body)
 
 
 def parse_value(text: str) -> Any:
@@ -68,7 +75,7 @@ def parse_value(text: str) -> Any:
     if cls is not None:
         return cls
     try:
-        return _expression(ast.parse(text.strip(), mode="eval").body)
+        return _read_expression(text)
     except (ValueError, SyntaxError, TypeError):
         return text
 
@@ -81,7 +88,7 @@ def _named_classes(value: Any) -> Any:
         for k, v in value.items():
             if k == "policy_kwargs" and isinstance(v, str):
                 try:
-                    v = _expression(ast.parse(v.strip(), mode="eval").body)
+                    v = _read_expression(v)
                     if not isinstance(v, dict):
                         raise ValueError("not a mapping")
                 except (ValueError, SyntaxError, TypeError) as err:

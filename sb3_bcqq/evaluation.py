@@ -13,6 +13,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_bcqq.common.actions import action_function
+from sb3_bcqq.common.seeds import is_seed
 from sb3_bcqq.common.spaces import spaces_match
 
 
@@ -158,7 +159,7 @@ class SeededEvalCallback(EvalCallback):
                 f"eval_env must be one gymnasium env or its id (its episodes are seeded one after another), got "
                 f"{type(env).__name__}; for a VecEnv use SB3's EvalCallback"
             )
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        if not is_seed(seed):
             raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)
         self.reset_seed = int(seed)
