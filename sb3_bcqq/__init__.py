@@ -12,7 +12,7 @@ from sb3_bcqq.data import (
     save_npz,
     to_minari,
 )
-from sb3_bcqq.evaluation import SeededEvalCallback, evaluate_seeded
+from sb3_bcqq.evaluation import SeededEvalCallback, evaluate_seeded, run_until_failure
 from sb3_bcqq.quantum import VQC, set_estimates
 
 __version__ = "0.2.0"
@@ -32,6 +32,7 @@ __all__ = [
     "from_minari",
     "load_npz",
     "noisy_expert_transitions",
+    "run_until_failure",
     "save_npz",
     "set_estimates",
     "to_minari",

@@ -30,6 +30,21 @@ def _check_fits(model: Any, env: gym.Env, name: str) -> None:
         )
 
 
+def _check_one_env(env: Any, name: str, for_vec_env: str) -> None:
+    """Raise ``TypeError`` unless ``env`` is an env id or one gymnasium env (a VecEnv resets its envs itself, with
+    seeds of its own, so its episodes cannot be given the seeds ``seed + i``)."""
+    if not isinstance(env, (str, gym.Env)):
+        raise TypeError(
+            f"{name} must be one gymnasium env or its id (its episodes are reset with seeds one after another), got "
+            f"{type(env).__name__}; {for_vec_env}"
+        )
+
+
+def _check_seed(seed: Any) -> None:
+    if not is_seed(seed):
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+
+
 def evaluate_seeded(
     model: Any,
     env: str | gym.Env = "CartPole-v1",
@@ -52,8 +67,10 @@ def evaluate_seeded(
     :param max_episode_steps: time limit of every episode: an id is made with it, a given env is truncated after that
         many steps as well as by its own limit (``None``: the registered limit, or the env's own)
     """
-    if n_episodes < 1:
-        raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
+    _check_one_env(env, "env", "for a VecEnv use SB3's evaluate_policy, or pass the env id")
+    if not is_seed(n_episodes) or n_episodes < 1:
+        raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
+    _check_seed(seed)
     if max_episode_steps is not None and (
         isinstance(max_episode_steps, bool) or int(max_episode_steps) != max_episode_steps or max_episode_steps < 1
     ):
@@ -103,6 +120,8 @@ def run_until_failure(
     :param seed: reset seed
     :param max_return: cap of the return
     """
+    _check_one_env(env, "env", "pass the env id, or one env without its time limit")
+    _check_seed(seed)
     own = isinstance(env, str)
     # an id is made without its TimeLimit: a 500-step truncation would end the test early
     environment: gym.Env = gym.make(env).unwrapped if isinstance(env, str) else env
@@ -153,14 +172,9 @@ class SeededEvalCallback(EvalCallback):
     """
 
     def __init__(self, eval_env: str | gym.Env, seed: int = 0, **kwargs: Any) -> None:
+        _check_one_env(eval_env, "eval_env", "for a VecEnv use SB3's EvalCallback")
+        _check_seed(seed)
         env = gym.make(eval_env) if isinstance(eval_env, str) else eval_env
-        if not isinstance(env, gym.Env):
-            raise TypeError(
-                f"eval_env must be one gymnasium env or its id (its episodes are seeded one after another), got "
-                f"{type(env).__name__}; for a VecEnv use SB3's EvalCallback"
-            )
-        if not is_seed(seed):
-            raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
         super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)
         self.reset_seed = int(seed)
 

@@ -40,3 +40,23 @@ def test_a_continued_run_keeps_the_earlier_evaluations_and_the_schedule(tmp_path
     assert callback.n_calls == 20 and callback.evaluations_timesteps == [10, 20]
     assert callback.best_mean_reward == max(float(np.mean(r)) for r in logged["results"][:2])
     np.testing.assert_array_equal(callback.evaluations_results, logged["results"][:2])
+
+
+def test_evaluations_refuse_a_vec_env_and_bad_counts():
+    from sb3_bcqq.evaluation import run_until_failure
+
+    def policy(obs):
+        return 0
+
+    venv = make_vec_env("CartPole-v1", n_envs=1)
+    with pytest.raises(TypeError, match=r"env must be one gymnasium env or its id .* got DummyVecEnv; .*evaluate_policy"):
+        evaluate_seeded(policy, venv)
+    with pytest.raises(TypeError, match=r"env must be one gymnasium env or its id .* got DummyVecEnv; pass the env id"):
+        run_until_failure(policy, venv)
+    for n in (0, 2.5, True):
+        with pytest.raises(ValueError, match=f"n_episodes must be an integer >= 1, got {n!r}"):
+            evaluate_seeded(policy, "CartPole-v1", n_episodes=n)
+    with pytest.raises(ValueError, match="seed must be a non-negative integer, got -1"):
+        evaluate_seeded(policy, "CartPole-v1", seed=-1)
+    with pytest.raises(ValueError, match=r"seed must be a non-negative integer, got 0\.5"):
+        run_until_failure(policy, "CartPole-v1", seed=0.5)
