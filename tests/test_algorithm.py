@@ -142,7 +142,13 @@ def test_bad_settings_are_refused_with_their_name(cartpole_buffer):
         (dict(learning_rate=0), "learning_rate must be > 0"),
         (dict(learning_rate=lambda progress: -1.0), "learning_rate must be > 0"),
         (dict(threshold=1.5), "threshold must lie in"),
-        (dict(batch_size=0), "batch_size must be >= 1"),
+        (dict(batch_size=0), "batch_size must be an integer >= 1, got 0"),
+        (dict(batch_size=2.5), "batch_size must be an integer >= 1, got 2.5"),
+        (dict(batch_size="32"), "batch_size must be an integer >= 1, got '32'"),
+        (dict(gamma="0.9"), r"gamma must lie in \[0, 1\], got '0.9'"),
+        (dict(threshold=True), r"threshold must lie in \[0, 1\], got True"),
+        (dict(tau=None), r"tau must lie in \(0, 1\], got None"),
+        (dict(learning_rate=float("nan")), "learning_rate must be > 0"),
         (dict(tau=0.0), "tau must lie in"),
         (dict(target_update_interval=0), "target_update_interval"),
         (dict(loss="l1"), "loss must be one of"),
@@ -154,6 +160,23 @@ def test_bad_settings_are_refused_with_their_name(cartpole_buffer):
     for kwargs, message in cases:
         with pytest.raises(ValueError, match=message):
             BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, **kwargs)
+
+
+def test_unknown_policy_names_the_known_ones(cartpole_buffer):
+    with pytest.raises(ValueError, match=r"Policy 'CnnPolicy' unknown: BCQQ's policies are 'MlpPolicy', 'VQCPolicy'"):
+        BCQQ("CnnPolicy", None, replay_buffer=cartpole_buffer)
+
+
+def test_learn_takes_whole_numbers_of_steps(cartpole_buffer):
+    model = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, batch_size=8, seed=0)
+    model.learn(3.0)  # 1e4 as SB3 takes it
+    assert model.num_timesteps == 3
+    model.learn(np.int64(2), reset_num_timesteps=False)
+    assert model.num_timesteps == 5
+    for bad in (2.5, -1, True, "10", float("inf")):
+        with pytest.raises(ValueError, match=f"total_timesteps must be a whole number of gradient steps >= 0, got {bad!r}"):
+            model.learn(bad)
+    assert model.num_timesteps == 5
 
 
 def test_bad_data_and_spaces_are_refused(cartpole_buffer):

@@ -84,6 +84,11 @@ def _pickled_class_name(serialized: str) -> str | None:
     return None
 
 
+def _is_real(value: Any) -> bool:
+    """Whether ``value`` is a real number (Python or numpy; not a bool, not NaN)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and value == value
+
+
 class BCQQ(OffPolicyAlgorithm):
     """Batch-Constrained (quantum) Q-learning: discrete BCQ trained on a fixed replay buffer, never touching an env.
 
@@ -223,6 +228,15 @@ class BCQQ(OffPolicyAlgorithm):
         if _init_setup_model and replay_buffer is not None and replay_buffer.size() > 0:
             self.policy.prepare(validate_buffer(replay_buffer, self.observation_space, self.action_space)["obs"])
 
+    def _get_policy_from_name(self, policy_name: str) -> type[BasePolicy]:
+        """SB3's lookup of a policy alias, with the known names in the error."""
+        if policy_name not in self.policy_aliases:
+            raise ValueError(
+                f"Policy {policy_name!r} unknown: BCQQ's policies are {', '.join(map(repr, self.policy_aliases))} "
+                "(or a BCQQPolicy subclass); for image observations, reduce them to features first"
+            )
+        return self.policy_aliases[policy_name]
+
     @classmethod
     def check_arguments(cls, **kwargs: Any) -> None:
         """Refuse keyword arguments of ``BCQQ(...)`` outside their range, naming them, without building anything
@@ -245,20 +259,16 @@ class BCQQ(OffPolicyAlgorithm):
         target_action_state: str,
         seed: int | None = None,
     ) -> None:
-        """Refuse settings outside their range, naming the setting."""
+        """Refuse settings of the wrong type or outside their range, naming the setting."""
         rate = learning_rate(1.0) if callable(learning_rate) else learning_rate
-        if not isinstance(rate, (int, float)) or not rate > 0:
+        if not _is_real(rate) or not rate > 0:
             raise ValueError(f"learning_rate must be > 0 (or a schedule whose value is > 0), got {learning_rate!r}")
-        if not 0.0 <= gamma <= 1.0:
-            raise ValueError(f"gamma must lie in [0, 1], got {gamma}")
-        if not 0.0 <= threshold <= 1.0:
-            raise ValueError(f"threshold must lie in [0, 1], got {threshold}")
-        if int(batch_size) < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        if not 0.0 < tau <= 1.0:
-            raise ValueError(f"tau must lie in (0, 1], got {tau}")
-        if int(target_update_interval) < 1:
-            raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}")
+        for name, value, low_open in (("gamma", gamma, False), ("threshold", threshold, False), ("tau", tau, True)):
+            if not _is_real(value) or not (0.0 < value <= 1.0 if low_open else 0.0 <= value <= 1.0):
+                raise ValueError(f"{name} must lie in {'(0' if low_open else '[0'}, 1], got {value!r}")
+        for name, value in (("batch_size", batch_size), ("target_update_interval", target_update_interval)):
+            if not is_seed(value) or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         if loss not in Q_LOSSES:
             raise ValueError(f"loss must be one of {Q_LOSSES}, got {loss!r}")
         if target_action_state not in TARGET_ACTION_STATES:
@@ -462,6 +472,10 @@ class BCQQ(OffPolicyAlgorithm):
         :param reset_num_timesteps: whether to reset the step counter (``False`` continues a previous run)
         :param progress_bar: display a progress bar (tqdm and rich)
         """
+        whole = isinstance(total_timesteps, (int, float, np.integer, np.floating)) and not isinstance(total_timesteps, bool)
+        if not whole or not float(total_timesteps).is_integer() or total_timesteps < 0:
+            raise ValueError(f"total_timesteps must be a whole number of gradient steps >= 0, got {total_timesteps!r}")
+        total_timesteps = int(total_timesteps)  # 1e4 as SB3 takes it
         self._setup_data()
         if self.flush_denormal:
             th.set_flush_denormal(True)
