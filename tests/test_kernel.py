@@ -318,12 +318,13 @@ def test_no_gradient_results_are_not_changed_by_later_calls(circuit):
     th.testing.assert_close(values, kernel.expectations(x, w.clone().requires_grad_()).detach(), rtol=0, atol=1e-12)
 
 
-def test_the_backward_leaves_what_the_graph_keeps_as_it_was():
-    """The statevector path's backward writes its gradients into buffers of its own, never into the states the
-    forward kept: a second backward through a retained graph (three qubit groups: one between the others) adds
-    exactly the first one's gradients again."""
-    circuit = build_circuit(9, 2, 3, "cyclic", "ring")
-    kernel = CircuitKernel(circuit, "statevector")
+@pytest.mark.parametrize("path, n_qubits", [("statevector", 9), ("fused", 4)])
+def test_the_backward_leaves_what_the_graph_keeps_as_it_was(path, n_qubits):
+    """Neither path's backward writes into or drops what the forward kept (the statevector path writes its gradients
+    into buffers of its own): a second backward through a retained graph (with 9 qubits three qubit groups, one
+    between the others) adds exactly the first one's gradients again, as torch.autograd.functional.jacobian needs."""
+    circuit = build_circuit(n_qubits, 2, 3, "cyclic", "ring")
+    kernel = CircuitKernel(circuit, path)
     gen = th.Generator().manual_seed(4)
     w = (th.rand(circuit.n_weights, dtype=th.float64, generator=gen) * 6).requires_grad_()
     x = th.rand(5, circuit.n_features, dtype=th.float64, generator=gen).requires_grad_()
@@ -333,7 +334,35 @@ def test_the_backward_leaves_what_the_graph_keeps_as_it_was():
     first = (w.grad.clone(), x.grad.clone())
     loss.backward()
     assert th.equal(w.grad, 2 * first[0]) and th.equal(x.grad, 2 * first[1])
-    _check_against_reference(circuit, "statevector", seed=4, batch=3)
+    with pytest.raises(RuntimeError, match="backward through the graph a second time"):
+        loss.backward()  # not retained: freed as torch frees its own
+    _check_against_reference(circuit, path, seed=4, batch=3)
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_higher_derivatives_are_refused_and_torch_func_gives_them(path):
+    """The hand-written backward gives first derivatives; asked for a graph of them (create_graph=True) it says so,
+    instead of a result without the second-order terms. torch.func's Hessian equals central differences of the
+    first derivatives."""
+    circuit = build_circuit(4, 2, 2, "cyclic", "chain")
+    kernel = CircuitKernel(circuit, path)
+    gen = th.Generator().manual_seed(1)
+    w = th.rand(circuit.n_weights, dtype=th.float64, generator=gen) * 6
+    x = th.rand(2, circuit.n_features, dtype=th.float64, generator=gen)
+    wt = w.clone().requires_grad_()
+    with pytest.raises(RuntimeError, match=r"first derivatives only \(create_graph=True asks for more\); .*torch\.func"):
+        th.autograd.grad(kernel.expectations(x, wt).sum(), wt, create_graph=True)
+
+    def first(weights):
+        weights = weights.clone().requires_grad_()
+        return th.autograd.grad(kernel.expectations(x, weights).sum(), weights)[0]
+
+    hessian = th.func.hessian(lambda weights: kernel.expectations(x, weights).sum())(w)
+    h = 1e-5
+    eye = th.eye(circuit.n_weights, dtype=th.float64)
+    finite = th.stack([(first(w + h * e) - first(w - h * e)) / (2 * h) for e in eye])
+    th.testing.assert_close(hessian, finite, rtol=0, atol=1e-7)
+    th.testing.assert_close(hessian, hessian.T, rtol=0, atol=1e-12)
 
 
 @pytest.mark.parametrize("path", PATHS)

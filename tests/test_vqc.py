@@ -144,6 +144,8 @@ def test_shots_with_backprop_raises_and_parameter_shift_trains():
     vqc.gradient_method = "parameter-shift"
     vqc(th.randn(2, 4)).sum().backward()
     assert vqc.weights.grad.abs().sum() > 0
+    with pytest.raises(RuntimeError, match="The parameter-shift estimate of the circuit's gradient is a first derivative"):
+        th.autograd.grad(vqc(th.randn(2, 4)).sum(), vqc.weights, create_graph=True)
 
 
 def test_the_spsa_perturbation_is_the_one_formula():

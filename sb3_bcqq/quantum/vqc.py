@@ -12,6 +12,7 @@ from sb3_bcqq.quantum.budget import check_qubit_budget
 from sb3_bcqq.quantum.circuit import Circuit, build_circuit
 from sb3_bcqq.quantum.estimators import parameter_shift_jacobian, sample_expectations, spsa_gradient
 from sb3_bcqq.quantum.kernel import CircuitKernel
+from sb3_bcqq.quantum.kernel.autograd import check_first_order
 from sb3_bcqq.quantum.noise import DensityMatrixKernel, NoiseModel, richardson_extrapolate
 
 GRADIENT_METHODS = ("backprop", "parameter-shift", "spsa")
@@ -325,6 +326,7 @@ class _EstimatedExpectation(th.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_out):
+        check_first_order(f"The {ctx.vqc.gradient_method} estimate of the circuit's gradient is a first derivative")
         angles, weights = ctx.saved_tensors
         vqc = ctx.vqc
         if vqc.gradient_method == "parameter-shift":

@@ -42,6 +42,7 @@ import numpy as np
 import torch as th
 
 from sb3_bcqq.quantum.circuit import ROTATIONS
+from sb3_bcqq.quantum.kernel.autograd import check_first_order
 from sb3_bcqq.quantum.kernel.plan import KernelPlan, z_signs
 
 # -i P for P = X, Y, Z: R_P(t) = cos(t/2) I + sin(t/2) (-i P)
@@ -885,7 +886,8 @@ class _ExactExpectation(th.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad_out):
+        check_first_order()
+        # ctx.saved stays for a retained graph's next backward; it goes with the graph
         psi, weights = ctx.saved_tensors
         grad_angles, grad_w = ctx.kernel.backward_pass(grad_out, psi, ctx.saved, weights, need_angles=ctx.needs_input_grad[0])
-        ctx.saved = None
         return grad_angles, grad_w.view(weights.shape) if ctx.single_set else grad_w, None, None

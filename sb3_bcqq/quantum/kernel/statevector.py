@@ -46,6 +46,7 @@ import numpy as np
 import torch as th
 
 from sb3_bcqq.quantum.circuit import Gate
+from sb3_bcqq.quantum.kernel.autograd import check_first_order
 from sb3_bcqq.quantum.kernel.plan import KernelPlan
 
 # -i P for the rotations R_P(t) = cos(t/2) I + sin(t/2) (-i P)
@@ -1026,6 +1027,7 @@ class _Circuit(th.autograd.Function):
 
     @staticmethod
     def backward(ctx, grad):
+        check_first_order()
         path, rt, p = ctx.path, ctx.rt, ctx.p
         leaves = iter(ctx.saved_tensors)
         take = lambda k: [next(leaves) for _ in range(k)]  # noqa: E731
