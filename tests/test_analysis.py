@@ -100,6 +100,27 @@ def test_bad_inputs_are_named():
         effective_dimension(th.eye(2).expand(2, 2, 2), 10)
     with pytest.raises(ValueError, match="n must be > 1"):
         effective_dimension(th.eye(2).expand(2, 2, 2), 1)
+    sets = th.zeros(2, 1, dtype=th.float64)
+    for kwargs, message in [
+        (dict(temperature=0), "temperature must be a number > 0 .*, got 0"),
+        (dict(temperature=float("nan")), "temperature must be a number > 0 .*, got nan"),
+        (dict(chunk_size=0), "chunk_size must be None or an integer >= 1 .*, got 0"),
+        (dict(output_map="sigmoid"), "output_map must be one of"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            fisher_information(Logistic(), th.zeros(2, 1), sets, **kwargs)
+    with pytest.raises(ValueError, match=r"inputs must be \(N, n_features\) .*, got \(3,\)"):
+        fisher_information(Logistic(), th.zeros(3), sets)
+    vqc = VQC(n_qubits=2, n_layers=1, n_outputs=2).double()
+    with pytest.raises(ValueError, match=r"The model cannot take inputs of shape \(5, 3\) \(one row per observation\): "):
+        fisher_information(vqc, th.zeros(5, 3), sample_parameters(vqc, 2))
+    fisher = th.eye(2, dtype=th.float64)
+    for call in (lambda f: effective_dimension(f, 100), fisher_spectrum):
+        with pytest.raises(ValueError, match=r"fishers must be \(M, d, d\) .*, got \(2, 2\); for one matrix F use F\[None\]"):
+            call(fisher)
+        call(fisher[None])
+    with pytest.raises(ValueError, match=r"gamma must lie in \(0, 1\] \(Abbas et al.\), got 2"):
+        effective_dimension(fisher[None], 100, gamma=2)
     model = BCQQ("VQCPolicy", "CartPole-v1")  # the algorithm, not one of its networks
     for call in (lambda: sample_parameters(model, 2), lambda: fisher_information(model, th.zeros(2, 4), th.zeros(2, 42))):
         with pytest.raises(TypeError, match=r"one network .* e.g. model.q_net or model.q_net.vqc .* got BCQQ"):

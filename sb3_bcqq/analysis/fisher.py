@@ -34,6 +34,7 @@ OUTPUT_MAPS = ("softmax", "parity")
 
 def output_probabilities(outputs: th.Tensor, output_map: str = "softmax", temperature: float = 1.0) -> th.Tensor:
     """Categorical probabilities ``(..., A)`` from a model's outputs ``(..., n_outputs)``."""
+    _check_temperature(temperature)
     if output_map == "softmax":
         return th.softmax(outputs / temperature, dim=-1)
     if output_map == "parity":
@@ -44,6 +45,21 @@ def output_probabilities(outputs: th.Tensor, output_map: str = "softmax", temper
             )
         return th.cat([(1 + outputs) / 2, (1 - outputs) / 2], dim=-1)
     raise ValueError(f"output_map must be one of {OUTPUT_MAPS}, got {output_map!r}")
+
+
+def _check_temperature(temperature: Any) -> None:
+    if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) or not 0 < temperature < math.inf:
+        raise ValueError(f"temperature must be a number > 0 (the softmax's), got {temperature!r}")
+
+
+def _check_fishers(fishers: Any) -> None:
+    """Raise unless ``fishers`` is an ``(M, d, d)`` tensor, as :func:`fisher_information` gives."""
+    if not isinstance(fishers, th.Tensor) or fishers.dim() != 3 or fishers.shape[1] != fishers.shape[2] or not len(fishers):
+        shape = tuple(fishers.shape) if isinstance(fishers, th.Tensor) else type(fishers).__name__
+        raise ValueError(
+            f"fishers must be (M, d, d) Fisher matrices, one per parameter set (fisher_information's result), got {shape}; "
+            "for one matrix F use F[None]"
+        )
 
 
 def _network(model: Any) -> nn.Module:
@@ -119,13 +135,25 @@ def fisher_information(
     :param chunk_size: parameter sets per vectorised chunk (bounds the memory)
     """
     model = _network(model)
+    _check_temperature(temperature)
+    if output_map not in OUTPUT_MAPS:
+        raise ValueError(f"output_map must be one of {OUTPUT_MAPS}, got {output_map!r}")
+    if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
+        raise ValueError(f"chunk_size must be None or an integer >= 1 (parameter sets per chunk), got {chunk_size!r}")
     x = th.as_tensor(inputs, dtype=parameter_sets.dtype, device=parameter_sets.device)
+    if x.dim() != 2 or not len(x):
+        raise ValueError(f"inputs must be (N, n_features) with N >= 1 (one row per observation), got {tuple(x.shape)}")
     d = sum(p.numel() for n, p in model.named_parameters() if n in set(parameter_names(model)))
     if parameter_sets.dim() != 2 or parameter_sets.shape[1] != d:
         raise ValueError(
             f"parameter_sets must have shape (M, {d}) (the model's trainable parameters), got {tuple(parameter_sets.shape)}"
         )
     probabilities = _probability_fn(model, output_map, temperature)
+    try:  # one input at one parameter set first: a mismatch is named here rather than inside vmap
+        with th.no_grad():
+            probabilities(parameter_sets[0], x[0])
+    except (RuntimeError, ValueError) as err:
+        raise ValueError(f"The model cannot take inputs of shape {tuple(x.shape)} (one row per observation): {err}") from err
 
     def per_sample(theta: th.Tensor, xi: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
         return jacrev(probabilities)(theta, xi), probabilities(theta, xi)
@@ -139,6 +167,7 @@ def fisher_information(
 
 def normalised_fisher(fishers: th.Tensor) -> th.Tensor:
     """``F_hat = d F / tr(E_theta[F])`` for ``(M, d, d)`` Fisher matrices."""
+    _check_fishers(fishers)
     trace = th.diagonal(fishers.mean(dim=0)).sum()
     if trace <= 0:
         raise ValueError("The Fisher information is zero at every parameter set: the outputs do not depend on them")
@@ -148,6 +177,9 @@ def normalised_fisher(fishers: th.Tensor) -> th.Tensor:
 def effective_dimension(fishers: th.Tensor, n: float | list | np.ndarray, gamma: float = 1.0) -> np.ndarray:
     """Effective dimension ``d_eff(n)`` (Abbas et al.) for each data size ``n``, from ``(M, d, d)`` Fisher matrices
     (normalised here; pass the raw ones). Divide by ``d`` for the normalised effective dimension."""
+    _check_fishers(fishers)
+    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 < gamma <= 1:
+        raise ValueError(f"gamma must lie in (0, 1] (Abbas et al.), got {gamma!r}")
     sizes = np.atleast_1d(np.asarray(n, dtype=np.float64))
     if (sizes <= 1).any():
         raise ValueError(f"The data size n must be > 1 (kappa = gamma n / (2 pi log n)), got {sizes.min()}")
@@ -165,4 +197,5 @@ def effective_dimension(fishers: th.Tensor, n: float | list | np.ndarray, gamma:
 
 def fisher_spectrum(fishers: th.Tensor) -> np.ndarray:
     """Eigenvalues ``(M, d)`` of the normalised Fisher matrices (the paper's histograms)."""
+    _check_fishers(fishers)
     return th.linalg.eigvalsh(normalised_fisher(fishers.double())).clamp_min(0.0).cpu().numpy()
