@@ -131,6 +131,36 @@ def test_fake_device_noise_and_policy_estimates(cartpole_buffer):
         set_estimates(BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer), shots=10)
 
 
+def test_backend_estimator_settings_and_fit_are_checked_when_set(cartpole_buffer):
+    from sb3_bcqq import BCQQ
+    from sb3_bcqq.hardware.backends import BackendEstimator, noisy_simulator
+    from sb3_bcqq.quantum import set_estimates
+
+    manila = noisy_simulator("FakeManilaV2", seed=0)  # 5 qubits
+    for kwargs, message in [
+        (dict(shots=2.5), "shots must be a positive integer, got 2.5"),
+        (dict(zne_scales=(3,)), r"at least two distinct scale factors, e\.g\. \(1, 3\), got \(3,\)"),
+        (dict(optimization_level=5), "optimization_level must be one of Qiskit's transpiler levels 0, 1, 2, 3, got 5"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            BackendEstimator(manila, **kwargs)
+    wide = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0, policy_kwargs=dict(vqc_kwargs=dict(n_qubits=7)))
+    with pytest.raises(
+        ValueError, match=r"The VQC has 7 qubits and the backend 'fake_manila' 5: use a device with at least 7"
+    ):
+        set_estimates(wide, backend_estimator=BackendEstimator(manila))
+    assert all(vqc.backend_estimator is None for vqc in wide.policy.modules() if isinstance(vqc, VQC))  # left as it was
+    with pytest.raises(TypeError, match=r"backend_estimator must be called as estimator\(vqc, angles, weights\)"):
+        set_estimates(wide, backend_estimator=manila)  # the backend, not its estimator
+    model = BCQQ("VQCPolicy", None, replay_buffer=cartpole_buffer, seed=0)
+    set_estimates(model, backend_estimator=BackendEstimator(manila, shots=64))
+    # training by backprop would differentiate the exact simulation while the targets come from the device
+    with pytest.raises(
+        ValueError, match="with shots, zne_scales or a backend_estimator use gradient_method='parameter-shift'"
+    ):
+        model.learn(1)
+
+
 def test_device_simulator_on_active_qubits_equals_the_full_device_noise():
     from qiskit_aer import AerSimulator
 

@@ -151,13 +151,32 @@ class BackendEstimator:
                 f"backend must be a Qiskit backend with run(), e.g. noisy_simulator('FakeMumbaiV2') or "
                 f"QiskitRuntimeService().backend(name), got {backend!r}"
             )
-        if shots < 1:
-            raise ValueError(f"shots must be a positive integer, got {shots}")
+        if isinstance(shots, bool) or not isinstance(shots, (int, np.integer)) or shots < 1:
+            raise ValueError(f"shots must be a positive integer, got {shots!r}")
         if zne_scales is not None and any(int(c) != c or c < 1 or int(c) % 2 == 0 for c in zne_scales):
             raise ValueError(f"Unitary folding needs odd integer scale factors (1, 3, 5, ...), got {zne_scales}")
+        if zne_scales is not None and len(set(zne_scales)) < 2:
+            raise ValueError(
+                f"zne_scales extrapolates from at least two distinct scale factors, e.g. (1, 3), got {zne_scales}"
+            )
+        if optimization_level not in (0, 1, 2, 3) or isinstance(optimization_level, bool):
+            raise ValueError(
+                f"optimization_level must be one of Qiskit's transpiler levels 0, 1, 2, 3, got {optimization_level!r}"
+            )
         self.backend, self.shots, self.optimization_level, self.seed = backend, int(shots), optimization_level, seed
         self.zne_scales = None if zne_scales is None else tuple(int(c) for c in zne_scales)
         self._templates: dict = {}
+
+    def check_circuit(self, vqc) -> None:
+        """Raise ``ValueError`` if the backend has fewer qubits than the VQC's circuit (called when the estimator is
+        set, rather than failing at the first transpilation)."""
+        target = getattr(self.backend, "transpile_target", self.backend)
+        width, needed = getattr(target, "num_qubits", None), vqc.circuit.n_qubits
+        if isinstance(width, int) and needed > width:
+            raise ValueError(
+                f"The VQC has {needed} qubits and the backend {getattr(target, 'name', target)!r} {width}: use a device "
+                f"with at least {needed} qubits (each of the fake devices {', '.join(FAKE_DEVICES)} has 27) or fewer qubits"
+            )
 
     def _fold(self, qc, scale: int):
         folded = qc.copy()

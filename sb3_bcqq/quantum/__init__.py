@@ -4,6 +4,7 @@ from sb3_bcqq.quantum.budget import MAX_AMPLITUDES, check_qubit_budget
 from sb3_bcqq.quantum.circuit import Circuit, Gate, build_circuit, default_observables, parse_observables
 from sb3_bcqq.quantum.estimators import parameter_shift_jacobian, sample_expectations, spsa_gradient
 from sb3_bcqq.quantum.kernel import CircuitKernel
+from sb3_bcqq.quantum.noise import NoiseModel
 from sb3_bcqq.quantum.scaling import (
     AngleScaling,
     ArctanScaling,
@@ -27,6 +28,7 @@ __all__ = [
     "Gate",
     "IdentityScaling",
     "MinMaxScaling",
+    "NoiseModel",
     "build_circuit",
     "check_qubit_budget",
     "default_observables",

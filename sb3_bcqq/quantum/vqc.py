@@ -124,6 +124,15 @@ class VQC(nn.Module):
                 )
         if noise is not None:
             check_qubit_budget(self.circuit.n_qubits, density_matrix=True)
+        if backend_estimator is not None:
+            if not callable(backend_estimator):
+                raise TypeError(
+                    "backend_estimator must be called as estimator(vqc, angles, weights) -> values, e.g. "
+                    f"sb3_bcqq.hardware.BackendEstimator(backend), got {backend_estimator!r}"
+                )
+            check = getattr(backend_estimator, "check_circuit", None)
+            if check is not None:
+                check(self)
         self.shots = None if shots is None else int(shots)
         self.noise = noise
         self.zne_scales = None if zne_scales is None else tuple(float(c) for c in zne_scales)
@@ -206,9 +215,9 @@ class VQC(nn.Module):
         if self.gradient_method == "backprop":
             if self.noisy_kernel is not None and self.shots is None and self.zne_scales is None:
                 return self.noisy_kernel.expectations(angles, weights)  # plain autograd through the noisy channel
-            if self.shots is not None or self.zne_scales is not None:
+            if self.shots is not None or self.zne_scales is not None or self.backend_estimator is not None:
                 raise ValueError(
-                    "Backpropagation needs exact expectations; with shots or zne_scales use "
+                    "Backpropagation needs exact expectations; with shots, zne_scales or a backend_estimator use "
                     "gradient_method='parameter-shift' or 'spsa'"
                 )
             return self.kernel.expectations(angles, weights)
@@ -347,8 +356,8 @@ class _EstimatedExpectation(th.autograd.Function):
 def set_estimates(model: Any, **estimator: Any) -> list[VQC]:
     """Set how every VQC of a model, policy or module (a BCQQ model's Q-network, target and generator) estimates its
     values, e.g. ``set_estimates(model, shots=1024)``, ``set_estimates(model, noise=NoiseModel(...), zne_scales=(1, 2,
-    3))`` or ``set_estimates(model, backend_estimator=BackendEstimator(...))``; no arguments: exact again. Returns the
-    VQCs. See :meth:`VQC.set_estimator`."""
+    3))`` (:class:`sb3_bcqq.quantum.NoiseModel`) or ``set_estimates(model, backend_estimator=BackendEstimator(...))``;
+    no arguments: exact again. Returns the VQCs. See :meth:`VQC.set_estimator`."""
     module = getattr(model, "policy", model)
     vqcs = [m for m in module.modules() if isinstance(m, VQC)]
     if not vqcs:
