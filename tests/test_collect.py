@@ -3,6 +3,7 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 
 from sb3_bcqq import BCQQ, CartPoleExpert, collect_transitions
 from sb3_bcqq.data import buffer_arrays, n_transitions
@@ -26,12 +27,36 @@ def test_collect_exactly_n_and_seeded():
 def test_expert_scores_500_and_epsilon_noise():
     expert = CartPoleExpert()
     assert evaluate_seeded(expert, "CartPole-v1", 10, seed=0).tolist() == [500.0] * 10
+    assert evaluate_seeded(expert, "CartPole-v1", 50, seed=100).tolist() == [500.0] * 50
+    with pytest.raises(ValueError, match=r"CartPoleExpert acts on CartPole's 4 observation features, .* shape \(6,\)"):
+        collect_transitions("Acrobot-v1", 5, policy=expert)
     data = buffer_arrays(collect_transitions("CartPole-v1", 2000, policy=expert, epsilon=0.1, seed=0))
     greedy = np.array([expert(o) for o in data["obs"]])
     disagree = (greedy != data["action"]).mean()
     assert 0.02 < disagree < 0.09  # epsilon 0.1, half of the random actions equal the expert's
     clean = buffer_arrays(collect_transitions("CartPole-v1", 50, policy=expert, seed=0))
     assert np.array_equal(clean["action"], [expert(o) for o in clean["obs"]])
+
+
+def test_a_policy_must_return_one_action_index_in_the_space():
+    from stable_baselines3.common.env_util import make_vec_env
+
+    for value in (0.7, [0.2, 0.8], np.array([0.1, 0.9]), "1"):
+        with pytest.raises(ValueError, match=r"A policy must return one action index \(an integer\), got .*argmax"):
+            collect_transitions("CartPole-v1", 5, policy=lambda obs, v=value: v)
+    with pytest.raises(ValueError, match=r"The policy gave action 5, outside the env's Discrete\(2\)"):
+        collect_transitions("CartPole-v1", 5, policy=lambda obs: 5)
+    # what a policy may return: ints of any kind, whole floats, one-element arrays and tensors, bools (push right?)
+    for value in (1, np.int32(1), 1.0, np.array([1]), th.tensor(1), True):
+        data = buffer_arrays(collect_transitions("CartPole-v1", 5, policy=lambda obs, v=value: v, seed=0))
+        assert data["action"].tolist() == [1] * 5
+    for n in (2.5, "10", 0):
+        with pytest.raises(ValueError, match=f"n must be an integer >= 1 \\(transitions\\), got {n!r}"):
+            collect_transitions("CartPole-v1", n)
+    with pytest.raises(ValueError, match="epsilon must lie in"):
+        collect_transitions("CartPole-v1", 5, epsilon="0.1")
+    with pytest.raises(TypeError, match=r"env must be one gymnasium env or its id .* got DummyVecEnv"):
+        collect_transitions(make_vec_env("CartPole-v1", n_envs=2), 5)
 
 
 def test_sb3_model_as_behaviour_policy(cartpole_buffer):

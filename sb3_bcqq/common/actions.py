@@ -9,6 +9,21 @@ import numpy as np
 import torch as th
 
 
+def action_index(value: Any) -> int:
+    """The action index a callable policy returned: one integer (Python, numpy, a one-element array or tensor, or a
+    bool); anything else (a fraction, several values) is refused rather than truncated."""
+    a = np.asarray(value.detach().cpu() if isinstance(value, th.Tensor) else value)
+    whole = a.size == 1 and (a.dtype == np.bool_ or np.issubdtype(a.dtype, np.integer))
+    if not whole and a.size == 1 and np.issubdtype(a.dtype, np.floating):
+        whole = float(a.reshape(-1)[0]).is_integer()
+    if not whole:
+        raise ValueError(
+            f"A policy must return one action index (an integer), got {value!r}; for Q-values or probabilities "
+            "return their argmax"
+        )
+    return int(a.reshape(-1)[0])
+
+
 def action_function(actor: Any, batched: bool = False) -> Callable[[np.ndarray], Any]:
     """An ``obs -> action`` function for ``actor``.
 
@@ -44,6 +59,6 @@ def action_function(actor: Any, batched: bool = False) -> Callable[[np.ndarray],
         return lambda obs: int(predicted(obs)[0])
     if callable(actor):
         if batched:
-            return lambda obs: np.array([int(np.asarray(actor(o)).reshape(-1)[0]) for o in obs], dtype=np.int64)
-        return lambda obs: int(np.asarray(actor(obs)).reshape(-1)[0])
+            return lambda obs: np.array([action_index(actor(o)) for o in obs], dtype=np.int64)
+        return lambda obs: action_index(actor(obs))
     raise ValueError(f"Expected an SB3 model, a BCQQ policy or a callable obs -> action, got {actor!r}")

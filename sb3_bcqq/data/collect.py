@@ -35,10 +35,15 @@ def collect_transitions(
     :param seed: fixes the dataset (environment resets, random actions, epsilon draws)
     :param device: device of the returned buffer
     """
-    if n < 1:
-        raise ValueError(f"n must be >= 1 transitions, got {n}")
-    if not 0.0 <= epsilon <= 1.0:
-        raise ValueError(f"epsilon must lie in [0, 1], got {epsilon}")
+    if not is_seed(n) or n < 1:
+        raise ValueError(f"n must be an integer >= 1 (transitions), got {n!r}")
+    if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon must lie in [0, 1], got {epsilon!r}")
+    if not isinstance(env, (str, gym.Env)):
+        raise TypeError(
+            f"env must be one gymnasium env or its id (its episodes run back to back), got {type(env).__name__}; "
+            "pass the env id"
+        )
     if seed is not None and not is_seed(seed):
         raise ValueError(f"seed must be a non-negative integer (or None), got {seed!r}")
     own_env = isinstance(env, str)
@@ -70,6 +75,8 @@ def collect_transitions(
                 action = int(rng.integers(n_actions))
             else:
                 action = act(obs)
+                if not 0 <= action < n_actions:
+                    raise ValueError(f"The policy gave action {action}, outside the env's {action_space}")
             next_obs, reward, terminated, truncated, _ = environment.step(action)
             data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i] = obs, next_obs, action, reward
             data["terminated"][i], data["truncated"][i] = terminated, truncated and not terminated
