@@ -1,11 +1,30 @@
-"""Helpers shared by the scripts: CSV files that several commands may append to (resumption), the plotting backend."""
+"""Helpers shared by the scripts: their command-line help, CSV files that several commands may append to (resumption),
+the plotting backend."""
 
 from __future__ import annotations
 
+import argparse
 import csv
 import fcntl
 import os
 from pathlib import Path
+
+
+class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The docstring as written, and the default of every option that has one in its help."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if not any(action.default is v for v in (None, False, argparse.SUPPRESS)) and "%(default)" not in text:
+            text += " (default: %(default)s)"
+        return text
+
+
+def script_parser(doc: str) -> argparse.ArgumentParser:
+    """A parser whose ``--help`` shows the script's docstring whole (its first paragraph as the description, the rest,
+    with its usage lines, after the options) and each option's default."""
+    head, _, rest = doc.strip().partition("\n\n")
+    return argparse.ArgumentParser(description=head, epilog=rest or None, formatter_class=_HelpFormatter)
 
 
 def append_rows(path: Path, rows: list[dict]) -> None:

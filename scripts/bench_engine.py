@@ -25,6 +25,7 @@ import sys
 import time
 
 import yaml
+from _common import script_parser
 
 KEYS = ("start_unix", "wall_s")  # what a side prints for the parent
 
@@ -55,12 +56,12 @@ def _split(out: pathlib.Path, start: float, wall: float) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--trials", type=int, default=8)
-    parser.add_argument("--steps", type=int, default=5000)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--rounds", type=int, default=3)
-    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("/tmp/bench_engine"))
+    parser = script_parser(__doc__)
+    parser.add_argument("--trials", type=int, default=8, help="trials per side (datasets x seeds)")
+    parser.add_argument("--steps", type=int, default=5000, help="gradient steps per trial")
+    parser.add_argument("--workers", type=int, default=2, help="workers of both sides")
+    parser.add_argument("--rounds", type=int, default=3, help="ABBA rounds")
+    parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path("/tmp/bench_engine"), help="scratch folder")
     parser.add_argument("--side", choices=["pool", "ray"], help=argparse.SUPPRESS)  # one side, in a child process
     args = parser.parse_args()
     if args.side is not None:

@@ -21,12 +21,12 @@ arithmetic).
 
 from __future__ import annotations
 
-import argparse
 import platform
 import statistics
 import time
 
 import torch as th
+from _common import script_parser
 
 from sb3_bcqq.quantum import VQC
 
@@ -143,14 +143,14 @@ def profile_call(step) -> str:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--qubits", type=int, nargs="+", default=[4, 6, 8, 10, 12])
-    parser.add_argument("--batches", type=int, nargs="+", default=[32, 1024])
+    parser = script_parser(__doc__)
+    parser.add_argument("--qubits", type=int, nargs="+", default=[4, 6, 8, 10, 12], help="circuit sizes")
+    parser.add_argument("--batches", type=int, nargs="+", default=[32, 1024], help="inputs per call")
     parser.add_argument("--repeats", type=int, default=200, help="calls per trial of our kernel at 4 qubits (fewer above)")
     parser.add_argument("--no-qiskit", action="store_true", help="skip qiskit-machine-learning (about 1 min)")
     parser.add_argument("--no-lightning", action="store_true", help="skip PennyLane lightning.qubit (slow at batch 1024)")
     parser.add_argument("--max-default-qubits", type=int, default=16, help="leave default.qubit out above this size")
-    parser.add_argument("--profile", action="store_true")
+    parser.add_argument("--profile", action="store_true", help="the torch ops of one call of ours per size")
     args = parser.parse_args()
     th.set_num_threads(1)
     print(f"{platform.processor() or platform.machine()}, torch {th.__version__}, 1 thread; forward + backward in ms")

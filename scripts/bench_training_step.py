@@ -15,7 +15,6 @@ compare the ratios.
 
 from __future__ import annotations
 
-import argparse
 import platform
 import subprocess
 import time
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
+from _common import script_parser
 
 from sb3_bcqq import BCQQ, collect_transitions, from_arrays
 
@@ -104,8 +104,8 @@ def lunar_lander_shaped(n: int = 10_000):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=3000)
+    parser = script_parser(__doc__)
+    parser.add_argument("--steps", type=int, default=3000, help="gradient steps per timed block")
     parser.add_argument("--d3rlpy-python", type=Path, default=None, help="the Python of a venv with d3rlpy installed")
     parser.add_argument("--rounds", type=int, default=5, help="rounds of alternating blocks (and of the d3rlpy pairing)")
     args = parser.parse_args()

@@ -11,11 +11,11 @@ much better than chance has memorised noise, and a constraint built on it remove
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 import torch as th
+from _common import script_parser
 
 from sb3_bcqq import BCQQ, CartPoleExpert, collect_transitions, load_npz
 from sb3_bcqq.bcqq.losses import allowed_actions
@@ -23,9 +23,9 @@ from sb3_bcqq.data import buffer_arrays
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("models", type=Path, nargs="+")
-    parser.add_argument("--buffer", type=Path, required=True)
+    parser = script_parser(__doc__)
+    parser.add_argument("models", type=Path, nargs="+", help="saved BCQQ models (.zip)")
+    parser.add_argument("--buffer", type=Path, required=True, help="the dataset they were trained on (.npz)")
     args = parser.parse_args()
     th.set_num_threads(1)
     data = buffer_arrays(load_npz(args.buffer))

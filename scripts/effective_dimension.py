@@ -13,14 +13,13 @@ scaling. Writes ``effective_dimension.csv``, ``table.md`` and, with matplotlib (
 
 from __future__ import annotations
 
-import argparse
 import csv
 import time
 from pathlib import Path
 
 import numpy as np
 import torch as th
-from _common import pyplot
+from _common import pyplot, script_parser
 
 from sb3_bcqq import collect_transitions
 from sb3_bcqq.analysis import effective_dimension, fisher_information, fisher_spectrum, sample_parameters
@@ -37,11 +36,11 @@ def models() -> dict[str, th.nn.Module]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("results/effective_dimension"))
-    parser.add_argument("--states", type=int, default=500)
-    parser.add_argument("--sets", type=int, default=100)
-    parser.add_argument("--seed", type=int, default=0)
+    parser = script_parser(__doc__)
+    parser.add_argument("--out", type=Path, default=Path("results/effective_dimension"), help="output folder")
+    parser.add_argument("--states", type=int, default=500, help="CartPole states the Fisher information averages over")
+    parser.add_argument("--sets", type=int, default=100, help="random parameter sets per model")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the states and the parameter sets")
     args = parser.parse_args()
     th.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)

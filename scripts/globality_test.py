@@ -13,7 +13,6 @@ at a time (one process and one torch thread each).
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing
 import time
@@ -22,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch as th
-from _common import append_rows, pyplot, read_rows
+from _common import append_rows, pyplot, read_rows, script_parser
 
 from sb3_bcqq import BCQQ
 from sb3_bcqq.evaluation import run_until_failure
@@ -60,11 +59,11 @@ def play(job: tuple[dict, Path, int, float]) -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = script_parser(__doc__)
     parser.add_argument("--experiment", type=Path, required=True, help="the folder of an experiment run")
-    parser.add_argument("--out", type=Path, default=Path("results/globality"))
-    parser.add_argument("--cap", type=float, default=100_000)
-    parser.add_argument("--episode-seeds", type=int, nargs="+", default=[0])
+    parser.add_argument("--out", type=Path, default=Path("results/globality"), help="output folder")
+    parser.add_argument("--cap", type=float, default=100_000, help="return at which an episode stops")
+    parser.add_argument("--episode-seeds", type=int, nargs="+", default=[0], help="reset seeds, one episode each")
     parser.add_argument("--workers", type=int, default=1, help="episodes at a time, one process each")
     args = parser.parse_args()
     if args.workers < 1:

@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 import torch as th
-from _common import append_rows, pyplot, read_rows
+from _common import append_rows, pyplot, read_rows, script_parser
 
 from sb3_bcqq import BCQQ, evaluate_seeded, set_estimates
 
@@ -49,14 +49,16 @@ def train_agent(path: Path) -> BCQQ:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0], formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", type=Path, default=Path("results/hardware"))
-    parser.add_argument("--model", type=Path, default=None)
-    parser.add_argument("--devices", nargs="+", default=["FakeMumbaiV2", "FakeKolkataV2", "FakeAlgiers"])
-    parser.add_argument("--shots", type=int, nargs="+", default=[32, 64, 128, 256, 512, 1024])
-    parser.add_argument("--episodes", type=int, default=10)
-    parser.add_argument("--zne", action=argparse.BooleanOptionalAction, default=True)
-    parser.add_argument("--seed", type=int, default=0)
+    parser = script_parser(__doc__)
+    parser.add_argument("--out", type=Path, default=Path("results/hardware"), help="output folder")
+    parser.add_argument("--model", type=Path, default=None, help="a trained VQCPolicy model (default: train one)")
+    parser.add_argument(
+        "--devices", nargs="+", default=["FakeMumbaiV2", "FakeKolkataV2", "FakeAlgiers"], help="fake IBM devices"
+    )
+    parser.add_argument("--shots", type=int, nargs="+", default=[32, 64, 128, 256, 512, 1024], help="shot counts")
+    parser.add_argument("--episodes", type=int, default=10, help="seeded episodes per device and shot count")
+    parser.add_argument("--zne", action=argparse.BooleanOptionalAction, default=True, help="zero-noise extrapolation too")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the simulators and the transpiler")
     args = parser.parse_args()
     th.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)

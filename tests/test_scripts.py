@@ -78,3 +78,23 @@ def test_effective_dimension_script(tmp_path):
     text = run("effective_dimension.py", "--out", tmp_path, "--states", 20, "--sets", 3)
     assert "| VQC cyclic | 42 |" in text and "| MLP 4-4-4-2 | 50 |" in text
     assert (tmp_path / "effective_dimension.csv").exists()
+
+
+def test_script_help_shows_the_whole_docstring_and_the_defaults():
+    sys.path.insert(0, str(SCRIPTS))
+    try:
+        from _common import script_parser
+    finally:
+        sys.path.remove(str(SCRIPTS))
+    parser = script_parser("What it does, over\ntwo lines.\n\n    python scripts/x.py --seed 3\n\nMore about it.\n")
+    parser.add_argument("--seed", type=int, default=0, help="the seed")
+    parser.add_argument("--model", default=None, help="a model (default: train one)")
+    parser.add_argument("--fast", action="store_true", help="go fast")
+    text = parser.format_help()
+    assert "What it does, over\ntwo lines." in text and "    python scripts/x.py --seed 3\n\nMore about it." in text
+    assert "the seed (default: 0)" in text and "a model (default: train one)\n" in text and "go fast\n" in text
+    assert "(default: None)" not in text and "(default: False)" not in text
+    help_text = run("globality_test.py", "--help")
+    assert (
+        "until the pole falls or the\nreturn reaches 100,000." in help_text and "--workers N`` plays N episodes" in help_text
+    )
