@@ -576,6 +576,8 @@ def cmd_experiment(args: argparse.Namespace) -> None:
         raise CliError("experiment run needs --out DIR (the folder of the run's checkpoints and results)")
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers must be >= 1, got {args.workers}")
+    if not 0 <= args.verbose <= 3:
+        raise CliError(f"--verbose must lie in 0..3 (Ray Tune's levels), got {args.verbose}")
     agents = None if args.agents is None else [a for a in args.agents.split(",") if a]
     summary = run_experiment(
         args.target,
@@ -616,14 +618,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--algo", default=None, help="the algorithm of --policy (default: read from the zip), e.g. dqn, ppo, qrdqn")
     p.add_argument("--epsilon", type=float, default=0.0, help="probability of a uniformly random action")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="fixes the dataset: resets, random actions, epsilon draws (default 0)")
     p.add_argument("--out", default="data.npz", help="FILE.npz, FILE.pkl (an SB3 ReplayBuffer) or minari:NAMESPACE/NAME-vN")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file (refused without it)")
     p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("train", help="train BCQQ on a dataset")
     p.add_argument("--data", required=True, help="FILE.npz, FILE.pkl, FILE.h5 (d3rlpy), minari:ID or a Minari dataset folder")
-    p.add_argument("--policy", default="VQCPolicy", choices=["MlpPolicy", "VQCPolicy"])
+    p.add_argument(
+        "--policy", default="VQCPolicy", choices=["MlpPolicy", "VQCPolicy"], help="BCQQ's policy (default VQCPolicy)"
+    )
     p.add_argument("--steps", type=int, default=None, help="gradient steps (default 10,000)")
     p.add_argument(
         "--hyperparams",
@@ -637,17 +641,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-actions", type=int, default=None, help="number of actions, for data that does not record it")
     p.add_argument("--eval-env", default=None, help="evaluate during training in this env (default: the data's env)")
     p.add_argument("--eval-freq", type=int, default=0, help="evaluate every this many steps (SeededEvalCallback)")
-    p.add_argument("--eval-episodes", type=int, default=10)
+    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default 10)")
     p.add_argument(
         "--eval-seed", type=int, default=1000, help="every evaluation resets episode i with this seed + i (default 1000)"
     )
     p.add_argument("--stop-at", type=float, default=None, help="stop when an evaluation's mean return reaches this")
-    p.add_argument("--tensorboard-log", default=None)
+    p.add_argument("--tensorboard-log", default=None, help="a folder for TensorBoard logs (the extra: sb3-bcqq[extra])")
     p.add_argument("--log-interval", type=int, default=1000, help="dump the logs every this many steps")
     p.add_argument("--save-freq", type=int, default=0, help="save a checkpoint every this many steps")
-    p.add_argument("--device", default="auto")
-    p.add_argument("--seed", type=int, default=None)
-    p.add_argument("-v", "--verbose", type=int, default=0, nargs="?", const=1)
+    p.add_argument("--device", default="auto", help="torch device (default auto: CUDA where there is one)")
+    p.add_argument("--seed", type=int, default=None, help="fixes the networks, the mini-batches and SPSA's directions")
+    p.add_argument(
+        "-v", "--verbose", type=int, default=0, nargs="?", const=1, help="0 quiet (default), 1 SB3's logs (-v), 2 debug"
+    )
     p.add_argument("--progress", action="store_true", help="show a progress bar")
     p.add_argument(
         "--out",
@@ -664,9 +670,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="evaluate a saved model on seeded episodes")
-    p.add_argument("--model", required=True)
+    p.add_argument("--model", required=True, help="a saved BCQQ model (.zip)")
     p.add_argument("--env", default=None, help="default: the env the model's data came from")
-    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
     p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i")
     p.set_defaults(func=cmd_evaluate)
 
@@ -675,13 +681,17 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--steps", type=int, default=20_000, help="gradient steps per agent")
     p.add_argument("--data-seed", type=int, default=DEMO.data_seed, help="which noisy-expert dataset (README: 0)")
-    p.add_argument("--out", default="bcqq_demo.zip")
+    p.add_argument("--out", default="bcqq_demo.zip", help="where the quantum agent is saved (default bcqq_demo.zip)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file (refused without it)")
-    p.add_argument("--progress", action="store_true")
+    p.add_argument("--progress", action="store_true", help="show a progress bar")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("experiment", help="run an experiment spec on Ray Tune, or rebuild its report")
-    p.add_argument("action", choices=["run", "report", "list"])
+    p.add_argument(
+        "action",
+        choices=["run", "report", "list"],
+        help="run a spec, rebuild a run's summary and plots, list the shipped specs",
+    )
     p.add_argument(
         "target", nargs="?", default=None, help="run: a spec file or a shipped spec's name; report: the run's folder"
     )
@@ -692,7 +702,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--agents", default=None, help="run only these agents' trials, comma-separated (the rest stay for --resume)"
     )
-    p.add_argument("-v", "--verbose", type=int, default=1)
+    p.add_argument("-v", "--verbose", type=int, default=1, help="Ray Tune's progress output, 0 (none) to 3 (default 1)")
     p.set_defaults(func=cmd_experiment)
     return parser
 

@@ -190,6 +190,7 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
         (["train", "--data", tmp_path / "d.npz", "--steps", "x"], "invalid int value: 'x'"),
         (["experiment", "run", "no-such-spec", "--out", tmp_path / "x"], "No spec at no-such-spec"),
         (["experiment", "run", "noisy-expert", "--out", tmp_path / "x", "--agents", "vqc,dqn"], "has no agent dqn"),
+        (["experiment", "run", "noisy-expert", "--out", tmp_path / "x", "-v", "7"], "--verbose must lie in 0..3"),
         (["collect", "--env", "CartPole-v9", "--n", "5"], "Environment version `v9` for environment `CartPole`"),
         (["train", "--data", tmp_path / "d.npz", "--eval-env", "cartpole-v1"], "Did you mean: `CartPole`?"),
         (["train", "--data", tmp_path / "d.npz", "--env", "Acrobot-v1"], "do not match the --env Acrobot-v1's"),
