@@ -65,6 +65,9 @@ def test_arrays_are_refused_with_the_reason():
         from_arrays(obs, action, reward, next_obs=obs)
     with pytest.raises(ValueError, match=r"actions must lie in 0..1 for 2 actions, got 0..2"):
         from_arrays(obs, action, reward, next_obs=obs, n_actions=2)
+    for n in (3.5, 0, "3"):  # 3.5 was taken as 3
+        with pytest.raises(ValueError, match=f"n_actions must be an integer >= 1, got {n!r}"):
+            from_arrays(obs, action, reward, next_obs=obs, n_actions=n)
     with pytest.raises(ValueError, match=r"reward has 4 rows, obs has 5"):
         from_arrays(obs, action, reward[:4], next_obs=obs, n_actions=3)
     with pytest.raises(ValueError, match=r"action must have shape \(N,\) or \(N, 1\)"):
