@@ -61,6 +61,14 @@ def test_the_readout_rule_gives_distinct_observables_for_any_action_count():
         build_circuit(2, 1, 2, observables=["ZI", "ZI"])
 
 
+def test_circuit_sizes_must_be_integers():
+    for kwargs in (dict(n_qubits=2.5), dict(n_layers="5"), dict(n_layers=2.0), dict(n_outputs=True), dict(n_inputs=2.5)):
+        ((name, value),) = kwargs.items()
+        with pytest.raises(ValueError, match=f"{name} must be an integer, got {value!r}"):
+            VQC(**kwargs)  # 2.5 qubits were a TypeError, '5' layers a comparison error
+    assert VQC(n_qubits=np.int64(3), n_layers=np.int32(2), n_outputs=2).circuit.n_qubits == 3
+
+
 def test_distinct_observables_give_distinct_outputs():
     th.manual_seed(0)
     vqc = VQC(n_qubits=3, n_layers=3, n_outputs=7).double()  # all seven Z-strings of 3 qubits

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import numbers
 from dataclasses import dataclass, field
 
 ROTATIONS = ("rx", "ry", "rz")
@@ -209,6 +210,10 @@ def build_circuit(
     ``weights[l, k, j]`` is ``(l * n_qubits + k) * 2 + j``. ``n_inputs`` input angles (default ``n_qubits``); every
     input must be uploaded at least once. The readout is :func:`default_observables` unless ``observables`` is given.
     """
+    sizes = dict(n_qubits=n_qubits, n_layers=n_layers, n_outputs=n_outputs, n_inputs=n_inputs)
+    for name, value in sizes.items():
+        if value is not None and (isinstance(value, bool) or not isinstance(value, numbers.Integral)):
+            raise ValueError(f"{name} must be an integer, got {value!r}")
     if n_qubits < 1 or n_layers < 1:
         raise ValueError(f"n_qubits and n_layers must be >= 1, got {n_qubits} and {n_layers}")
     if entanglement not in ENTANGLEMENTS:
