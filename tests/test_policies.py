@@ -92,3 +92,19 @@ def test_options_for_networks_the_policy_does_not_have_warn():
         warnings.simplefilter("error")  # a mixed policy uses both
         mixed = BCQQ("VQCPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=[8], generator_network="mlp"))
     assert [m.out_features for m in mixed.policy.generator.modules() if isinstance(m, th.nn.Linear)] == [8, 2]
+
+
+def test_mlp_options_torch_would_fail_on_are_named():
+    buffer = noisy_expert_transitions(20, epsilon=0.1, seed=0)
+    for net_arch in ([64.5], "64", 64, [0], [-3], dict(pi=[64], qf=[64])):
+        with pytest.raises(
+            ValueError, match=r"net_arch must be a list of hidden-layer sizes \(integers >= 1; \[\] for none\)"
+        ):
+            BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=net_arch))
+    for activation_fn in ("relu", th.relu):
+        with pytest.raises(ValueError, match=r"activation_fn must be a torch.nn module class, e.g. torch.nn.ReLU"):
+            BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(activation_fn=activation_fn))
+    with pytest.raises(ValueError, match="exploration_rate must lie in"):
+        BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(exploration_rate="0.1"))
+    linear = BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=(), activation_fn=th.nn.Tanh))
+    assert [m.out_features for m in linear.policy.q_net.modules() if isinstance(m, th.nn.Linear)] == [2]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 import warnings
 from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
@@ -36,6 +37,22 @@ class BCQValues(NamedTuple):
     next_q_values: th.Tensor  # Q(s') (B, A), no gradient
     next_logits: th.Tensor  # the generator's logits at s' (B, A), no gradient
     next_q_target: th.Tensor  # the target network's Q(s') (B, A), no gradient
+
+
+def _check_mlp_options(net_arch: Any, activation_fn: Any) -> None:
+    """Refuse MLP options that torch would fail on later with a message about tensors, naming the option."""
+    layers = net_arch if isinstance(net_arch, (list, tuple)) else None
+    if net_arch is not None and (
+        layers is None or any(isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1 for n in layers)
+    ):
+        raise ValueError(
+            f"net_arch must be a list of hidden-layer sizes (integers >= 1; [] for none), e.g. [256, 256], got {net_arch!r}"
+        )
+    if not (isinstance(activation_fn, type) and issubclass(activation_fn, nn.Module)):
+        raise ValueError(
+            f"activation_fn must be a torch.nn module class, e.g. torch.nn.ReLU or torch.nn.Tanh (not a function or a "
+            f"name), got {activation_fn!r}"
+        )
 
 
 class BCQQPolicy(BasePolicy):
@@ -122,6 +139,7 @@ class BCQQPolicy(BasePolicy):
                 "mixed policies take q_network= / generator_network=",
                 stacklevel=2,
             )
+        _check_mlp_options(net_arch, activation_fn)
         self.net_arch = [256, 256] if net_arch is None else list(net_arch)
         self.activation_fn = activation_fn
         self.angle_scaling = angle_scaling
@@ -129,8 +147,12 @@ class BCQQPolicy(BasePolicy):
         self.input_map = input_map
         self.output_lr_scale = float(output_lr_scale)
         self.threshold = float(threshold)
-        if not 0.0 <= exploration_rate <= 1.0:
-            raise ValueError(f"exploration_rate must lie in [0, 1], got {exploration_rate}")
+        if (
+            isinstance(exploration_rate, bool)
+            or not isinstance(exploration_rate, (int, float))
+            or not 0 <= exploration_rate <= 1
+        ):
+            raise ValueError(f"exploration_rate must lie in [0, 1], got {exploration_rate!r}")
         self.exploration_rate = float(exploration_rate)
         assert isinstance(action_space, spaces.Discrete)
         self.n_features = n_features(observation_space)
