@@ -136,7 +136,8 @@ def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
         tmp_path / "bad.yml",
         agents=dict(
             good=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4])),
-            bad=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4], no_such_option=1)),
+            # an option only the optimizer refuses, when the trial builds it
+            bad=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4], optimizer_kwargs=dict(eps=-1.0))),
         ),
         datasets=dict(kind="noisy_expert", size=[25], epsilon=0.1, seeds=[0]),
         steps=200,
@@ -145,13 +146,13 @@ def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
     assert summary.completed == ["good__default__n25__d0__s0"]
     assert (
         list(summary.failed) == ["bad__default__n25__d0__s0"]
-        and "no_such_option" in summary.failed["bad__default__n25__d0__s0"]
+        and "Invalid epsilon value: -1.0" in summary.failed["bad__default__n25__d0__s0"]
     )
     with open(tmp_path / "out" / "failures.csv", newline="") as fh:
         assert [r["trial"] for r in csv.DictReader(fh)] == ["bad__default__n25__d0__s0"]
     assert {r["agent"] for r in rows_of(tmp_path / "out")} == {"good"}
     listed = (tmp_path / "out" / "summary.md").read_text().split("Trials not complete:")[1]
-    assert "bad__default__n25__d0__s0: " in listed and "no_such_option" in listed and "good__" not in listed
+    assert "bad__default__n25__d0__s0: " in listed and "Invalid epsilon value" in listed and "good__" not in listed
     # a record left by an earlier, interrupted run does not outlive the trial's completion
     with open(tmp_path / "out" / "failures.csv", "a", newline="") as fh:
         csv.writer(fh).writerow(["good__default__n25__d0__s0", "did not finish (interrupted: continue with --resume)"])
@@ -160,7 +161,7 @@ def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
     shutil.rmtree(tmp_path / "out" / "trials" / "good__default__n25__d0__s0")
     text = write_report(tmp_path / "out", plots=False)
     assert "0 of 2 trials complete" in text and "No trial is complete yet." in text
-    assert "bad__default__n25__d0__s0: " in text.split("Trials not complete:")[1] and "no_such_option" in text
+    assert "bad__default__n25__d0__s0: " in text.split("Trials not complete:")[1] and "Invalid epsilon value" in text
 
 
 def test_spec_errors_name_the_file_and_the_key(tmp_path):
@@ -192,6 +193,18 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(agents=dict(a=dict(policy="MlpPolicy", threshold=1.5))), r"'agents.a' threshold must lie in \[0, 1\], got 1.5"),
         (dict(search=dict(grid=dict(tau=[0.5, 0.0]))), r"'agents.mlp \(search point tau=0.0\)' tau must lie in \(0, 1\]"),
         (dict(search=dict(grid=dict(threshold=[0.3, "0.1"]))), "'search.grid.threshold' must be a number, got the string"),
+        (
+            dict(agents=dict(a=dict(policy="MlpPolicy", policy_kwargs=dict(net_arh=[4])))),
+            r"'agents.a' policy_kwargs 'net_arh': not an option of the policy \(its options: activation_fn, .*net_arch",
+        ),
+        (
+            dict(agents=dict(a=dict(policy="VQCPolicy", policy_kwargs=dict(exploration_rate=2)))),
+            r"'agents.a' exploration_rate must lie in \[0, 1\], got 2",
+        ),
+        (
+            dict(search=dict(grid={"policy_kwargs.net_arch": [[4], [0]]})),
+            r"'agents.mlp \(search point net_arch=\[0\]\)' net_arch must be a list of hidden-layer sizes",
+        ),
     ]
     for changes, message in cases:
         path = write_spec(tmp_path / "spec.yml", **changes)

@@ -116,10 +116,8 @@ class BCQQPolicy(BasePolicy):
             optimizer_kwargs=optimizer_kwargs,
             normalize_images=normalize_images,
         )
+        self._check_settings(q_network, generator_network, net_arch, activation_fn, exploration_rate)
         generator_network = q_network if generator_network is None else generator_network
-        for kind in (q_network, generator_network):
-            if kind not in NETWORK_KINDS:
-                raise ValueError(f"Unknown network kind {kind!r}; use one of {NETWORK_KINDS}")
         self.q_network, self.generator_network = q_network, generator_network
         kinds = {q_network, generator_network}
         unused = [
@@ -139,7 +137,6 @@ class BCQQPolicy(BasePolicy):
                 "mixed policies take q_network= / generator_network=",
                 stacklevel=2,
             )
-        _check_mlp_options(net_arch, activation_fn)
         self.net_arch = [256, 256] if net_arch is None else list(net_arch)
         self.activation_fn = activation_fn
         self.angle_scaling = angle_scaling
@@ -147,12 +144,6 @@ class BCQQPolicy(BasePolicy):
         self.input_map = input_map
         self.output_lr_scale = float(output_lr_scale)
         self.threshold = float(threshold)
-        if (
-            isinstance(exploration_rate, bool)
-            or not isinstance(exploration_rate, (int, float))
-            or not 0 <= exploration_rate <= 1
-        ):
-            raise ValueError(f"exploration_rate must lie in [0, 1], got {exploration_rate!r}")
         self.exploration_rate = float(exploration_rate)
         assert isinstance(action_space, spaces.Discrete)
         self.n_features = n_features(observation_space)
@@ -171,6 +162,45 @@ class BCQQPolicy(BasePolicy):
             self.vqc_kwargs,
             self.input_map,
         )
+
+    @classmethod
+    def check_options(cls, **options: Any) -> None:
+        """Refuse ``policy_kwargs`` that this policy does not take, or whose values the constructor refuses first,
+        naming them, without building anything (options left out take their defaults). E.g. an experiment spec's
+        agents are checked so before any trial starts."""
+        import inspect
+
+        parameters = inspect.signature(BCQQPolicy.__init__).parameters
+        names = set(parameters) - {"self", "observation_space", "action_space", "lr_schedule"}
+        unknown = sorted(set(options) - names)
+        if unknown:
+            raise ValueError(
+                f"policy_kwargs {', '.join(map(repr, unknown))}: not an option of the policy (its options: "
+                f"{', '.join(sorted(names))})"
+            )
+        values = {**{k: p.default for k, p in parameters.items()}, **cls._default_options(), **options}
+        cls._check_settings(**{k: values[k] for k in inspect.signature(cls._check_settings).parameters})
+
+    @classmethod
+    def _default_options(cls) -> dict[str, Any]:
+        """The options a subclass sets before :class:`BCQQPolicy` gets them (its networks)."""
+        return {}
+
+    @staticmethod
+    def _check_settings(
+        q_network: str, generator_network: str | None, net_arch: Any, activation_fn: Any, exploration_rate: Any
+    ) -> None:
+        """Refuse options of the wrong kind or outside their range, naming the option."""
+        for kind in (q_network, q_network if generator_network is None else generator_network):
+            if kind not in NETWORK_KINDS:
+                raise ValueError(f"Unknown network kind {kind!r}; use one of {NETWORK_KINDS}")
+        _check_mlp_options(net_arch, activation_fn)
+        if (
+            isinstance(exploration_rate, bool)
+            or not isinstance(exploration_rate, (int, float))
+            or not 0 <= exploration_rate <= 1
+        ):
+            raise ValueError(f"exploration_rate must lie in [0, 1], got {exploration_rate!r}")
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.q_net = self._make(self.q_network)
@@ -381,5 +411,8 @@ class VQCPolicy(BCQQPolicy):
     Mixed policies: ``policy_kwargs=dict(generator_network="mlp")``."""
 
     def __init__(self, observation_space: spaces.Space, action_space: spaces.Space, lr_schedule: Schedule, **kwargs: Any):
-        kwargs.setdefault("q_network", "vqc")
-        super().__init__(observation_space, action_space, lr_schedule, **kwargs)
+        super().__init__(observation_space, action_space, lr_schedule, **{**self._default_options(), **kwargs})
+
+    @classmethod
+    def _default_options(cls) -> dict[str, Any]:
+        return dict(q_network="vqc")

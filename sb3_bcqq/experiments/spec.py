@@ -24,7 +24,8 @@ required):
   ``.npz`` file, relative to the spec); a ``minari`` or ``file`` dataset must be of the env's spaces;
 * ``agents`` *: name -> the keyword arguments of :class:`~sb3_bcqq.bcqq.bcqq.BCQQ` (``policy`` *, ``learning_rate``,
   ``policy_kwargs``, ...), plus optionally ``dataset_seeds`` (a subset of the datasets' seeds for this agent) and
-  ``steps`` (its own budget);
+  ``steps`` (its own budget); every configuration's arguments and policy options are checked on load
+  (``BCQQ.check_arguments``, ``BCQQPolicy.check_options``), what only building the networks finds fails the trial;
 * ``seeds`` *: training seeds; ``steps`` *: gradient steps per trial;
 * ``evaluation``: ``every`` (steps between evaluations, default 1000), ``episodes`` (10), ``seed`` (1000: episode
   ``i`` is reset with ``seed + i``);
@@ -45,7 +46,7 @@ import json
 import pathlib
 import re
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import yaml
 
@@ -353,6 +354,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     import inspect
 
     from sb3_bcqq.bcqq.bcqq import BCQQ  # the keyword arguments the agents may set
+    from sb3_bcqq.bcqq.policies import BCQQPolicy
 
     parameters = inspect.signature(BCQQ.__init__).parameters
     bcqq_args = set(parameters) - {"self", "env", "replay_buffer", "_init_setup_model"}
@@ -443,12 +445,14 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         raw=json.loads(json.dumps(raw)),
     )
     checked = set()
-    for trial in spec.trials():  # names unique; every configuration's BCQQ arguments in their ranges
+    for trial in spec.trials():  # names unique; every configuration's BCQQ arguments and policy options checked
         if (trial.agent, trial.config) not in checked:
             checked.add((trial.agent, trial.config))
             arguments = {k: v for k, v in trial.kwargs.items() if k not in ("policy", "policy_kwargs")}
             try:
                 BCQQ.check_arguments(**arguments)
+                policy = cast(type[BCQQPolicy], BCQQ.policy_aliases[trial.kwargs["policy"]])
+                policy.check_options(**trial.kwargs.get("policy_kwargs", {}))
             except (ValueError, TypeError) as err:
                 where = f"agents.{trial.agent}" + ("" if trial.config == "default" else f" (search point {trial.config})")
                 raise _fail(source, where, str(err)) from err
