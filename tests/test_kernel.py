@@ -340,10 +340,11 @@ def test_the_backward_leaves_what_the_graph_keeps_as_it_was(path, n_qubits):
 
 
 @pytest.mark.parametrize("path", PATHS)
+@pytest.mark.filterwarnings("ignore:`torch.jit.script` is deprecated:DeprecationWarning")  # inside torch.func.hessian
 def test_higher_derivatives_are_refused_and_torch_func_gives_them(path):
     """The hand-written backward gives first derivatives; asked for a graph of them (create_graph=True) it says so,
     instead of a result without the second-order terms. torch.func's Hessian equals central differences of the
-    first derivatives."""
+    first derivatives, also from a kernel first called under nested transforms."""
     circuit = build_circuit(4, 2, 2, "cyclic", "chain")
     kernel = CircuitKernel(circuit, path)
     gen = th.Generator().manual_seed(1)
@@ -363,6 +364,13 @@ def test_higher_derivatives_are_refused_and_torch_func_gives_them(path):
     finite = th.stack([(first(w + h * e) - first(w - h * e)) / (2 * h) for e in eye])
     th.testing.assert_close(hessian, finite, rtol=0, atol=1e-7)
     th.testing.assert_close(hessian, hessian.T, rtol=0, atol=1e-12)
+    # a kernel first used under nested transforms makes its constants as plain tensors: later transforms, and plain
+    # calls, still work (constants cached at a transform's level failed every later nested call)
+    fresh = CircuitKernel(circuit, path)
+    total = lambda weights: fresh.expectations(x, weights).sum()  # noqa: E731
+    for again in (th.func.jacrev(th.func.jacrev(total)), th.func.hessian(total), th.func.jacrev(th.func.jacrev(total))):
+        th.testing.assert_close(again(w), hessian, rtol=0, atol=1e-12)
+    th.testing.assert_close(fresh.expectations(x, w), kernel.expectations(x, w), rtol=0, atol=0)
 
 
 @pytest.mark.parametrize("path", PATHS)

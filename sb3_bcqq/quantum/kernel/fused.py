@@ -42,7 +42,7 @@ import numpy as np
 import torch as th
 
 from sb3_bcqq.quantum.circuit import ROTATIONS
-from sb3_bcqq.quantum.kernel.autograd import check_first_order
+from sb3_bcqq.quantum.kernel.autograd import check_first_order, outside_transforms
 from sb3_bcqq.quantum.kernel.plan import KernelPlan, z_signs
 
 # -i P for P = X, Y, Z: R_P(t) = cos(t/2) I + sin(t/2) (-i P)
@@ -375,6 +375,9 @@ class FusedPath:
             return rt
         if dtype.is_complex:  # the same constants, found by a state's dtype
             return self._runtime(th.float64 if dtype == th.complex128 else th.float32, device)
+        if th._C._are_functorch_transforms_active():  # made as plain tensors, to be cached
+            with outside_transforms():
+                return self._runtime(dtype, device)
         cdtype = th.complex128 if dtype == th.float64 else th.complex64
         # contiguous copies: a transposed constant makes every product with it slower
         real = lambda a: th.as_tensor(np.array(a, dtype=np.float64), dtype=dtype, device=device).contiguous()  # noqa: E731

@@ -46,7 +46,7 @@ import numpy as np
 import torch as th
 
 from sb3_bcqq.quantum.circuit import Gate
-from sb3_bcqq.quantum.kernel.autograd import check_first_order
+from sb3_bcqq.quantum.kernel.autograd import check_first_order, outside_transforms
 from sb3_bcqq.quantum.kernel.plan import KernelPlan
 
 # -i P for the rotations R_P(t) = cos(t/2) I + sin(t/2) (-i P)
@@ -411,6 +411,9 @@ class StatevectorPath:
         rt = self._runtimes.get(key)
         if rt is not None:
             return rt
+        if th._C._are_functorch_transforms_active():  # made as plain tensors, to be cached
+            with outside_transforms():
+                return self._runtime(program, dtype, device)
         cdtype = th.complex128 if dtype == th.float64 else th.complex64
 
         def real(a: np.ndarray) -> th.Tensor:
