@@ -3,7 +3,8 @@
 * :mod:`~sb3_bcqq.quantum.kernel.plan`: the :class:`KernelPlan` (segments, readout, idle weights) and
   :func:`choose_path`, the one place that decides which path simulates a circuit;
 * :mod:`~sb3_bcqq.quantum.kernel.fused`: dense unitaries per segment, a hand-written backward (few qubits);
-* :mod:`~sb3_bcqq.quantum.kernel.statevector`: gates applied to the state vector in fused stages (more qubits).
+* :mod:`~sb3_bcqq.quantum.kernel.statevector`: gates applied to the state vector in fused stages (more qubits);
+* :mod:`~sb3_bcqq.quantum.kernel.autograd`: what both share with autograd and ``torch.func``.
 
 :class:`CircuitKernel` is what the rest of the package uses: it compiles the plan, builds the chosen path and
 forwards to it. Both paths take weights with leading parameter-set dimensions ``(P, n_weights)`` (several circuits on
