@@ -95,6 +95,9 @@ def test_collect_with_any_sb3_algorithm_and_into_minari(tmp_path, monkeypatch, c
     main(["collect", "--policy", str(tmp_path / "ppo.zip"), "--n", "50", "--out", "minari:cartpole/ppo-v0"])
     main(["collect", "--policy", str(tmp_path / "ppo.zip"), "--algo", "ppo", "--n", "20", "--out", str(tmp_path / "p.pkl")])
     assert "to the local Minari dataset 'cartpole/ppo-v0'" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as exit_info:  # DQN's load failed on PPO's settings
+        main(["collect", "--policy", str(tmp_path / "ppo.zip"), "--algo", "dqn", "--out", str(tmp_path / "q.pkl")])
+    assert exit_info.value.code == 2 and "ppo.zip holds a PPO model, not a DQN one; leave out" in capsys.readouterr().err
     main(["train", "--data", "minari:cartpole/ppo-v0", "--steps", "5", "--out", str(tmp_path / "m")])
     main(["train", "--data", str(tmp_path / "p.pkl"), "--steps", "5", "--policy", "MlpPolicy", "--out", str(tmp_path / "p")])
     assert BCQQ.load(tmp_path / "m.zip").env_id == "CartPole-v1"

@@ -98,6 +98,18 @@ def algorithm_class(name: str) -> Any:
 
 
 def load_model(path: str | pathlib.Path, algo: str | None = None, **kwargs: Any) -> Any:
-    """Load an SB3, sb3-contrib or BCQQ model ``.zip``; the algorithm is read from the file unless ``algo`` names it."""
-    cls = algorithm_class(algo or algorithm_of(path))
+    """Load an SB3, sb3-contrib or BCQQ model ``.zip``; the algorithm is read from the file unless ``algo`` names it
+    (an ``algo`` other than the one the file shows is refused: the other class cannot load it)."""
+    if algo is None:
+        return algorithm_class(algorithm_of(path)).load(path, **kwargs)
+    cls = algorithm_class(algo)
+    try:
+        found = algorithm_of(path)
+    except ValueError:  # the file does not tell: take the name given
+        found = None
+    if found is not None and algorithm_class(found) is not cls:
+        raise ValueError(
+            f"{path} holds a {algorithm_class(found).__name__} model, not a {cls.__name__} one; leave out the algorithm "
+            "(it is read from the file)"
+        )
     return cls.load(path, **kwargs)
