@@ -27,6 +27,7 @@ import torch as th
 from torch import nn
 from torch.func import functional_call, jacrev, vmap
 
+from sb3_bcqq.common.seeds import is_number
 from sb3_bcqq.quantum.vqc import VQC
 
 OUTPUT_MAPS = ("softmax", "parity")
@@ -48,7 +49,7 @@ def output_probabilities(outputs: th.Tensor, output_map: str = "softmax", temper
 
 
 def _check_temperature(temperature: Any) -> None:
-    if isinstance(temperature, bool) or not isinstance(temperature, (int, float)) or not 0 < temperature < math.inf:
+    if not is_number(temperature) or not 0 < temperature < math.inf:
         raise ValueError(f"temperature must be a number > 0 (the softmax's), got {temperature!r}")
 
 
@@ -178,7 +179,7 @@ def effective_dimension(fishers: th.Tensor, n: float | list | np.ndarray, gamma:
     """Effective dimension ``d_eff(n)`` (Abbas et al.) for each data size ``n``, from ``(M, d, d)`` Fisher matrices
     (normalised here; pass the raw ones). Divide by ``d`` for the normalised effective dimension."""
     _check_fishers(fishers)
-    if isinstance(gamma, bool) or not isinstance(gamma, (int, float)) or not 0 < gamma <= 1:
+    if not is_number(gamma) or not 0 < gamma <= 1:
         raise ValueError(f"gamma must lie in (0, 1] (Abbas et al.), got {gamma!r}")
     sizes = np.atleast_1d(np.asarray(n, dtype=np.float64))
     if (sizes <= 1).any():

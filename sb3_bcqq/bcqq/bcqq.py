@@ -26,7 +26,7 @@ from sb3_bcqq.bcqq.policies import BCQQPolicy, BCQValues, MlpPolicy, VQCPolicy
 from sb3_bcqq.bcqq.steps import GradientStep, StepResult, make_gradient_step
 from sb3_bcqq.common.models import LEGACY_POLICY_MODULES, algorithm_of, policy_module, saved_data
 from sb3_bcqq.common.optim import FusedAdamStep
-from sb3_bcqq.common.seeds import is_seed
+from sb3_bcqq.common.seeds import is_number, is_seed
 from sb3_bcqq.common.spaces import check_spaces
 from sb3_bcqq.data.buffers import (
     PackedTransitions,
@@ -82,11 +82,6 @@ def _pickled_class_name(serialized: str) -> str | None:
         if module.startswith("sb3_bcqq") and name.isidentifier():
             return name
     return None
-
-
-def _is_real(value: Any) -> bool:
-    """Whether ``value`` is a real number (Python or numpy; not a bool, not NaN)."""
-    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and value == value
 
 
 class BCQQ(OffPolicyAlgorithm):
@@ -261,10 +256,10 @@ class BCQQ(OffPolicyAlgorithm):
     ) -> None:
         """Refuse settings of the wrong type or outside their range, naming the setting."""
         rate = learning_rate(1.0) if callable(learning_rate) else learning_rate
-        if not _is_real(rate) or not rate > 0:
+        if not is_number(rate) or not rate > 0:
             raise ValueError(f"learning_rate must be > 0 (or a schedule whose value is > 0), got {learning_rate!r}")
         for name, value, low_open in (("gamma", gamma, False), ("threshold", threshold, False), ("tau", tau, True)):
-            if not _is_real(value) or not (0.0 < value <= 1.0 if low_open else 0.0 <= value <= 1.0):
+            if not is_number(value) or not (0.0 < value <= 1.0 if low_open else 0.0 <= value <= 1.0):
                 raise ValueError(f"{name} must lie in {'(0' if low_open else '[0'}, 1], got {value!r}")
         for name, value in (("batch_size", batch_size), ("target_update_interval", target_update_interval)):
             if not is_seed(value) or value < 1:

@@ -23,6 +23,7 @@ from sb3_bcqq.bcqq.networks import (
     joint_forward_with_next,
     make_network,
 )
+from sb3_bcqq.common.seeds import is_number
 from sb3_bcqq.common.spaces import check_spaces, n_features
 
 if TYPE_CHECKING:
@@ -195,11 +196,7 @@ class BCQQPolicy(BasePolicy):
             if kind not in NETWORK_KINDS:
                 raise ValueError(f"Unknown network kind {kind!r}; use one of {NETWORK_KINDS}")
         _check_mlp_options(net_arch, activation_fn)
-        if (
-            isinstance(exploration_rate, bool)
-            or not isinstance(exploration_rate, (int, float))
-            or not 0 <= exploration_rate <= 1
-        ):
+        if not is_number(exploration_rate) or not 0 <= exploration_rate <= 1:
             raise ValueError(f"exploration_rate must lie in [0, 1], got {exploration_rate!r}")
 
     def _build(self, lr_schedule: Schedule) -> None:

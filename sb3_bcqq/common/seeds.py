@@ -1,4 +1,4 @@
-"""What counts as a seed: the one check behind every seed argument's error message."""
+"""What counts as a seed, and as a number: the checks behind the arguments' error messages."""
 
 from __future__ import annotations
 
@@ -13,3 +13,9 @@ def is_seed(value: Any, below: int | None = None) -> bool:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
         return False
     return below is None or bool(value < below)
+
+
+def is_number(value: Any) -> bool:
+    """Whether ``value`` is a real number (Python or numpy; not a bool, not NaN), so that comparing it means what it
+    says (a string or ``None`` fails to compare, ``True`` compares as 1)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and value == value

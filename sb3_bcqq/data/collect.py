@@ -10,7 +10,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.actions import action_function
-from sb3_bcqq.common.seeds import is_seed
+from sb3_bcqq.common.seeds import is_number, is_seed
 from sb3_bcqq.common.spaces import check_spaces, stored_shape
 from sb3_bcqq.data.buffers import arrays_to_buffer, record_env_id
 
@@ -37,7 +37,7 @@ def collect_transitions(
     """
     if not is_seed(n) or n < 1:
         raise ValueError(f"n must be an integer >= 1 (transitions), got {n!r}")
-    if isinstance(epsilon, bool) or not isinstance(epsilon, (int, float)) or not 0.0 <= epsilon <= 1.0:
+    if not is_number(epsilon) or not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must lie in [0, 1], got {epsilon!r}")
     if not isinstance(env, (str, gym.Env)):
         raise TypeError(
