@@ -27,6 +27,9 @@ def main() -> None:
     parser.add_argument("models", type=Path, nargs="+", help="saved BCQQ models (.zip)")
     parser.add_argument("--buffer", type=Path, required=True, help="the dataset they were trained on (.npz)")
     args = parser.parse_args()
+    for path in [args.buffer, *args.models]:
+        if not path.exists():
+            parser.error(f"no file {path}")
     th.set_num_threads(1)
     data = buffer_arrays(load_npz(args.buffer))
     expert = CartPoleExpert()

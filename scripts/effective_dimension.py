@@ -42,6 +42,9 @@ def main() -> None:
     parser.add_argument("--sets", type=int, default=100, help="random parameter sets per model")
     parser.add_argument("--seed", type=int, default=0, help="seed of the states and the parameter sets")
     args = parser.parse_args()
+    for name in ("states", "sets"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name} must be >= 1, got {getattr(args, name)}")
     th.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     states = buffer_arrays(collect_transitions("CartPole-v1", args.states, seed=args.seed))["obs"]

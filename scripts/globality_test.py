@@ -68,6 +68,13 @@ def main() -> None:
     args = parser.parse_args()
     if args.workers < 1:
         parser.error(f"--workers takes a whole number of at least 1, got {args.workers}")
+    if not (args.experiment / "trials").is_dir():
+        parser.error(
+            f"{args.experiment} is not the folder of an experiment run (it has no trials/): give the --out of "
+            "sb3-bcqq experiment run"
+        )
+    if args.cap <= 0:
+        parser.error(f"--cap must be > 0, got {args.cap:g}")
     th.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "globality.csv"

@@ -48,7 +48,8 @@ def train_agent(path: Path) -> BCQQ:
     return model
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """The command line, checked before anything runs."""
     parser = script_parser(__doc__)
     parser.add_argument("--out", type=Path, default=Path("results/hardware"), help="output folder")
     parser.add_argument("--model", type=Path, default=None, help="a trained VQCPolicy model (default: train one)")
@@ -60,6 +61,22 @@ def main() -> None:
     parser.add_argument("--zne", action=argparse.BooleanOptionalAction, default=True, help="zero-noise extrapolation too")
     parser.add_argument("--seed", type=int, default=0, help="seed of the simulators and the transpiler")
     args = parser.parse_args()
+    if args.model is not None and not args.model.exists():  # a misspelt path would be trained and written over
+        parser.error(f"no model at {args.model}; leave out --model to train the expert agent")
+    if min(args.shots) < 1 or args.episodes < 1:
+        parser.error(f"--shots and --episodes must be >= 1, got {args.shots} and {args.episodes}")
+    from sb3_bcqq.hardware import fake_device
+
+    for name in args.devices:  # before the first run, not after it
+        try:
+            fake_device(name)
+        except ValueError as err:
+            parser.error(str(err))
+    return args
+
+
+def main() -> None:
+    args = parse_args()
     th.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     from sb3_bcqq.hardware.backends import BackendEstimator, noisy_simulator
@@ -78,7 +95,7 @@ def main() -> None:
         row = dict(
             estimator=estimator,
             device=device,
-            shots=shots,
+            shots=n_shots,
             zne=zne,
             mean=float(returns.mean()),
             std=float(returns.std()),
@@ -87,7 +104,7 @@ def main() -> None:
         )
         append_rows(csv_path, [row])
         print(
-            f"{estimator:10s} {device:14s} shots {shots:5d} zne {zne!s:5s}: mean {returns.mean():6.1f} ({row['wall_s']} s)",
+            f"{estimator:10s} {device:14s} shots {n_shots:5d} zne {zne!s:5s}: mean {returns.mean():6.1f} ({row['wall_s']} s)",
             flush=True,
         )
 

@@ -80,6 +80,34 @@ def test_effective_dimension_script(tmp_path):
     assert (tmp_path / "effective_dimension.csv").exists()
 
 
+@pytest.mark.slow
+def test_hardware_validation_on_a_fake_device_and_resumed(tmp_path):
+    from sb3_bcqq import BCQQ, noisy_expert_transitions
+
+    model = BCQQ("VQCPolicy", None, replay_buffer=noisy_expert_transitions(20, seed=0), seed=0)
+    model.save(tmp_path / "agent.zip")
+    common = ("--model", tmp_path / "agent.zip", "--out", tmp_path, "--devices", "FakeMumbaiV2", "--shots", 32)
+    text = run("paper_hardware_validation.py", *common, "--episodes", 1)
+    with open(tmp_path / "hardware.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [(r["estimator"], r["device"], r["shots"], r["zne"]) for r in rows] == [
+        ("exact", "-", "0", "False"),
+        ("shots", "ideal", "32", "False"),
+        ("device", "FakeMumbaiV2", "32", "False"),
+        ("device", "FakeMumbaiV2", "32", "True"),
+    ]
+    assert all(float(r["mean"]) >= 8 for r in rows) and "| FakeMumbaiV2 + ZNE (1, 3) |" in text
+    assert (
+        "FakeMumbaiV2" not in run("paper_hardware_validation.py", *common, "--episodes", 1).split("| estimator")[0]
+    )  # resumed
+    assert len((tmp_path / "hardware.csv").read_text().splitlines()) == 5
+    # a misspelt --model was trained and written there
+    assert "no model at" in run(
+        "paper_hardware_validation.py", "--model", tmp_path / "missing.zip", "--out", tmp_path / "bad", ok=False
+    )
+    assert not (tmp_path / "missing.zip").exists() and not (tmp_path / "bad").exists()
+
+
 def test_script_help_shows_the_whole_docstring_and_the_defaults():
     sys.path.insert(0, str(SCRIPTS))
     try:
