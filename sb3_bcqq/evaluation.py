@@ -13,7 +13,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_bcqq.common.actions import action_function
-from sb3_bcqq.common.seeds import is_seed
+from sb3_bcqq.common.seeds import is_count, is_seed
 from sb3_bcqq.common.spaces import spaces_match
 
 
@@ -68,7 +68,7 @@ def evaluate_seeded(
         many steps as well as by its own limit (``None``: the registered limit, or the env's own)
     """
     _check_one_env(env, "env", "for a VecEnv use SB3's evaluate_policy, or pass the env id")
-    if not is_seed(n_episodes) or n_episodes < 1:
+    if not is_count(n_episodes):
         raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
     _check_seed(seed)
     if max_episode_steps is not None and (

@@ -26,7 +26,7 @@ from sb3_bcqq.bcqq.policies import BCQQPolicy, BCQValues, MlpPolicy, VQCPolicy
 from sb3_bcqq.bcqq.steps import GradientStep, StepResult, make_gradient_step
 from sb3_bcqq.common.models import LEGACY_POLICY_MODULES, algorithm_of, policy_module, saved_data
 from sb3_bcqq.common.optim import FusedAdamStep
-from sb3_bcqq.common.seeds import is_number, is_seed
+from sb3_bcqq.common.seeds import is_count, is_number, is_seed
 from sb3_bcqq.common.spaces import check_spaces
 from sb3_bcqq.data.buffers import (
     PackedTransitions,
@@ -262,7 +262,7 @@ class BCQQ(OffPolicyAlgorithm):
             if not is_number(value) or not (0.0 < value <= 1.0 if low_open else 0.0 <= value <= 1.0):
                 raise ValueError(f"{name} must lie in {'(0' if low_open else '[0'}, 1], got {value!r}")
         for name, value in (("batch_size", batch_size), ("target_update_interval", target_update_interval)):
-            if not is_seed(value) or value < 1:
+            if not is_count(value):
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
         if loss not in Q_LOSSES:
             raise ValueError(f"loss must be one of {Q_LOSSES}, got {loss!r}")

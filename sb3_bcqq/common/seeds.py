@@ -1,4 +1,4 @@
-"""What counts as a seed, and as a number: the checks behind the arguments' error messages."""
+"""What counts as a seed, a count and a number: the checks behind the arguments' error messages."""
 
 from __future__ import annotations
 
@@ -13,6 +13,11 @@ def is_seed(value: Any, below: int | None = None) -> bool:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
         return False
     return below is None or bool(value < below)
+
+
+def is_count(value: Any) -> bool:
+    """Whether ``value`` is an integer >= 1 (Python or numpy; not a bool): a number of steps, actions, episodes, ..."""
+    return is_seed(value) and bool(value >= 1)
 
 
 def is_number(value: Any) -> bool:

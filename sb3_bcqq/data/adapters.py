@@ -25,7 +25,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.imports import require
-from sb3_bcqq.common.seeds import is_seed
+from sb3_bcqq.common.seeds import is_count
 from sb3_bcqq.common.spaces import check_spaces, invalid_observation_rows, stored_shape
 from sb3_bcqq.data.buffers import arrays_to_buffer, buffer_arrays, env_id_of, n_transitions, record_env_id
 
@@ -62,7 +62,7 @@ def _action_space(n_actions: int | None, action_space: spaces.Space | None) -> s
             "The number of actions is unknown: pass n_actions= (or action_space=gymnasium.spaces.Discrete(n)). It is not "
             "taken from the data, where an action that never occurs would give a model with too few actions"
         )
-    if not is_seed(n_actions) or n_actions < 1:
+    if not is_count(n_actions):
         raise ValueError(f"n_actions must be an integer >= 1, got {n_actions!r}")
     return spaces.Discrete(int(n_actions))
 

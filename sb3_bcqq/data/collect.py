@@ -10,7 +10,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.actions import action_function
-from sb3_bcqq.common.seeds import is_number, is_seed
+from sb3_bcqq.common.seeds import is_count, is_number, is_seed
 from sb3_bcqq.common.spaces import check_spaces, stored_shape
 from sb3_bcqq.data.buffers import arrays_to_buffer, record_env_id
 
@@ -35,7 +35,7 @@ def collect_transitions(
     :param seed: fixes the dataset (environment resets, random actions, epsilon draws)
     :param device: device of the returned buffer
     """
-    if not is_seed(n) or n < 1:
+    if not is_count(n):
         raise ValueError(f"n must be an integer >= 1 (transitions), got {n!r}")
     if not is_number(epsilon) or not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must lie in [0, 1], got {epsilon!r}")
