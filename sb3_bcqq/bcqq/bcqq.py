@@ -467,8 +467,7 @@ class BCQQ(OffPolicyAlgorithm):
         :param reset_num_timesteps: whether to reset the step counter (``False`` continues a previous run)
         :param progress_bar: display a progress bar (tqdm and rich)
         """
-        whole = isinstance(total_timesteps, (int, float, np.integer, np.floating)) and not isinstance(total_timesteps, bool)
-        if not whole or not float(total_timesteps).is_integer() or total_timesteps < 0:
+        if not is_number(total_timesteps) or not float(total_timesteps).is_integer() or total_timesteps < 0:
             raise ValueError(f"total_timesteps must be a whole number of gradient steps >= 0, got {total_timesteps!r}")
         total_timesteps = int(total_timesteps)  # 1e4 as SB3 takes it
         self._setup_data()

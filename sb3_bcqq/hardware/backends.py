@@ -26,6 +26,7 @@ import numpy as np
 import torch as th
 
 from sb3_bcqq.common.imports import require
+from sb3_bcqq.common.seeds import is_count
 from sb3_bcqq.hardware.qiskit_export import to_qiskit
 from sb3_bcqq.quantum.noise import richardson_extrapolate
 
@@ -151,7 +152,7 @@ class BackendEstimator:
                 f"backend must be a Qiskit backend with run(), e.g. noisy_simulator('FakeMumbaiV2') or "
                 f"QiskitRuntimeService().backend(name), got {backend!r}"
             )
-        if isinstance(shots, bool) or not isinstance(shots, (int, np.integer)) or shots < 1:
+        if not is_count(shots):
             raise ValueError(f"shots must be a positive integer, got {shots!r}")
         if zne_scales is not None and any(int(c) != c or c < 1 or int(c) % 2 == 0 for c in zne_scales):
             raise ValueError(f"Unitary folding needs odd integer scale factors (1, 3, 5, ...), got {zne_scales}")
