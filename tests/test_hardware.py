@@ -31,6 +31,8 @@ def test_qiskit_statevector_equals_our_simulator(n_qubits, n_outputs, encoding, 
     np.testing.assert_allclose(statevector_expectations(free, angles, vqc.weights.detach().numpy()), raw, atol=1e-6)
     with pytest.raises(ValueError, match="pass weights="):
         free.bind(angles)
+    with pytest.raises(ValueError, match=f"Expected {vqc.weights.numel()} weights, got 7"):  # a zip() error
+        free.bind(angles, np.zeros(7))
 
 
 def test_the_papers_readout_in_qiskit_labels():

@@ -42,11 +42,12 @@ class QiskitVQC:
             raise ValueError(f"Expected input angles of shape (batch, {len(self.inputs)}), got {angles.shape}")
         if len(self.weights) and weights is None:
             raise ValueError("This export keeps the weights as parameters: pass weights= to bind them")
-        fixed = (
-            dict(zip(self.weights, np.asarray(weights, dtype=np.float64).reshape(-1), strict=True))
-            if len(self.weights)
-            else {}
-        )
+        fixed = {}
+        if len(self.weights):
+            values = np.asarray(weights, dtype=np.float64).reshape(-1)
+            if values.shape[0] != len(self.weights):
+                raise ValueError(f"Expected {len(self.weights)} weights, got {values.shape[0]}")
+            fixed = dict(zip(self.weights, values, strict=True))
         return [self.circuit.assign_parameters({**fixed, **dict(zip(self.inputs, row, strict=True))}) for row in angles]
 
 
