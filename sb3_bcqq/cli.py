@@ -266,7 +266,40 @@ def training_settings(args: argparse.Namespace, env_id: str | None) -> tuple[str
     for key in ("env", "replay_buffer", "seed", "device", "tensorboard_log", "verbose"):
         if key in settings:
             raise CliError(f"{key} is a command-line option of train (--{key.replace('_', '-')}), not a hyperparameter")
+    _check_bcqq_keys(settings)
     return policy, settings
+
+
+# settings of online algorithms' data collection and of rl-zoo's env set-up, which an offline algorithm does not have
+_ONLINE_SETTINGS = {
+    "buffer_size", "learning_starts", "train_freq", "gradient_steps", "exploration_fraction", "exploration_initial_eps",
+    "exploration_final_eps", "optimize_memory_usage", "replay_buffer_class", "replay_buffer_kwargs", "n_steps", "n_envs",
+    "normalize", "env_wrapper", "frame_stack", "vec_env_wrapper", "callback", "env_kwargs", "max_grad_norm",
+}  # fmt: skip
+
+
+def _check_bcqq_keys(settings: dict) -> None:
+    """Refuse, in one line, the settings ``BCQQ(...)`` does not take (an rl-zoo DQN file has several)."""
+    import inspect
+
+    from sb3_bcqq.bcqq.bcqq import BCQQ
+
+    options = {"self", "policy", "env", "replay_buffer", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model"}
+    taken = sorted(set(inspect.signature(BCQQ.__init__).parameters) - options)
+    online = [key for key in settings if key in _ONLINE_SETTINGS]
+    other = [key for key in settings if key not in taken and key not in _ONLINE_SETTINGS]
+    reasons = []
+    if online:
+        reasons.append(
+            f"{', '.join(online)} configure{'s' if len(online) == 1 else ''} an online algorithm's data collection, which "
+            "BCQQ (it trains on a fixed dataset) does not have"
+        )
+    if other:
+        reasons.append(
+            f"{', '.join(other)} {'is' if len(other) == 1 else 'are'} not among BCQQ's settings ({', '.join(taken)})"
+        )
+    if reasons:
+        raise CliError("; ".join(reasons) + f"; remove {'it' if len(online) + len(other) == 1 else 'them'}")
 
 
 RUN_RECORD = "run.json"  # in OUT_checkpoints/: what a run was started with, for --resume

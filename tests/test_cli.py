@@ -178,12 +178,22 @@ def test_hyperparameter_values_are_python_literals_or_names():
 
 def test_bad_values_give_one_line_and_no_traceback(tmp_path):
     run_cli("collect", "--n", "30", "--out", tmp_path / "d.npz")
+    (tmp_path / "dqn.yml").write_text(
+        "CartPole-v1:\n  policy: MlpPolicy\n  buffer_size: 100000\n  learning_starts: 1000\n  train_freq: 256\n  gamma: 0.99\n"
+    )
     cases = [
         (["train", "--data", tmp_path / "d.npz", "--hyperparams", "threshold:1.5"], "threshold must lie in [0, 1], got 1.5"),
         (["train", "--data", tmp_path / "d.npz", "--hyperparams", "learning_rate:0"], "learning_rate must be > 0"),
         (["train", "--data", tmp_path / "nothing.npz"], "no dataset at"),
         (["train", "--data", tmp_path / "d.npz", "--hyperparams", "nonsense"], "KEY:VALUE pairs"),
-        (["train", "--data", tmp_path / "d.npz", "--hyperparams", "colour:1"], "unexpected keyword argument 'colour'"),
+        (
+            ["train", "--data", tmp_path / "d.npz", "--hyperparams", "colour:1"],
+            "colour is not among BCQQ's settings (batch_size",
+        ),
+        (
+            ["train", "--data", tmp_path / "d.npz", "--conf-file", tmp_path / "dqn.yml"],  # rl-zoo's DQN settings
+            "buffer_size, learning_starts, train_freq configure an online algorithm's data collection, which BCQQ",
+        ),
         (["collect", "--n", "0"], "--n must be >= 1"),
         (["collect", "--n", "5", "--seed", "-1"], "seed must be a non-negative integer"),
         (["demo", "--data-seed", "-1"], "--data-seed must be >= 0, got -1"),
