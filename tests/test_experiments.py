@@ -294,8 +294,17 @@ def _free_port():
 
 @pytest.mark.slow
 def test_joining_a_ray_cluster_by_address(tmp_path):
-    """``ray start --head`` on this machine, the experiment joins it with --address, the cluster is stopped after."""
+    """``ray start --head`` on this machine, the experiment joins it with --address, the cluster is stopped after;
+    an address where no cluster answers ends at once (Ray waits a minute), before anything is written."""
     port = _free_port()
+    spec = write_spec(tmp_path / "tiny.yml", agents=dict(mlp=SPEC["agents"]["mlp"]), steps=200)
+    for address, message in [
+        (f"127.0.0.1:{port}", f"No Ray cluster answers at 127.0.0.1:{port} .*; start one there with `ray start --head"),
+        ("head-node", "--address must be auto or HOST:PORT"),
+    ]:
+        with pytest.raises(ExperimentError, match=message):
+            run_experiment(spec, tmp_path / "out", address=address)
+        assert not (tmp_path / "out").exists()
     head = subprocess.Popen(
         [
             os.path.join(os.path.dirname(sys.executable), "ray"),
@@ -311,7 +320,6 @@ def test_joining_a_ray_cluster_by_address(tmp_path):
         stderr=subprocess.DEVNULL,
     )
     try:
-        spec = write_spec(tmp_path / "tiny.yml", agents=dict(mlp=SPEC["agents"]["mlp"]), steps=200)
         for _ in range(60):
             out = subprocess.run(
                 [
@@ -332,7 +340,7 @@ def test_joining_a_ray_cluster_by_address(tmp_path):
                 text=True,
                 check=False,
             )
-            if out.returncode == 0 or "Failed to connect" not in out.stderr + out.stdout:
+            if out.returncode == 0 or not any(m in out.stderr for m in ("Failed to connect", "No Ray cluster answers")):
                 break
             time.sleep(1)  # the head is still starting
         assert out.returncode == 0, out.stderr[-2000:]

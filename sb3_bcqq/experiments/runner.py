@@ -176,6 +176,55 @@ def run_experiment(
             raise ExperimentError(
                 f"{spec.source} has no agent {', '.join(unknown) or '(none given)'}; its agents: {', '.join(spec.agents)}"
             )
+    started = not ray.is_initialized()
+    if started and address is not None:  # the cluster first: a wrong address ends here, before anything is written
+        _join_cluster(ray, address)
+    try:
+        return _run(ray, spec, out, workers, address, resume, verbose, report, agents, started)
+    finally:
+        if started and ray.is_initialized():
+            _shutdown(ray, local=address is None)
+
+
+def _join_cluster(ray: Any, address: str) -> None:
+    """``ray.init(address=...)``, failing at once, in one line, where no cluster answers (Ray itself waits a minute
+    for a ``HOST:PORT`` that does not answer, logging retries)."""
+    import socket
+
+    where = address.removeprefix("ray://")
+    if where != "auto":
+        host, _, port = where.rpartition(":")
+        if not host or not port.isdigit():
+            raise ExperimentError(f"--address must be auto or HOST:PORT (e.g. 10.0.0.5:6379), got {address!r}")
+        try:
+            socket.create_connection((host, int(port)), timeout=5).close()
+        except OSError as err:
+            raise ExperimentError(
+                f"No Ray cluster answers at {address} ({err}); start one there with `ray start --head --port={port}`, "
+                "or leave out --address for a local Ray"
+            ) from err
+    try:
+        ray.init(address=address, log_to_driver=False)
+    except ConnectionError as err:
+        raise ExperimentError(
+            f"No Ray cluster to join at {address!r} ({err}); start one with `ray start --head`, or leave out --address "
+            "for a local Ray"
+        ) from err
+
+
+def _run(
+    ray: Any,
+    spec: ExperimentSpec,
+    out: pathlib.Path,
+    workers: int | None,
+    address: str | None,
+    resume: bool,
+    verbose: int,
+    report: bool,
+    agents: list[str] | None,
+    started: bool,
+) -> RunSummary:
+    """:func:`run_experiment` once the spec is read and a cluster given by ``address`` is joined."""
     prepare_folder(spec, out, resume)
     trials = spec.trials()
     # training seed first: a run stopped part-way has sampled every dataset with the first seeds
@@ -186,16 +235,11 @@ def run_experiment(
     )
     start = time.perf_counter()
     if pending:
-        started = not ray.is_initialized()
+        local = started and address is None
         # Tune's large import runs while ray.init waits for Ray's daemons to start
-        tune_module = require_in_background("ray.tune", EXTRA) if started else (lambda: require("ray.tune", EXTRA))
-        if started:
-            if address is not None:
-                ray.init(address=address, log_to_driver=False)
-            else:
-                ray.init(
-                    address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False
-                )
+        tune_module = require_in_background("ray.tune", EXTRA) if local else (lambda: require("ray.tune", EXTRA))
+        if local:
+            ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False)
         try:
             tune = tune_module()
             concurrent = workers if workers is not None else None
@@ -218,8 +262,8 @@ def run_experiment(
             with _without_tune_loggers():
                 tuner.fit()
         finally:
-            if started:
-                _shutdown(ray, local=address is None)
+            if local:  # before the report: Ray's daemons stop now, not after it
+                _shutdown(ray, local=True)
     for t in pending:
         if is_complete(out, t):
             summary.completed.append(t.key)
