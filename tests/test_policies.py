@@ -106,5 +106,7 @@ def test_mlp_options_torch_would_fail_on_are_named():
             BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(activation_fn=activation_fn))
     with pytest.raises(ValueError, match="exploration_rate must lie in"):
         BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(exploration_rate="0.1"))
+    with pytest.raises(ValueError, match=r"output_lr_scale must be a number >= 0 \(0 freezes the VQC output weights\)"):
+        BCQQ("VQCPolicy", None, replay_buffer=buffer, policy_kwargs=dict(output_lr_scale=-1))  # gradient ascent
     linear = BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=(), activation_fn=th.nn.Tanh))
     assert [m.out_features for m in linear.policy.q_net.modules() if isinstance(m, th.nn.Linear)] == [2]

@@ -117,7 +117,7 @@ class BCQQPolicy(BasePolicy):
             optimizer_kwargs=optimizer_kwargs,
             normalize_images=normalize_images,
         )
-        self._check_settings(q_network, generator_network, net_arch, activation_fn, exploration_rate)
+        self._check_settings(q_network, generator_network, net_arch, activation_fn, exploration_rate, output_lr_scale)
         generator_network = q_network if generator_network is None else generator_network
         self.q_network, self.generator_network = q_network, generator_network
         kinds = {q_network, generator_network}
@@ -189,7 +189,12 @@ class BCQQPolicy(BasePolicy):
 
     @staticmethod
     def _check_settings(
-        q_network: str, generator_network: str | None, net_arch: Any, activation_fn: Any, exploration_rate: Any
+        q_network: str,
+        generator_network: str | None,
+        net_arch: Any,
+        activation_fn: Any,
+        exploration_rate: Any,
+        output_lr_scale: Any,
     ) -> None:
         """Refuse options of the wrong kind or outside their range, naming the option."""
         for kind in (q_network, q_network if generator_network is None else generator_network):
@@ -198,6 +203,10 @@ class BCQQPolicy(BasePolicy):
         _check_mlp_options(net_arch, activation_fn)
         if not is_number(exploration_rate) or not 0 <= exploration_rate <= 1:
             raise ValueError(f"exploration_rate must lie in [0, 1], got {exploration_rate!r}")
+        if not is_number(output_lr_scale) or output_lr_scale < 0:
+            raise ValueError(
+                f"output_lr_scale must be a number >= 0 (0 freezes the VQC output weights), got {output_lr_scale!r}"
+            )
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.q_net = self._make(self.q_network)
