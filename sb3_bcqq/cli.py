@@ -224,12 +224,14 @@ def cmd_collect(args: argparse.Namespace) -> None:
 
     from sb3_bcqq.common.spaces import observations_match
     from sb3_bcqq.data import collect_transitions, save_npz, to_minari
-    from sb3_bcqq.data.adapters import npz_path
+    from sb3_bcqq.data.adapters import check_new_minari_id, npz_path
 
     if args.n < 1:
         raise CliError(f"--n must be >= 1 transitions, got {args.n}")
     out = args.out
-    if not out.startswith("minari:"):  # Minari refuses an existing dataset id itself
+    if out.startswith("minari:"):  # checked before collecting; Minari does not replace a dataset, so no --overwrite
+        check_new_minari_id(out.removeprefix("minari:"))
+    else:
         output_file(pathlib.Path(out) if out.endswith(".pkl") else npz_path(out), args.overwrite)
     env = gym.make(args.env)
     policy = _behaviour(args.policy, args.algo, args.env)

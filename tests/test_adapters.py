@@ -148,6 +148,11 @@ def test_to_minari_and_back_is_the_same_data(minari_store):
     assert all(np.array_equal(a[k], b[k]) for k in a)
     BCQQ("MlpPolicy", None, replay_buffer=back, policy_kwargs=dict(net_arch=[8])).learn(5)
     assert n_transitions(from_minari(minari_store / "cartpole" / "random-v0")) == 120  # a dataset folder works too
+    with pytest.raises(ValueError, match=r"The buffer's spaces .* are not those of the env Acrobot-v1 .*; record the env"):
+        to_minari(buffer, "cartpole/acrobot-v0", env=gym.make("Acrobot-v1"))  # it was written, recording Acrobot
+    with pytest.raises(ValueError, match=r"A Minari dataset id is NAMESPACE/NAME-vVERSION, .* got 'cartpole/random'"):
+        to_minari(buffer, "cartpole/random", env="CartPole-v1")  # Minari's own TypeError
+    assert sorted(p.name for p in (minari_store / "cartpole").iterdir()) == ["namespace_metadata.json", "random-v0"]
 
 
 def test_discrete_observations_to_minari_and_back_are_the_same_data(minari_store):

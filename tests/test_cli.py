@@ -98,6 +98,13 @@ def test_collect_with_any_sb3_algorithm_and_into_minari(tmp_path, monkeypatch, c
     with pytest.raises(SystemExit) as exit_info:  # DQN's load failed on PPO's settings
         main(["collect", "--policy", str(tmp_path / "ppo.zip"), "--algo", "dqn", "--out", str(tmp_path / "q.pkl")])
     assert exit_info.value.code == 2 and "ppo.zip holds a PPO model, not a DQN one; leave out" in capsys.readouterr().err
+    for out, message in [  # refused before collecting (after it, Minari refused an existing id, and failed on this one)
+        ("minari:cartpole/ppo-v0", "The local Minari store holds a dataset 'cartpole/ppo-v0' already"),
+        ("minari:cartpole/ppo", "A Minari dataset id is NAMESPACE/NAME-vVERSION"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            main(["collect", "--n", "100000", "--out", out])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
     main(["train", "--data", "minari:cartpole/ppo-v0", "--steps", "5", "--out", str(tmp_path / "m")])
     main(["train", "--data", str(tmp_path / "p.pkl"), "--steps", "5", "--policy", "MlpPolicy", "--out", str(tmp_path / "p")])
     assert BCQQ.load(tmp_path / "m.zip").env_id == "CartPole-v1"

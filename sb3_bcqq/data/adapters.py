@@ -16,17 +16,19 @@ of a ``Discrete``, ``nvec`` of a ``MultiDiscrete``, the shape of a ``MultiBinary
 from __future__ import annotations
 
 import pathlib
+import re
 import warnings
 import zipfile
 from typing import Any, cast
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.common.seeds import is_count
-from sb3_bcqq.common.spaces import check_spaces, invalid_observation_rows, stored_shape
+from sb3_bcqq.common.spaces import check_spaces, env_spaces, invalid_observation_rows, spaces_match, stored_shape
 from sb3_bcqq.data.buffers import arrays_to_buffer, buffer_arrays, env_id_of, n_transitions, record_env_id
 
 _MINARI_EXTRA = "pip install 'sb3-bcqq[data]' (or: pip install 'minari[hdf5,create]')"
@@ -354,6 +356,29 @@ def buffer_episodes(buffer: ReplayBuffer) -> list[dict[str, np.ndarray]]:
     return episodes
 
 
+def check_new_minari_id(dataset_id: Any) -> None:
+    """Raise ``ValueError`` unless ``dataset_id`` names a Minari dataset that :func:`to_minari` can create: of the form
+    ``NAMESPACE/NAME-vVERSION`` and not in the local store yet (Minari does not replace a dataset)."""
+    if not isinstance(dataset_id, str) or not re.fullmatch(r"([\w.\-]+/)*[\w.\-]+-v\d+", dataset_id):
+        raise ValueError(
+            f"A Minari dataset id is NAMESPACE/NAME-vVERSION, e.g. 'cartpole/noisy-expert-v0', got {dataset_id!r}"
+        )
+    storage = require("minari.storage", _MINARI_EXTRA)
+    if storage.get_dataset_path(dataset_id).exists():
+        raise ValueError(
+            f"The local Minari store holds a dataset {dataset_id!r} already; choose another name or version (Minari "
+            "does not replace a dataset)"
+        )
+
+
+def _env_name(env: Any) -> str:
+    """An env's id (from an id, an ``EnvSpec`` or a made env), else its class name."""
+    if isinstance(env, str):
+        return env
+    spec_id = getattr(env, "id", None) or getattr(getattr(env, "spec", None), "id", None)
+    return str(spec_id or type(env).__name__)
+
+
 def to_minari(
     buffer: ReplayBuffer,
     dataset_id: str,
@@ -375,6 +400,15 @@ def to_minari(
     :param description: recorded in the metadata
     """
     minari = require("minari", _MINARI_EXTRA)
+    check_new_minari_id(dataset_id)
+    if env is not None:  # the dataset records this env: its data must be of its spaces
+        made = env if isinstance(env, gym.Env) else None
+        observation_space, action_space = (made.observation_space, made.action_space) if made else env_spaces(env)
+        if not spaces_match(buffer.observation_space, buffer.action_space, observation_space, action_space):
+            raise ValueError(
+                f"The buffer's spaces ({buffer.observation_space}, {buffer.action_space}) are not those of the env "
+                f"{_env_name(env)} ({observation_space}, {action_space}); record the env the data came from"
+            )
     kwargs: dict[str, Any] = dict(
         observation_space=buffer.observation_space,
         action_space=buffer.action_space,
