@@ -173,6 +173,11 @@ def test_learn_takes_whole_numbers_of_steps(cartpole_buffer):
     assert model.num_timesteps == 3
     model.learn(np.int64(2), reset_num_timesteps=False)
     assert model.num_timesteps == 5
+    for bad in (-1, 2.5, "x"):  # -1 logged every step, "x" was a TypeError
+        with pytest.raises(
+            ValueError, match=f"log_interval must be an integer >= 0 \\(0: log at the end only\\), got {bad!r}"
+        ):
+            model.learn(1, log_interval=bad)
     for bad in (2.5, -1, True, "10", float("inf")):
         with pytest.raises(ValueError, match=f"total_timesteps must be a whole number of gradient steps >= 0, got {bad!r}"):
             model.learn(bad)

@@ -470,6 +470,8 @@ class BCQQ(OffPolicyAlgorithm):
         if not is_number(total_timesteps) or not float(total_timesteps).is_integer() or total_timesteps < 0:
             raise ValueError(f"total_timesteps must be a whole number of gradient steps >= 0, got {total_timesteps!r}")
         total_timesteps = int(total_timesteps)  # 1e4 as SB3 takes it
+        if not (is_seed(log_interval) or log_interval is None):
+            raise ValueError(f"log_interval must be an integer >= 0 (0: log at the end only), got {log_interval!r}")
         self._setup_data()
         if self.flush_denormal:
             th.set_flush_denormal(True)
