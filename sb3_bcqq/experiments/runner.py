@@ -12,6 +12,7 @@ HEAD:6379`` on every other node, then ``sb3-bcqq experiment run SPEC --out DIR -
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import logging
@@ -177,18 +178,72 @@ def run_experiment(
                 f"{spec.source} has no agent {', '.join(unknown) or '(none given)'}; its agents: {', '.join(spec.agents)}"
             )
     started = not ray.is_initialized()
-    if started and address is not None:  # the cluster first: a wrong address ends here, before anything is written
-        _join_cluster(ray, address)
-    try:
-        return _run(ray, spec, out, workers, address, resume, verbose, report, agents, started)
-    finally:
-        if started and ray.is_initialized():
-            _shutdown(ray, local=address is None)
+    # a cluster is joined first: a wrong address ends here, before anything is written
+    with _joined(ray, address) if started and address is not None else contextlib.nullcontext():
+        prepare_folder(spec, out, resume)
+        trials = spec.trials()
+        # training seed first: a run stopped part-way has sampled every dataset with the first seeds
+        incomplete = sorted((t for t in trials if not is_complete(out, t)), key=lambda t: spec.seeds.index(t.seed))
+        pending = [t for t in incomplete if agents is None or t.agent in agents]
+        summary = RunSummary(
+            out=out, trials=len(trials), already_done=len(trials) - len(incomplete), left=len(incomplete) - len(pending)
+        )
+        start = time.perf_counter()
+        if pending:
+            local = started and address is None
+            # Tune's large import runs while ray.init waits for Ray's daemons to start
+            tune_module = require_in_background("ray.tune", EXTRA) if local else (lambda: require("ray.tune", EXTRA))
+            if local:
+                ray.init(
+                    address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False
+                )
+            try:
+                tune = tune_module()
+                concurrent = workers if workers is not None else None
+                tuner = tune.Tuner(
+                    tune.with_resources(_tune_trial, {"cpu": 1}),
+                    param_space=dict(trial=tune.grid_search([t.as_dict() for t in pending]), out=str(out)),
+                    tune_config=tune.TuneConfig(
+                        max_concurrent_trials=concurrent,
+                        reuse_actors=True,
+                        trial_name_creator=lambda t: t.config["trial"]["key"],
+                        trial_dirname_creator=lambda t: t.config["trial"]["key"],
+                    ),
+                    run_config=tune.RunConfig(
+                        name=spec.name,
+                        storage_path=str(out / "ray"),
+                        failure_config=tune.FailureConfig(max_failures=1),  # a killed worker: its trial continues once
+                        verbose=verbose,
+                    ),
+                )
+                with _without_tune_loggers():
+                    tuner.fit()
+            finally:
+                if local:  # before the report: Ray's daemons stop now, not after it
+                    _shutdown(ray, local=True)
+        for t in pending:
+            if is_complete(out, t):
+                summary.completed.append(t.key)
+            elif (error := trial_error(out, t)) is not None:
+                summary.failed[t.key] = error
+            elif trial_dir(out, t).exists():
+                summary.unfinished.append(t.key)
+            else:
+                summary.not_started.append(t.key)
+        _record_failures(out, summary.failed)
+        summary.wall_s = time.perf_counter() - start
+        if report:
+            from sb3_bcqq.experiments.results import write_report
+
+            write_report(out)
+        return summary
 
 
-def _join_cluster(ray: Any, address: str) -> None:
-    """``ray.init(address=...)``, failing at once, in one line, where no cluster answers (Ray itself waits a minute
-    for a ``HOST:PORT`` that does not answer, logging retries)."""
+@contextmanager
+def _joined(ray: Any, address: str) -> Iterator[None]:
+    """Connected to the Ray cluster at ``address`` for the block (``ray.init(address=...)``, then ``ray.shutdown``),
+    failing at once, in one line, where no cluster answers (Ray itself waits a minute for a ``HOST:PORT`` that does
+    not answer, logging retries)."""
     import socket
 
     where = address.removeprefix("ray://")
@@ -210,76 +265,10 @@ def _join_cluster(ray: Any, address: str) -> None:
             f"No Ray cluster to join at {address!r} ({err}); start one with `ray start --head`, or leave out --address "
             "for a local Ray"
         ) from err
-
-
-def _run(
-    ray: Any,
-    spec: ExperimentSpec,
-    out: pathlib.Path,
-    workers: int | None,
-    address: str | None,
-    resume: bool,
-    verbose: int,
-    report: bool,
-    agents: list[str] | None,
-    started: bool,
-) -> RunSummary:
-    """:func:`run_experiment` once the spec is read and a cluster given by ``address`` is joined."""
-    prepare_folder(spec, out, resume)
-    trials = spec.trials()
-    # training seed first: a run stopped part-way has sampled every dataset with the first seeds
-    incomplete = sorted((t for t in trials if not is_complete(out, t)), key=lambda t: spec.seeds.index(t.seed))
-    pending = [t for t in incomplete if agents is None or t.agent in agents]
-    summary = RunSummary(
-        out=out, trials=len(trials), already_done=len(trials) - len(incomplete), left=len(incomplete) - len(pending)
-    )
-    start = time.perf_counter()
-    if pending:
-        local = started and address is None
-        # Tune's large import runs while ray.init waits for Ray's daemons to start
-        tune_module = require_in_background("ray.tune", EXTRA) if local else (lambda: require("ray.tune", EXTRA))
-        if local:
-            ray.init(address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False)
-        try:
-            tune = tune_module()
-            concurrent = workers if workers is not None else None
-            tuner = tune.Tuner(
-                tune.with_resources(_tune_trial, {"cpu": 1}),
-                param_space=dict(trial=tune.grid_search([t.as_dict() for t in pending]), out=str(out)),
-                tune_config=tune.TuneConfig(
-                    max_concurrent_trials=concurrent,
-                    reuse_actors=True,
-                    trial_name_creator=lambda t: t.config["trial"]["key"],
-                    trial_dirname_creator=lambda t: t.config["trial"]["key"],
-                ),
-                run_config=tune.RunConfig(
-                    name=spec.name,
-                    storage_path=str(out / "ray"),
-                    failure_config=tune.FailureConfig(max_failures=1),  # a killed worker: its trial continues once
-                    verbose=verbose,
-                ),
-            )
-            with _without_tune_loggers():
-                tuner.fit()
-        finally:
-            if local:  # before the report: Ray's daemons stop now, not after it
-                _shutdown(ray, local=True)
-    for t in pending:
-        if is_complete(out, t):
-            summary.completed.append(t.key)
-        elif (error := trial_error(out, t)) is not None:
-            summary.failed[t.key] = error
-        elif trial_dir(out, t).exists():
-            summary.unfinished.append(t.key)
-        else:
-            summary.not_started.append(t.key)
-    _record_failures(out, summary.failed)
-    summary.wall_s = time.perf_counter() - start
-    if report:
-        from sb3_bcqq.experiments.results import write_report
-
-        write_report(out)
-    return summary
+    try:
+        yield
+    finally:
+        _shutdown(ray, local=False)  # the cluster goes on; this driver leaves it
 
 
 def run_in_process_pool(spec_path: str | pathlib.Path, out: str | pathlib.Path, workers: int) -> RunSummary:
