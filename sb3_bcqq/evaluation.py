@@ -14,7 +14,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv
 
 from sb3_bcqq.common.actions import action_function
 from sb3_bcqq.common.seeds import is_count, is_seed
-from sb3_bcqq.common.spaces import spaces_match
+from sb3_bcqq.common.spaces import check_one_env, spaces_match
 
 
 def _check_fits(model: Any, env: gym.Env, name: str) -> None:
@@ -27,16 +27,6 @@ def _check_fits(model: Any, env: gym.Env, name: str) -> None:
         raise ValueError(
             f"The model's spaces ({observation_space}, {action_space}) do not match the env {name}'s "
             f"({env.observation_space}, {env.action_space}); evaluate it in the env its data came from"
-        )
-
-
-def _check_one_env(env: Any, name: str, for_vec_env: str) -> None:
-    """Raise ``TypeError`` unless ``env`` is an env id or one gymnasium env (a VecEnv resets its envs itself, with
-    seeds of its own, so its episodes cannot be given the seeds ``seed + i``)."""
-    if not isinstance(env, (str, gym.Env)):
-        raise TypeError(
-            f"{name} must be one gymnasium env or its id (its episodes are reset with seeds one after another), got "
-            f"{type(env).__name__}; {for_vec_env}"
         )
 
 
@@ -67,7 +57,7 @@ def evaluate_seeded(
     :param max_episode_steps: time limit of every episode: an id is made with it, a given env is truncated after that
         many steps as well as by its own limit (``None``: the registered limit, or the env's own)
     """
-    _check_one_env(env, "env", "for a VecEnv use SB3's evaluate_policy, or pass the env id")
+    check_one_env(env, "env", "for a VecEnv use SB3's evaluate_policy, or pass the env id")
     if not is_count(n_episodes):
         raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
     _check_seed(seed)
@@ -120,7 +110,7 @@ def run_until_failure(
     :param seed: reset seed
     :param max_return: cap of the return
     """
-    _check_one_env(env, "env", "pass the env id, or one env without its time limit")
+    check_one_env(env, "env", "pass the env id, or one env without its time limit")
     _check_seed(seed)
     own = isinstance(env, str)
     # an id is made without its TimeLimit: a 500-step truncation would end the test early
@@ -172,7 +162,7 @@ class SeededEvalCallback(EvalCallback):
     """
 
     def __init__(self, eval_env: str | gym.Env, seed: int = 0, **kwargs: Any) -> None:
-        _check_one_env(eval_env, "eval_env", "for a VecEnv use SB3's EvalCallback")
+        check_one_env(eval_env, "eval_env", "for a VecEnv use SB3's EvalCallback")
         _check_seed(seed)
         env = gym.make(eval_env) if isinstance(eval_env, str) else eval_env
         super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)

@@ -6,6 +6,8 @@ A dataset stores an observation as SB3's buffers do (:func:`stored_shape`): a ``
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.preprocessing import get_flattened_obs_dim, get_obs_shape
@@ -75,6 +77,18 @@ def spaces_match(
         and isinstance(other_actions, spaces.Discrete)
         and int(action_space.n) == int(other_actions.n)
     )
+
+
+def check_one_env(env: Any, name: str, instead: str) -> None:
+    """Raise ``TypeError`` unless ``env`` is an env id or one gymnasium env: a VecEnv resets its envs itself, with
+    seeds of its own, so its episodes cannot be seeded or run back to back one by one. ``instead``: what to pass."""
+    import gymnasium as gym
+
+    if not isinstance(env, (str, gym.Env)):
+        raise TypeError(
+            f"{name} must be one gymnasium env or its id (its episodes are reset with seeds one after another), got "
+            f"{type(env).__name__}; {instead}"
+        )
 
 
 def env_spaces(env_id: str) -> tuple[spaces.Space, spaces.Space]:

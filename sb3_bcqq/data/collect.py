@@ -11,7 +11,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.actions import action_function
 from sb3_bcqq.common.seeds import is_count, is_number, is_seed
-from sb3_bcqq.common.spaces import check_spaces, stored_shape
+from sb3_bcqq.common.spaces import check_one_env, check_spaces, stored_shape
 from sb3_bcqq.data.buffers import arrays_to_buffer, record_env_id
 
 
@@ -39,11 +39,7 @@ def collect_transitions(
         raise ValueError(f"n must be an integer >= 1 (transitions), got {n!r}")
     if not is_number(epsilon) or not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must lie in [0, 1], got {epsilon!r}")
-    if not isinstance(env, (str, gym.Env)):
-        raise TypeError(
-            f"env must be one gymnasium env or its id (its episodes run back to back), got {type(env).__name__}; "
-            "pass the env id"
-        )
+    check_one_env(env, "env", "pass the env id")
     if seed is not None and not is_seed(seed):
         raise ValueError(f"seed must be a non-negative integer (or None), got {seed!r}")
     own_env = isinstance(env, str)
