@@ -27,7 +27,7 @@ import torch as th
 from torch import nn
 from torch.func import functional_call, jacrev, vmap
 
-from sb3_bcqq.common.seeds import is_number
+from sb3_bcqq.common.seeds import is_count, is_number
 from sb3_bcqq.quantum.vqc import VQC
 
 OUTPUT_MAPS = ("softmax", "parity")
@@ -139,7 +139,7 @@ def fisher_information(
     _check_temperature(temperature)
     if output_map not in OUTPUT_MAPS:
         raise ValueError(f"output_map must be one of {OUTPUT_MAPS}, got {output_map!r}")
-    if chunk_size is not None and (isinstance(chunk_size, bool) or not isinstance(chunk_size, int) or chunk_size < 1):
+    if chunk_size is not None and not is_count(chunk_size):
         raise ValueError(f"chunk_size must be None or an integer >= 1 (parameter sets per chunk), got {chunk_size!r}")
     x = th.as_tensor(inputs, dtype=parameter_sets.dtype, device=parameter_sets.device)
     if x.dim() != 2 or not len(x):
