@@ -221,6 +221,12 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         run_experiment(write_spec(tmp_path / "spec.yml"), tmp_path / "mine")
     assert (tmp_path / "mine" / "summary.md").read_text() == "a file of the user's"
     assert [p.name for p in (tmp_path / "mine").iterdir()] == ["summary.md"]
+    # a dataset cache filled in advance is the run's own (the engine benchmark fills one for both of its sides)
+    from sb3_bcqq.experiments.runner import prepare_folder
+
+    (tmp_path / "cached" / "datasets").mkdir(parents=True)
+    prepare_folder(load_spec(write_spec(tmp_path / "spec.yml")), tmp_path / "cached", resume=False)
+    assert sorted(p.name for p in (tmp_path / "cached").iterdir()) == ["datasets", "spec.json", "trials.json"]
 
 
 def test_a_stored_dataset_is_checked_against_the_env_when_the_spec_loads(tmp_path, monkeypatch):

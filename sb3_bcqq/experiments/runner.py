@@ -26,7 +26,7 @@ from typing import Any
 
 from sb3_bcqq.common.imports import require, require_in_background
 from sb3_bcqq.experiments.spec import ExperimentSpec, Trial, load_spec
-from sb3_bcqq.experiments.trial import is_complete, run_trial, trial_dir, trial_error
+from sb3_bcqq.experiments.trial import DATASET_CACHE, is_complete, run_trial, trial_dir, trial_error
 
 EXTRA = "pip install 'sb3-bcqq[experiments]' (Ray Tune, rliable, PyYAML)"
 
@@ -90,10 +90,10 @@ def _tune_trial(config: dict) -> None:
 def prepare_folder(spec: ExperimentSpec, out: pathlib.Path, resume: bool) -> None:
     """Record the spec in ``out`` on the first run; refuse to mix runs of two different specs in one folder, and to
     write a run into a folder that holds other files (its ``summary.md``, ``evaluations.csv``, ... would replace
-    theirs)."""
+    theirs). A ``datasets/`` folder may be there already: the run's own dataset cache, filled in advance."""
     out.mkdir(parents=True, exist_ok=True)
     recorded = out / "spec.json"
-    if not recorded.exists() and any(out.iterdir()):
+    if not recorded.exists() and any(p.name != DATASET_CACHE for p in out.iterdir()):
         raise ExperimentError(
             f"{out} holds other files and no experiment; give --out an empty or new folder (the run writes its "
             "checkpoints, evaluations.csv, summary.md and plots there)"

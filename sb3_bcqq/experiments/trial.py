@@ -47,6 +47,7 @@ COLUMNS = (
     "max_return",
     "returns",
 )
+DATASET_CACHE = "datasets"  # in an experiment's folder: each dataset made once, read by every trial on it
 AUTHORS_SEED = 5000  # the authors' early-stopping episodes use fresh seeds 5000, 5001, ...
 
 
@@ -181,7 +182,7 @@ class TrialRunner:
         (self.dir / "trial.json").write_text(json.dumps(self.trial.as_dict(), indent=1, sort_keys=True))
         start = time.perf_counter()
         try:
-            buffer = load_dataset(self.trial.dataset, self.trial.env, self.out / "datasets")
+            buffer = load_dataset(self.trial.dataset, self.trial.env, self.out / DATASET_CACHE)
             self.model = self._model(buffer)
             done = self.model.num_timesteps
             if self.state["stopped_at"] is None and done < self.trial.steps:
