@@ -108,6 +108,17 @@ def test_hardware_validation_on_a_fake_device_and_resumed(tmp_path):
     assert not (tmp_path / "missing.zip").exists() and not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow
+def test_engine_benchmark_runs_both_sides(tmp_path):
+    """The engine-overhead benchmark on one trial: both sides run (each reads the dataset cache filled for both) and
+    the round's ratio is printed."""
+    text = run("bench_engine.py", "--trials", 1, "--steps", 1000, "--rounds", 1, "--workers", 1, "--out", tmp_path)
+    assert text.count("  pool ") == 2 and text.count("  Ray Tune ") == 2 and "start-up" in text
+    ratio = float(text.split("median of 1 rounds: ")[1].split("x")[0])
+    assert ratio > 0
+    assert all(len(list((tmp_path / side / "trials").iterdir())) == 1 for side in ("pool", "ray"))
+
+
 def test_script_help_shows_the_whole_docstring_and_the_defaults():
     sys.path.insert(0, str(SCRIPTS))
     try:
