@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import numbers
 import warnings
 from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
@@ -23,7 +22,7 @@ from sb3_bcqq.bcqq.networks import (
     joint_forward_with_next,
     make_network,
 )
-from sb3_bcqq.common.seeds import is_number
+from sb3_bcqq.common.seeds import is_count, is_number
 from sb3_bcqq.common.spaces import check_spaces, n_features
 
 if TYPE_CHECKING:
@@ -43,9 +42,7 @@ class BCQValues(NamedTuple):
 def _check_mlp_options(net_arch: Any, activation_fn: Any) -> None:
     """Refuse MLP options that torch would fail on later with a message about tensors, naming the option."""
     layers = net_arch if isinstance(net_arch, (list, tuple)) else None
-    if net_arch is not None and (
-        layers is None or any(isinstance(n, bool) or not isinstance(n, numbers.Integral) or n < 1 for n in layers)
-    ):
+    if net_arch is not None and (layers is None or not all(is_count(n) for n in layers)):
         raise ValueError(
             f"net_arch must be a list of hidden-layer sizes (integers >= 1; [] for none), e.g. [256, 256], got {net_arch!r}"
         )
