@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_bcqq import BCQQ, collect_transitions, noisy_expert_transitions
+from sb3_bcqq import BCQQ, VQCPolicy, collect_transitions, noisy_expert_transitions
 from sb3_bcqq.bcqq.losses import allowed_actions
 
 
@@ -108,5 +108,15 @@ def test_mlp_options_torch_would_fail_on_are_named():
         BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(exploration_rate="0.1"))
     with pytest.raises(ValueError, match=r"output_lr_scale must be a number >= 0 \(0 freezes the VQC output weights\)"):
         BCQQ("VQCPolicy", None, replay_buffer=buffer, policy_kwargs=dict(output_lr_scale=-1))  # gradient ascent
+    for vqc_kwargs, message in (
+        (dict(n_layer=3), r"vqc_kwargs 'n_layer': not an argument of the VQC \(its arguments: encoding, .*n_layers,"),
+        (dict(n_outputs=3), r"vqc_kwargs 'n_outputs' is set by the network \(one per action\)"),  # was a TypeError
+        (dict(n_inputs=3), r"vqc_kwargs 'n_inputs' is set by the network \(the features, or n_qubits with an input"),
+        ([3], r"vqc_kwargs must be a dict of VQC arguments, got \[3\]"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            BCQQ("VQCPolicy", None, replay_buffer=buffer, policy_kwargs=dict(vqc_kwargs=vqc_kwargs))
+        with pytest.raises(ValueError, match=message):  # as an experiment spec's agents are checked, building nothing
+            VQCPolicy.check_options(vqc_kwargs=vqc_kwargs)
     linear = BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=(), activation_fn=th.nn.Tanh))
     assert [m.out_features for m in linear.policy.q_net.modules() if isinstance(m, th.nn.Linear)] == [2]

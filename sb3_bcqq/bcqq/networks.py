@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+import inspect
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple, cast
 
 import torch as th
@@ -143,6 +144,28 @@ class LinearInputMap(nn.Module):
         return angles @ self.weight.T
 
 
+_SET_BY_NETWORK = {"n_inputs": "the features, or n_qubits with an input map", "n_outputs": "one per action"}
+
+
+def check_vqc_options(vqc_kwargs: Any) -> None:
+    """Refuse ``vqc_kwargs`` that are not a mapping of :class:`~sb3_bcqq.quantum.vqc.VQC`'s arguments, or that set
+    what the network sets itself, naming the key (their values are checked when the VQC is built)."""
+    if vqc_kwargs is None:
+        return
+    if not isinstance(vqc_kwargs, Mapping):
+        raise ValueError(f"vqc_kwargs must be a dict of VQC arguments, got {vqc_kwargs!r}")
+    for key, reason in _SET_BY_NETWORK.items():
+        if key in vqc_kwargs:
+            raise ValueError(f"vqc_kwargs {key!r} is set by the network ({reason}); do not pass it")
+    names = set(inspect.signature(VQC.__init__).parameters) - {"self", *_SET_BY_NETWORK}
+    unknown = sorted(map(str, set(vqc_kwargs) - names))
+    if unknown:
+        raise ValueError(
+            f"vqc_kwargs {', '.join(map(repr, unknown))}: not an argument of the VQC (its arguments: "
+            f"{', '.join(sorted(names))})"
+        )
+
+
 def default_n_qubits(n_features: int, n_actions: int) -> int:
     """One qubit per feature, and enough qubits for ``n_actions`` distinct Z-string readouts
     (:func:`~sb3_bcqq.quantum.circuit.default_observables`)."""
@@ -172,6 +195,7 @@ class VQCNetwork(nn.Module):
         input_map: str | None = None,
     ):
         super().__init__()
+        check_vqc_options(vqc_kwargs)
         kwargs = dict(vqc_kwargs or {})
         given = kwargs.pop("n_qubits", None)
         n_qubits = default_n_qubits(n_features, n_actions) if given is None else given  # a given 0 is refused below
@@ -191,8 +215,6 @@ class VQCNetwork(nn.Module):
             raise ValueError(
                 "input_map='linear' is trained through the circuit's input gradient: use gradient_method='backprop'"
             )
-        if "n_inputs" in kwargs:
-            raise ValueError("n_inputs is set by the network (the features, or n_qubits with an input map); do not pass it")
         self.scaling = make_scaling(angle_scaling, n_features)
         self.input_map = None if input_map is None else LinearInputMap(n_features, n_qubits)
         n_inputs = n_features if input_map is None else n_qubits

@@ -17,6 +17,7 @@ from sb3_bcqq.bcqq.losses import allowed_actions, constrained_argmax
 from sb3_bcqq.bcqq.networks import (
     NETWORK_KINDS,
     VQCNetwork,
+    check_vqc_options,
     joint_estimate,
     joint_forward,
     joint_forward_with_next,
@@ -114,7 +115,9 @@ class BCQQPolicy(BasePolicy):
             optimizer_kwargs=optimizer_kwargs,
             normalize_images=normalize_images,
         )
-        self._check_settings(q_network, generator_network, net_arch, activation_fn, exploration_rate, output_lr_scale)
+        self._check_settings(
+            q_network, generator_network, net_arch, activation_fn, exploration_rate, output_lr_scale, vqc_kwargs
+        )
         generator_network = q_network if generator_network is None else generator_network
         self.q_network, self.generator_network = q_network, generator_network
         kinds = {q_network, generator_network}
@@ -192,6 +195,7 @@ class BCQQPolicy(BasePolicy):
         activation_fn: Any,
         exploration_rate: Any,
         output_lr_scale: Any,
+        vqc_kwargs: Any = None,
     ) -> None:
         """Refuse options of the wrong kind or outside their range, naming the option."""
         for kind in (q_network, q_network if generator_network is None else generator_network):
@@ -204,6 +208,7 @@ class BCQQPolicy(BasePolicy):
             raise ValueError(
                 f"output_lr_scale must be a number >= 0 (0 freezes the VQC output weights), got {output_lr_scale!r}"
             )
+        check_vqc_options(vqc_kwargs)
 
     def _build(self, lr_schedule: Schedule) -> None:
         self.q_net = self._make(self.q_network)

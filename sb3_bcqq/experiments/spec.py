@@ -20,12 +20,14 @@ required):
 * ``datasets`` *: ``kind`` (``random``, ``noisy_expert``, ``minari``, ``file``), ``size`` (one or a list of
   transition counts; for ``minari`` and ``file`` the first ``size`` transitions, default all), ``seeds`` (dataset
   seeds: the collection seed of ``random`` and ``noisy_expert``; a list, or a mapping size -> list for a different
-  number of datasets per size), ``epsilon`` (``noisy_expert``), ``id`` (a Minari id or dataset folder), ``path`` (a
-  ``.npz`` file, relative to the spec); a ``minari`` or ``file`` dataset must be of the env's spaces;
+  number of datasets per size), ``epsilon`` (``noisy_expert`` only), ``id`` (``minari`` only: a Minari id or
+  dataset folder), ``path`` (``file`` only: a ``.npz`` file, relative to the spec); a ``minari`` or ``file`` dataset
+  must be of the env's spaces; every list (sizes, seeds, a search's values) names each value once;
 * ``agents`` *: name -> the keyword arguments of :class:`~sb3_bcqq.bcqq.bcqq.BCQQ` (``policy`` *, ``learning_rate``,
   ``policy_kwargs``, ...), plus optionally ``dataset_seeds`` (a subset of the datasets' seeds for this agent) and
   ``steps`` (its own budget); every configuration's arguments and policy options are checked on load
-  (``BCQQ.check_arguments``, ``BCQQPolicy.check_options``), what only building the networks finds fails the trial;
+  (``BCQQ.check_arguments``, ``BCQQPolicy.check_options``, the VQC's argument names included), what only building
+  the networks finds fails the trial;
 * ``seeds`` *: training seeds; ``steps`` *: gradient steps per trial;
 * ``evaluation``: ``every`` (steps between evaluations, default 1000), ``episodes`` (10), ``seed`` (1000: episode
   ``i`` is reset with ``seed + i``);
@@ -41,6 +43,7 @@ required):
 
 from __future__ import annotations
 
+import collections
 import itertools
 import json
 import pathlib
@@ -55,6 +58,7 @@ from sb3_bcqq.common.yaml_files import load_yaml
 DATASET_KINDS = ("random", "noisy_expert", "minari", "file")
 _FOLDER_NAME = re.compile(r"^(?!\.{1,2}$)[^/\\\0]+$")  # a spec's and its agents' names become folder names
 EARLY_STOPPING_RULES = ("paper", "authors")
+_KIND_KEYS = {"epsilon": "noisy_expert", "id": "minari", "path": "file"}  # dataset keys that one kind reads
 TOP_KEYS = {
     "name",
     "env",
@@ -173,8 +177,12 @@ class ExperimentSpec:
                                 )
                             )
         keys = [t.key for t in out]
-        if len(set(keys)) != len(keys):
-            raise SpecError(f"{self.source}: two trials share a name; give the agents distinct names")
+        twice = sorted(k for k, n in collections.Counter(keys).items() if n > 1)
+        if twice:
+            raise SpecError(
+                f"{self.source}: two trials share the name {twice[0]} (a trial's name keeps only the letters, digits and "
+                "'-_.=' of its search point); make the search values differ in those characters"
+            )
         return out
 
     def fingerprint(self) -> str:
@@ -203,9 +211,14 @@ def _fail(source: str, key: str, message: str) -> SpecError:
 
 
 def _int_list(source: str, key: str, value: Any, minimum: int = 0) -> list[int]:
+    """A list of distinct integers >= ``minimum`` (one integer is a list of one); a value given twice would name two
+    trials alike."""
     values = value if isinstance(value, list) else [value]
     if not values or not all(isinstance(v, int) and not isinstance(v, bool) and v >= minimum for v in values):
         raise _fail(source, key, f"must be an integer or a list of integers, each >= {minimum}, got {value!r}")
+    twice = sorted(v for v, n in collections.Counter(values).items() if n > 1)
+    if twice:
+        raise _fail(source, key, f"lists {', '.join(map(str, twice))} more than once; give each value once")
     return values
 
 
@@ -313,6 +326,9 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     allowed = {"kind", "size", "seeds", "epsilon", "id", "path"}
     if set(datasets) - allowed:
         raise _fail(source, f"datasets.{sorted(set(datasets) - allowed)[0]}", f"is not a dataset key ({sorted(allowed)})")
+    for key, owner in _KIND_KEYS.items():
+        if key in datasets and kind != owner:
+            raise _fail(source, f"datasets.{key}", f"applies to kind {owner!r} only, not {kind!r}; leave it out")
     if "size" in datasets:
         _int_list(source, "datasets.size", datasets["size"], minimum=1)
     elif kind in ("random", "noisy_expert"):
@@ -413,6 +429,9 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         for dotted, values in search["grid"].items():
             if not isinstance(values, list) or not values:
                 raise _fail(source, f"search.grid.{dotted}", "must be a non-empty list of values")
+            twice = [v for i, v in enumerate(values) if v in values[:i]]
+            if twice:
+                raise _fail(source, f"search.grid.{dotted}", f"lists {twice[0]!r} more than once; give each value once")
             if dotted.split(".")[0] not in bcqq_args:
                 raise _fail(source, f"search.grid.{dotted}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
             for value in values:
