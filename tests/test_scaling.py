@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_bcqq import BCQQ, collect_transitions
+from sb3_bcqq import BCQQ, collect_transitions, noisy_expert_transitions
 from sb3_bcqq.quantum import make_scaling
-from sb3_bcqq.quantum.scaling import FittedScaling
+from sb3_bcqq.quantum.scaling import AngleScaling, FittedScaling
 
 
 def test_the_fitted_scaling_never_maps_two_values_to_one_rotation():
@@ -82,3 +82,54 @@ def test_the_fitted_scaling_is_saved_with_the_model(tmp_path):
         assert th.equal(getattr(loaded.policy.q_net.scaling, name), getattr(model.policy.q_net.scaling, name))
     obs = data.observations[:10, 0]
     np.testing.assert_array_equal(loaded.policy.angles(obs), model.policy.angles(obs))
+
+
+class _TrainableScaling(AngleScaling):
+    """A scaling with a trainable weight per feature, as in quantum RL's trainable input scaling."""
+
+    def __init__(self, n_features: int):
+        super().__init__(n_features)
+        self.weight = th.nn.Parameter(th.ones(n_features))
+
+    def forward(self, obs: th.Tensor) -> th.Tensor:
+        return th.atan(obs * self.weight)
+
+
+def test_a_scaling_instance_gives_every_network_its_own_copy(tmp_path):
+    """An instance was shared by the Q-network, its target and the generator, so freezing the target froze a
+    trainable scaling everywhere: its weights never moved."""
+    buffer = noisy_expert_transitions(50, epsilon=0.1, seed=0)
+    given = _TrainableScaling(4)
+    weights = {}
+    for fast_paths in (True, False):
+        model = BCQQ(
+            "VQCPolicy", None, replay_buffer=buffer, seed=0, fast_paths=fast_paths, policy_kwargs=dict(angle_scaling=given)
+        )
+        policy = model.policy
+        model.learn(60)
+        nets = dict(q=policy.q_net, target=policy.q_net_target, generator=policy.generator)
+        assert len({id(net.scaling) for net in nets.values()} | {id(given)}) == 4
+        assert policy._joint_structure is not True  # the two networks' angles drift apart: no joint kernel call
+        weights[fast_paths] = {name: net.scaling.weight.detach().clone() for name, net in nets.items()}
+        q, target, generator = weights[fast_paths].values()
+        assert policy.q_net.scaling.weight.requires_grad and not policy.q_net_target.scaling.weight.requires_grad
+        assert not th.equal(q, th.ones(4)) and not th.equal(generator, th.ones(4)) and not th.equal(q, generator)
+        assert th.all((target - 1).abs() < (q - 1).abs())  # the polyak average lags behind the trained weights
+    th.testing.assert_close(weights[True], weights[False], rtol=0, atol=0)  # the fast paths change nothing
+    assert th.equal(given.weight, th.ones(4))  # the user's instance is left as it was
+    model.save(tmp_path / "m.zip")
+    loaded = BCQQ.load(tmp_path / "m.zip", replay_buffer=buffer).policy
+    assert th.equal(loaded.q_net.scaling.weight, weights[False]["q"]) and loaded.q_net.scaling is not loaded.generator.scaling
+    for method in ("parameter-shift", "spsa"):  # they would leave the scaling's weights untrained
+        with pytest.raises(
+            ValueError,
+            match=r"The angle scaling _TrainableScaling has trainable parameters, .* use gradient_method='backprop'",
+        ):
+            BCQQ(
+                "VQCPolicy",
+                None,
+                replay_buffer=buffer,
+                policy_kwargs=dict(angle_scaling=given, vqc_kwargs=dict(gradient_method=method)),
+            )
+    with pytest.raises(ValueError, match="The angle scaling FittedScaling was made for 3 features; the observations have 4"):
+        BCQQ("VQCPolicy", None, replay_buffer=buffer, policy_kwargs=dict(angle_scaling=FittedScaling(3)))  # a reshape error

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import itertools
 import warnings
 from collections.abc import Callable, Mapping
 from typing import Any, NamedTuple, cast
@@ -216,6 +217,11 @@ class VQCNetwork(nn.Module):
                 "input_map='linear' is trained through the circuit's input gradient: use gradient_method='backprop'"
             )
         self.scaling = make_scaling(angle_scaling, n_features)
+        if any(True for _ in self.scaling.parameters()) and kwargs.get("gradient_method", "backprop") != "backprop":
+            raise ValueError(
+                f"The angle scaling {type(self.scaling).__name__} has trainable parameters, which are trained through the "
+                "circuit's input gradient: use gradient_method='backprop'"
+            )
         self.input_map = None if input_map is None else LinearInputMap(n_features, n_qubits)
         n_inputs = n_features if input_map is None else n_qubits
         self.vqc = VQC(n_qubits=n_qubits, n_outputs=n_actions, n_inputs=n_inputs, **kwargs)
@@ -232,7 +238,8 @@ class VQCNetwork(nn.Module):
     def joins(self, other: VQCNetwork) -> bool:
         """Whether ``other`` has the structure to be evaluated with this network in one kernel call
         (:func:`joint_forward`, :func:`joint_estimate`): the same circuit and the same angles (scaling type, settings
-        and fitted values; no input map). The estimators, which may change between calls, are checked by the caller."""
+        and fitted values, no trainable scaling parameters; no input map). The estimators, which may change between
+        calls, are checked by the caller."""
         a, b = self.scaling, other.scaling
 
         def settings(m: nn.Module) -> dict:
@@ -244,6 +251,7 @@ class VQCNetwork(nn.Module):
             and self.vqc.circuit == other.vqc.circuit
             and type(a) is type(b)
             and settings(a) == settings(b)
+            and not any(True for _ in itertools.chain(a.parameters(), b.parameters()))  # trained apart: they drift
             and all(th.equal(x, y) for x, y in zip(a.buffers(), b.buffers(), strict=True))
         )
 

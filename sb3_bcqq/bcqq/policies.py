@@ -71,7 +71,8 @@ class BCQQPolicy(BasePolicy):
     :param angle_scaling: observation -> angle scaling of the VQC networks: ``"fitted"`` (default: each feature's
         range in the buffer spread over ``[-pi/2, pi/2]``, values beyond drawn toward ``+-pi``, never wrapping),
         ``"arctan"``, ``"cartpole"`` (the paper's authors'), ``"minmax"`` (the paper's algorithm box, ``[-pi, pi]``),
-        ``"identity"``, or an :class:`~sb3_bcqq.quantum.scaling.AngleScaling`
+        ``"identity"``, or an :class:`~sb3_bcqq.quantum.scaling.AngleScaling` instance, of which every network gets
+        its own copy (trainable parameters in it are trained with their network, by ``gradient_method="backprop"``)
     :param vqc_kwargs: arguments of the VQCs (``n_qubits``, ``n_layers``, ``encoding``, ``entanglement``,
         ``observables``, ``output_scaling``, ``shots``, ``gradient_method``, ``spsa_epsilon``, ``spsa_directions``)
     :param input_map: ``None`` or ``"linear"``: a trainable map from the scaled features to the circuit's inputs

@@ -3,6 +3,7 @@ buffers, so it is saved and loaded with the model. Out-of-range inputs are clipp
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -168,9 +169,16 @@ SCALINGS: dict[str, type[AngleScaling]] = {
 
 
 def make_scaling(name: str | AngleScaling, n_features: int) -> AngleScaling:
-    """Scaling by name (``fitted``, ``identity``, ``arctan``, ``cartpole``, ``minmax``) or an instance passed through."""
+    """Scaling by name (``fitted``, ``identity``, ``arctan``, ``cartpole``, ``minmax``), or a copy of an instance: each
+    network gets its own, so that a scaling with trainable parameters is trained with its network alone (the target
+    network's copy follows by the polyak update, and freezing the target freezes only its copy)."""
     if isinstance(name, AngleScaling):
-        return name
+        if name.n_features != n_features:
+            raise ValueError(
+                f"The angle scaling {type(name).__name__} was made for {name.n_features} features; the observations "
+                f"have {n_features}"
+            )
+        return copy.deepcopy(name)
     if name not in SCALINGS:
         raise ValueError(f"Unknown angle scaling {name!r}; use one of {sorted(SCALINGS)} or an AngleScaling instance")
     return SCALINGS[name](n_features)
