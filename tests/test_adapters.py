@@ -1,6 +1,7 @@
 """Bring your own data: arrays, .npz files, Minari and d3rlpy datasets as SB3 replay buffers, and back to Minari."""
 
 import pathlib
+import re
 import warnings
 from types import SimpleNamespace
 
@@ -84,6 +85,10 @@ def test_arrays_are_refused_with_the_reason():
         from_arrays(obs, action, reward, next_obs=obs, terminated=[0, 1, 0.3, 0, 1], n_actions=3)
     with pytest.raises(ValueError, match=r"truncated must hold booleans or 0 / 1, got nan in row 0"):
         from_arrays(obs, action, reward, next_obs=obs, truncated=np.full(5, np.nan), n_actions=3)
+    for next_obs in (obs[:4], obs[:, :1], obs.reshape(5, 1, 2)):  # (5, 1, 2) was reshaped to (5, 2) in silence
+        shape = re.escape(str(next_obs.shape))
+        with pytest.raises(ValueError, match=r"next_obs must have the shape of obs \(5, 2\) .*got " + shape):
+            from_arrays(obs, action, reward, next_obs=next_obs, n_actions=3)
     flags = buffer_arrays(from_arrays(obs, action, reward, next_obs=obs, terminated=[0.0, 1.0, 1, 0, True], n_actions=3))
     np.testing.assert_array_equal(flags["terminated"], [False, True, True, False, True])
 
@@ -196,6 +201,10 @@ def test_a_d3rlpy_dump_file_trains_without_d3rlpy():
     np.testing.assert_array_equal(data["next_obs"][live], np.array([r[3] for r in rows])[live])
     with pytest.raises(ValueError, match="number of actions is unknown"):
         from_d3rlpy(DATA / "d3rlpy_cartpole.h5")  # the file does not record it
+    with pytest.raises(ValueError, match=r"d3rlpy_cartpole_source.npz is not a d3rlpy dataset file \(an HDF5 file"):
+        from_d3rlpy(DATA / "d3rlpy_cartpole_source.npz", n_actions=2)  # h5py's "file signature not found"
+    with pytest.raises(FileNotFoundError, match=r"No d3rlpy dataset file at .*missing\.h5"):
+        from_d3rlpy(DATA / "missing.h5", n_actions=2)
     BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=[8])).learn(5)
 
 

@@ -140,7 +140,14 @@ def from_arrays(
         observations, next_observations = observations[keep], next_observations[keep]
         actions, rewards, terminal, cut = actions[keep], rewards[keep], terminal[keep], cut[keep]
     else:
-        next_observations = np.asarray(next_obs, dtype=np.float32).reshape(observations.shape[0], *observations.shape[1:])
+        next_observations = np.asarray(next_obs, dtype=np.float32)
+        if next_observations.ndim < 2:
+            next_observations = next_observations.reshape(-1, 1)
+        if next_observations.shape != observations.shape:
+            raise ValueError(
+                f"next_obs must have the shape of obs {observations.shape} (one next observation per row), got "
+                f"{next_observations.shape}"
+            )
     if observation_space is None:
         shape = observations.shape[1:]
         observation_space = spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.float32)
@@ -444,6 +451,10 @@ def _d3rlpy_episodes_from_file(path: pathlib.Path) -> list[dict[str, Any]]:
     (d3rlpy itself is not needed)."""
     h5py = require("h5py", _H5_EXTRA)
     episodes = []
+    if not path.is_file():
+        raise FileNotFoundError(f"No d3rlpy dataset file at {path}")
+    if not h5py.is_hdf5(path):
+        raise ValueError(f"{path} is not a d3rlpy dataset file (an HDF5 file, as d3rlpy's dataset.dump writes)")
     with h5py.File(path, "r") as h5:
         if "columns" not in h5 or "num_episodes" not in h5:
             raise ValueError(
