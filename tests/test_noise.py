@@ -1,6 +1,7 @@
 """Density-matrix noise against an independent gate-by-gate numpy reference; readout; zero-noise extrapolation."""
 
 import itertools
+import re
 
 import numpy as np
 import pytest
@@ -79,6 +80,19 @@ def test_symmetric_readout_error_shrinks_a_z_string_by_1_minus_2p_per_qubit():
     kernel = DensityMatrixKernel(circuit, NoiseModel(readout=0.1))
     angles, weights = th.rand(5, 4, dtype=th.float64), th.rand(circuit.n_weights, dtype=th.float64) * 6
     th.testing.assert_close(kernel.expectations(angles, weights), 0.8**2 * kernel.kernel.expectations(angles, weights))
+
+
+def test_noise_settings_of_the_wrong_kind_are_named():
+    for value in ("0.1", None, float("nan"), -0.1, 1.5, True):  # a string or None failed to compare inside the check
+        with pytest.raises(ValueError, match=rf"depolarizing_2q must be a number in \[0, 1\], got {re.escape(repr(value))}"):
+            NoiseModel(depolarizing_2q=value)
+    for value in ((0.1,), (0.1, 0.2, 0.3), "0.1", (0.1, 2), True):  # tuples of other lengths failed in unpacking
+        with pytest.raises(ValueError, match=r"readout must be a flip probability in \[0, 1\] or a pair of them \(p01, p10\)"):
+            NoiseModel(readout=value)
+    pair = NoiseModel(readout=[0.03, 0.07])
+    assert pair.readout == (0.03, 0.07) and pair.readout_pair == (0.03, 0.07)
+    assert hash(pair) == hash(NoiseModel(readout=(0.03, 0.07)))
+    assert NoiseModel(readout=np.float32(0.25)).readout_pair == (0.25, 0.25)
 
 
 def test_richardson_is_exact_for_polynomials_and_zne_beats_the_raw_noisy_value():

@@ -29,6 +29,12 @@ from sb3_bcqq.quantum.circuit import Circuit
 from sb3_bcqq.quantum.kernel import CircuitKernel
 
 
+def _is_probability(value: Any) -> bool:
+    """A real number in ``[0, 1]`` (Python or numpy; not a bool, not NaN)."""
+    number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    return number and 0.0 <= value <= 1.0
+
+
 @dataclass(frozen=True)
 class NoiseModel:
     """Depolarizing and readout noise.
@@ -44,16 +50,20 @@ class NoiseModel:
 
     def __post_init__(self) -> None:
         for name in ("depolarizing_1q", "depolarizing_2q"):
-            value = getattr(self, name)
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{name} must lie in [0, 1], got {value}")
-        p01, p10 = self.readout_pair
-        if not (0.0 <= p01 <= 1.0 and 0.0 <= p10 <= 1.0):
-            raise ValueError(f"readout error probabilities must lie in [0, 1], got {self.readout}")
+            if not _is_probability(getattr(self, name)):
+                raise ValueError(f"{name} must be a number in [0, 1], got {getattr(self, name)!r}")
+        readout: Any = self.readout  # a number or a pair, as given
+        pair = isinstance(readout, (tuple, list)) and len(readout) == 2
+        if not (all(map(_is_probability, readout)) if pair else _is_probability(readout)):
+            raise ValueError(
+                f"readout must be a flip probability in [0, 1] or a pair of them (p01, p10), got {self.readout!r}"
+            )
+        if pair:
+            object.__setattr__(self, "readout", tuple(readout))  # hashable, as a frozen dataclass is
 
     @property
     def readout_pair(self) -> tuple[float, float]:
-        if isinstance(self.readout, (int, float)):
+        if not isinstance(self.readout, tuple):
             return float(self.readout), float(self.readout)
         p01, p10 = self.readout
         return float(p01), float(p10)
