@@ -285,12 +285,20 @@ def _check_bcqq_keys(settings: dict) -> None:
     import inspect
 
     from sb3_bcqq.bcqq.bcqq import BCQQ
+    from sb3_bcqq.bcqq.policies import BCQQPolicy
 
     options = {"self", "policy", "env", "replay_buffer", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model"}
     taken = sorted(set(inspect.signature(BCQQ.__init__).parameters) - options)
+    policy_options = set(inspect.signature(BCQQPolicy.__init__).parameters) - {"self", "observation_space", "action_space"}
     online = [key for key in settings if key in _ONLINE_SETTINGS]
-    other = [key for key in settings if key not in taken and key not in _ONLINE_SETTINGS]
+    nested = [key for key in settings if key in policy_options and key not in taken]
+    other = [key for key in settings if key not in taken and key not in _ONLINE_SETTINGS and key not in nested]
     reasons = []
+    if nested:
+        reasons.append(
+            f"{', '.join(nested)} {'is a policy option' if len(nested) == 1 else 'are policy options'}: set "
+            f"{', '.join(f'policy_kwargs.{key}' for key in nested)} instead"
+        )
     if online:
         reasons.append(
             f"{', '.join(online)} configure{'s' if len(online) == 1 else ''} an online algorithm's data collection, which "
@@ -300,8 +308,10 @@ def _check_bcqq_keys(settings: dict) -> None:
         reasons.append(
             f"{', '.join(other)} {'is' if len(other) == 1 else 'are'} not among BCQQ's settings ({', '.join(taken)})"
         )
+    if online or other:
+        reasons[-1] += f"; remove {'it' if len(online) + len(other) == 1 else 'them'}"
     if reasons:
-        raise CliError("; ".join(reasons) + f"; remove {'it' if len(online) + len(other) == 1 else 'them'}")
+        raise CliError("; ".join(reasons))
 
 
 RUN_RECORD = "run.json"  # in OUT_checkpoints/: what a run was started with, for --resume

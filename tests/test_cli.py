@@ -198,6 +198,10 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
             "colour is not among BCQQ's settings (batch_size",
         ),
         (
+            ["train", "--data", tmp_path / "d.npz", "--hyperparams", "net_arch:[8]", "vqc_kwargs.n_layers:2"],
+            "net_arch, vqc_kwargs are policy options: set policy_kwargs.net_arch, policy_kwargs.vqc_kwargs instead",
+        ),
+        (
             ["train", "--data", tmp_path / "d.npz", "--conf-file", tmp_path / "dqn.yml"],  # rl-zoo's DQN settings
             "buffer_size, learning_starts, train_freq configure an online algorithm's data collection, which BCQQ",
         ),

@@ -177,6 +177,8 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(search=dict(grid=dict(learning_rate=[]))), "'search.grid.learning_rate' must be a non-empty list"),
         (dict(datasets=dict(kind="file", path="missing.npz")), "'datasets.path' names"),
         (dict(seeds="zero"), "'seeds' must be an integer or a list of integers"),
+        (dict(agents=dict(a=dict(policy="MlpPolicy", net_arch=[4]))), "'agents.a.net_arch' is a policy option: put it un"),
+        (dict(search=dict(grid={"vqc_kwargs.n_layers": [1]})), "'search.grid.vqc_kwargs.n_layers' is a policy option: wri"),
         (dict(seeds=[0, 1, 0]), "'seeds' lists 0 more than once; give each value once"),  # was "two trials share a name"
         (dict(datasets=dict(kind="random", size=[25, 25])), "'datasets.size' lists 25 more than once"),
         (dict(datasets=dict(kind="random", size=[25], seeds=[3, 3])), "'datasets.seeds' lists 3 more than once"),

@@ -374,6 +374,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
 
     parameters = inspect.signature(BCQQ.__init__).parameters
     bcqq_args = set(parameters) - {"self", "env", "replay_buffer", "_init_setup_model"}
+    policy_options = set(inspect.signature(BCQQPolicy.__init__).parameters) - {"self", "observation_space", "action_space"}
     numeric = {k for k, p in parameters.items() if isinstance(p.default, (int, float)) and not isinstance(p.default, bool)}
 
     def check_number(key: str, argument: str, value: Any) -> None:
@@ -390,6 +391,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         if settings["policy"] not in ("MlpPolicy", "VQCPolicy"):
             raise _fail(source, f"agents.{name}.policy", f"must be MlpPolicy or VQCPolicy, got {settings['policy']!r}")
         for key in settings:
+            if key in policy_options and key not in bcqq_args:
+                raise _fail(source, f"agents.{name}.{key}", "is a policy option: put it under policy_kwargs")
             if key not in bcqq_args | {"dataset_seeds", "steps"}:
                 raise _fail(source, f"agents.{name}.{key}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
             check_number(f"agents.{name}.{key}", key, settings[key])
@@ -432,6 +435,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
             twice = [v for i, v in enumerate(values) if v in values[:i]]
             if twice:
                 raise _fail(source, f"search.grid.{dotted}", f"lists {twice[0]!r} more than once; give each value once")
+            if dotted.split(".")[0] in policy_options - bcqq_args:
+                raise _fail(source, f"search.grid.{dotted}", f"is a policy option: write policy_kwargs.{dotted}")
             if dotted.split(".")[0] not in bcqq_args:
                 raise _fail(source, f"search.grid.{dotted}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
             for value in values:
