@@ -11,7 +11,7 @@ import pytest
 from gymnasium import spaces
 
 from sb3_bcqq import BCQQ, collect_transitions, from_arrays, from_d3rlpy, from_minari, load_npz, save_npz, to_minari
-from sb3_bcqq.data import buffer_arrays, n_transitions
+from sb3_bcqq.data import buffer_arrays, n_transitions, sample_subset
 
 DATA = pathlib.Path(__file__).parent / "data"
 
@@ -235,3 +235,41 @@ def test_a_d3rlpy_dataset_object_is_read_through_its_episodes():
         from_d3rlpy(dataset, n_actions=3)
     with pytest.raises(TypeError, match="Expected a d3rlpy dataset"):
         from_d3rlpy(42)
+
+
+def _numbered_episodes(lengths):
+    """Episodes whose every observation is its row number, so that a row of a subset names the row it came from."""
+    rows = sum(lengths)
+    obs = np.arange(rows, dtype=np.float32).reshape(-1, 1)
+    ends = np.cumsum(lengths) - 1
+    terminated = np.zeros(rows, dtype=bool)
+    terminated[ends] = True
+    next_obs = obs + 1
+    return from_arrays(obs, np.arange(rows) % 2, np.ones(rows), next_obs=next_obs, terminated=terminated, n_actions=2), ends
+
+
+def test_a_seed_draws_a_subset_of_episodes_or_transitions():
+    buffer, ends = _numbered_episodes([5, 3, 7, 4, 6])
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    whole = buffer_arrays(buffer)
+    for seed in range(4):
+        rows = buffer_arrays(sample_subset(buffer, 12, seed, unit="episodes"))["obs"][:, 0].astype(int)
+        assert len(rows) == 12
+        # episodes one after another from their first row; all of each but the last one taken, which is cut
+        pieces = np.split(rows, np.flatnonzero(np.diff(rows) != 1) + 1)
+        assert all(piece[0] in starts for piece in pieces)
+        assert all(piece[-1] in ends for piece in pieces[:-1])
+        drawn = buffer_arrays(sample_subset(buffer, 12, seed, unit="transitions"))
+        picked = drawn["obs"][:, 0].astype(int)
+        assert len(set(picked)) == 12 and np.all(np.diff(picked) > 0)  # distinct rows, in their stored order
+        for key in ("action", "reward", "next_obs", "terminated", "truncated"):  # each row whole, as stored
+            np.testing.assert_array_equal(drawn[key], whole[key][picked])
+    first = buffer_arrays(sample_subset(buffer, 12, 0))["obs"]
+    np.testing.assert_array_equal(buffer_arrays(sample_subset(buffer, 12, 0))["obs"], first)  # the seed fixes it
+    assert not np.array_equal(buffer_arrays(sample_subset(buffer, 12, 1))["obs"], first)
+    with pytest.raises(ValueError, match=r"n must be an integer in 1..24 \(fewer than the 25 transitions of the buffer"):
+        sample_subset(buffer, 25, 0)
+    with pytest.raises(ValueError, match=r"unit must be one of \('episodes', 'transitions'\), got 'rows'"):
+        sample_subset(buffer, 5, 0, unit="rows")
+    with pytest.raises(ValueError, match="The buffer holds one episode, so every seed would draw the same rows by epis"):
+        sample_subset(_numbered_episodes([9])[0], 5, 0)

@@ -13,6 +13,7 @@ import sys
 import tempfile
 import time
 
+import numpy as np
 import pytest
 import yaml
 
@@ -249,7 +250,9 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
 
 
 def test_a_stored_dataset_is_checked_against_the_env_when_the_spec_loads(tmp_path, monkeypatch):
-    from sb3_bcqq import collect_transitions, save_npz
+    from sb3_bcqq import collect_transitions, load_npz, save_npz
+    from sb3_bcqq.data import buffer_arrays
+    from sb3_bcqq.experiments.runner import run_in_process_pool
 
     save_npz(collect_transitions("Acrobot-v1", 30, seed=0), tmp_path / "acrobot.npz")
     monkeypatch.chdir(tmp_path)
@@ -260,11 +263,33 @@ def test_a_stored_dataset_is_checked_against_the_env_when_the_spec_loads(tmp_pat
         (dict(datasets=file_data), r"'datasets.path' holds data of the spaces Box.*not those of env CartPole-v1"),
         (dict(env="Acrobot-v1", datasets=dict(file_data, size=[40])), "'datasets.size' asks for 40 transitions; .* 30"),
         (dict(datasets=dict(kind="minari", id="cartpole/none-v0")), "'datasets.id' cannot be read: Dataset cartpole/none"),
+        (  # every dataset seed would read the same first 20 rows: three "datasets" of one
+            dict(env="Acrobot-v1", datasets=dict(file_data, seeds=[0, 1, 2])),
+            "'datasets.seeds' names 3 datasets of one file dataset, and without 'sample' every one would read the same",
+        ),
+        (dict(env="Acrobot-v1", datasets=dict(file_data, sample="rows")), "'datasets.sample' must be one of"),
+        (dict(env="Acrobot-v1", datasets=dict(file_data, size=[30], sample="episodes")), "asks for 30 of the dataset's 30"),
+        (dict(datasets=dict(kind="random", size=[20], sample="episodes")), "'datasets.sample' applies to kind 'minari' and"),
+        (  # 30 steps of Acrobot are part of one episode
+            dict(env="Acrobot-v1", datasets=dict(file_data, sample="episodes")),
+            "'datasets.sample' episodes: the dataset holds one episode, the same for every seed; use transitions",
+        ),
     ]
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     for changes, message in cases:
         with pytest.raises(SpecError, match=message):
             load_spec(write_spec(tmp_path / "spec.yml", **changes))
+    # with sample, each dataset seed trains on its own draw from the file
+    sampled = dict(file_data, seeds=[0, 1], sample="transitions")
+    agents = dict(mlp=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[8])))
+    path = write_spec(tmp_path / "spec.yml", env="Acrobot-v1", datasets=sampled, agents=agents, steps=20)
+    run_in_process_pool(path, tmp_path / "out", workers=1)
+    write_report(tmp_path / "out", plots=False)
+    assert sorted((r["dataset_seed"], r["step"]) for r in rows_of(tmp_path / "out")) == [("0", "20"), ("1", "20")]
+    cached = {p.stem: buffer_arrays(load_npz(p))["obs"] for p in (tmp_path / "out" / "datasets").glob("*.npz")}
+    assert sorted(cached) == ["file_acrobot-npz_transitions_n20_d0", "file_acrobot-npz_transitions_n20_d1"]
+    first, second = cached.values()
+    assert len(first) == len(second) == 20 and not np.array_equal(first, second)
 
 
 def test_exponent_floats_in_a_spec_are_numbers(tmp_path):

@@ -1,5 +1,5 @@
 """Datasets: SB3 replay buffers from arrays, ``.npz`` files, Minari and d3rlpy datasets; collection with behaviour
-policies; the CartPole expert; validation and the packed tensors training samples from."""
+policies; the CartPole expert; subsets drawn by a seed; validation and the packed tensors training samples from."""
 
 from sb3_bcqq.data.adapters import from_arrays, from_d3rlpy, from_minari, load_npz, npz_env_id, save_npz, to_minari
 from sb3_bcqq.data.buffers import (
@@ -14,6 +14,7 @@ from sb3_bcqq.data.buffers import (
 )
 from sb3_bcqq.data.collect import collect_transitions
 from sb3_bcqq.data.experts import CartPoleExpert, noisy_expert_transitions
+from sb3_bcqq.data.subsets import sample_subset
 
 __all__ = [
     "CartPoleExpert",
@@ -31,6 +32,7 @@ __all__ = [
     "n_transitions",
     "noisy_expert_transitions",
     "npz_env_id",
+    "sample_subset",
     "save_npz",
     "to_minari",
     "validate_buffer",

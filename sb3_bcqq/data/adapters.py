@@ -29,7 +29,14 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.common.seeds import is_count
 from sb3_bcqq.common.spaces import check_spaces, env_spaces, invalid_observation_rows, spaces_match, stored_shape
-from sb3_bcqq.data.buffers import arrays_to_buffer, buffer_arrays, env_id_of, n_transitions, record_env_id
+from sb3_bcqq.data.buffers import (
+    arrays_to_buffer,
+    buffer_arrays,
+    env_id_of,
+    episode_bounds,
+    n_transitions,
+    record_env_id,
+)
 
 _MINARI_EXTRA = "pip install 'sb3-bcqq[data]' (or: pip install 'minari[hdf5,create]')"
 _H5_EXTRA = "pip install 'sb3-bcqq[data]' (or: pip install h5py)"
@@ -338,29 +345,19 @@ def from_minari(dataset: Any, device: str = "cpu", download: bool = False) -> Re
 
 
 def buffer_episodes(buffer: ReplayBuffer) -> list[dict[str, np.ndarray]]:
-    """The buffer's transitions cut into episodes: a new episode starts after a terminal or truncated row and wherever a
-    row's next observation is not the following row's observation. Each episode has ``T + 1`` observations."""
+    """The buffer's transitions cut into episodes (:func:`~sb3_bcqq.data.buffers.episode_bounds`). Each episode has
+    ``T + 1`` observations."""
     data = buffer_arrays(buffer)
-    n = len(data["action"])
-    done = data["terminated"] | data["truncated"]
-    chained = np.zeros(n, dtype=bool)
-    if n > 1:
-        chained[:-1] = ~done[:-1] & np.all((data["next_obs"][:-1] == data["obs"][1:]).reshape(n - 1, -1), axis=1)
-    episodes, start = [], 0
-    for i in range(n):
-        if not chained[i]:
-            rows = slice(start, i + 1)
-            episodes.append(
-                dict(
-                    observations=np.concatenate([data["obs"][rows], data["next_obs"][i : i + 1]]),
-                    actions=data["action"][rows],
-                    rewards=data["reward"][rows],
-                    terminations=data["terminated"][rows],
-                    truncations=data["truncated"][rows],
-                )
-            )
-            start = i + 1
-    return episodes
+    return [
+        dict(
+            observations=np.concatenate([data["obs"][start:end], data["next_obs"][end - 1 : end]]),
+            actions=data["action"][start:end],
+            rewards=data["reward"][start:end],
+            terminations=data["terminated"][start:end],
+            truncations=data["truncated"][start:end],
+        )
+        for start, end in episode_bounds(data)
+    ]
 
 
 def check_new_minari_id(dataset_id: Any) -> None:

@@ -138,6 +138,19 @@ def validate_buffer(buffer: ReplayBuffer | None, observation_space: spaces.Space
     return data
 
 
+def episode_bounds(data: dict[str, np.ndarray]) -> list[tuple[int, int]]:
+    """The rows ``[start, end)`` of each episode in transitions given as arrays (:func:`buffer_arrays`): a new
+    episode starts after a terminal or truncated row and wherever a row's next observation is not the following row's
+    observation."""
+    n = len(data["action"])
+    done = data["terminated"] | data["truncated"]
+    chained = np.zeros(n, dtype=bool)
+    if n > 1:
+        chained[:-1] = ~done[:-1] & np.all((data["next_obs"][:-1] == data["obs"][1:]).reshape(n - 1, -1), axis=1)
+    ends = np.flatnonzero(~chained) + 1
+    return list(zip([0, *ends[:-1].tolist()], ends.tolist(), strict=True))
+
+
 def arrays_to_buffer(
     data: dict[str, np.ndarray], observation_space: spaces.Space, action_space: spaces.Discrete, device: str = "cpu"
 ) -> ReplayBuffer:

@@ -15,6 +15,7 @@ from sb3_bcqq.data.adapters import from_arrays, from_minari, load_npz, save_npz
 from sb3_bcqq.data.buffers import buffer_arrays, check_matching_spaces, record_env_id
 from sb3_bcqq.data.collect import collect_transitions
 from sb3_bcqq.data.experts import CartPoleExpert
+from sb3_bcqq.data.subsets import sample_subset
 
 
 def dataset_name(dataset: dict) -> str:
@@ -26,6 +27,8 @@ def dataset_name(dataset: dict) -> str:
     elif dataset["kind"] in ("minari", "file"):
         source = str(dataset.get("id") or dataset.get("path"))
         extra = "_" + "".join(c if c.isalnum() else "-" for c in pathlib.Path(source).name)
+        if dataset.get("sample"):
+            extra += f"_{dataset['sample']}"
     return f"{dataset['kind']}{extra}_n{size}_d{dataset['seed']}"
 
 
@@ -42,7 +45,8 @@ def _first(buffer: ReplayBuffer, size: int | None) -> ReplayBuffer:
 def build_dataset(dataset: dict, env_id: str) -> ReplayBuffer:
     """The transitions of a dataset entry: ``random`` and ``noisy_expert`` are collected in ``env_id`` with the
     dataset seed (the first ``size`` transitions of the behaviour policy: partial episodes as they come), ``minari``
-    and ``file`` read (their first ``size`` transitions)."""
+    and ``file`` read: their first ``size`` transitions, or with ``sample`` (``episodes``, ``transitions``) ``size``
+    of them drawn with the dataset seed (:func:`~sb3_bcqq.data.subsets.sample_subset`)."""
     kind, size, seed = dataset["kind"], cast(Any, dataset.get("size")), int(dataset["seed"])
     if kind == "random":
         return collect_transitions(env_id, int(size), policy="random", seed=seed)
@@ -51,6 +55,8 @@ def build_dataset(dataset: dict, env_id: str) -> ReplayBuffer:
     if kind in ("minari", "file"):
         buffer = from_minari(dataset["id"]) if kind == "minari" else load_npz(dataset["path"])
         check_matching_spaces(buffer, *env_spaces(env_id), owner=f"env {env_id}")
+        if dataset.get("sample"):
+            return sample_subset(buffer, int(size), seed, unit=dataset["sample"])
         return _first(buffer, size)
     raise ValueError(f"Unknown dataset kind {kind!r}")
 

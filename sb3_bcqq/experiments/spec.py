@@ -21,8 +21,10 @@ required):
   transition counts; for ``minari`` and ``file`` the first ``size`` transitions, default all), ``seeds`` (dataset
   seeds: the collection seed of ``random`` and ``noisy_expert``; a list, or a mapping size -> list for a different
   number of datasets per size), ``epsilon`` (``noisy_expert`` only), ``id`` (``minari`` only: a Minari id or
-  dataset folder), ``path`` (``file`` only: a ``.npz`` file, relative to the spec); a ``minari`` or ``file`` dataset
-  must be of the env's spaces; every list (sizes, seeds, a search's values) names each value once;
+  dataset folder), ``path`` (``file`` only: a ``.npz`` file, relative to the spec), ``sample`` (``minari`` and
+  ``file``: ``episodes`` or ``transitions``, each dataset seed drawing ``size`` of them from the stored dataset; needed
+  for more than one dataset seed, which would otherwise all read the same first transitions); a ``minari`` or
+  ``file`` dataset must be of the env's spaces; every list (sizes, seeds, a search's values) names each value once;
 * ``agents`` *: name -> the keyword arguments of :class:`~sb3_bcqq.bcqq.bcqq.BCQQ` (``policy`` *, ``learning_rate``,
   ``policy_kwargs``, ...), plus optionally ``dataset_seeds`` (a subset of the datasets' seeds for this agent) and
   ``steps`` (its own budget); every configuration's arguments and policy options are checked on load
@@ -58,7 +60,12 @@ from sb3_bcqq.common.yaml_files import load_yaml
 DATASET_KINDS = ("random", "noisy_expert", "minari", "file")
 _FOLDER_NAME = re.compile(r"^(?!\.{1,2}$)[^/\\\0]+$")  # a spec's and its agents' names become folder names
 EARLY_STOPPING_RULES = ("paper", "authors")
-_KIND_KEYS = {"epsilon": "noisy_expert", "id": "minari", "path": "file"}  # dataset keys that one kind reads
+_KIND_KEYS = {  # dataset keys that some kinds read
+    "epsilon": ("noisy_expert",),
+    "id": ("minari",),
+    "path": ("file",),
+    "sample": ("minari", "file"),
+}
 TOP_KEYS = {
     "name",
     "env",
@@ -276,16 +283,18 @@ def _check_stored_dataset(source: str, env_id: str, datasets: dict) -> None:
     metadata)."""
     from sb3_bcqq.common.spaces import env_spaces, spaces_match
     from sb3_bcqq.data.adapters import load_npz, open_minari
-    from sb3_bcqq.data.buffers import n_transitions
+    from sb3_bcqq.data.buffers import buffer_arrays, episode_bounds, n_transitions
 
     key = "datasets.id" if datasets["kind"] == "minari" else "datasets.path"
     try:
         if datasets["kind"] == "file":
             buffer = load_npz(datasets["path"])
             spaces, rows = (buffer.observation_space, buffer.action_space), n_transitions(buffer)
+            episodes = len(episode_bounds(buffer_arrays(buffer)))
         else:
             dataset = open_minari(datasets["id"])
             spaces, rows = (dataset.observation_space, dataset.action_space), int(dataset.total_steps)
+            episodes = int(dataset.total_episodes)
     except (ValueError, FileNotFoundError, ImportError, OSError) as err:
         raise _fail(source, key, f"cannot be read: {str(err).strip().splitlines()[0]}") from err
     env = env_spaces(env_id)
@@ -300,6 +309,17 @@ def _check_stored_dataset(source: str, env_id: str, datasets: dict) -> None:
     largest = max(sizes) if isinstance(sizes, list) else sizes
     if largest is not None and largest > rows:
         raise _fail(source, "datasets.size", f"asks for {largest} transitions; the dataset holds {rows}")
+    if datasets.get("sample") and largest is not None and largest >= rows:
+        raise _fail(
+            source,
+            "datasets.size",
+            f"asks for {largest} of the dataset's {rows} transitions: drawn with 'sample', every dataset seed would hold "
+            "all of them; give sizes below that, or leave out sample",
+        )
+    if datasets.get("sample") == "episodes" and episodes == 1:
+        raise _fail(
+            source, "datasets.sample", "episodes: the dataset holds one episode, the same for every seed; use transitions"
+        )
 
 
 def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None) -> ExperimentSpec:  # noqa: C901
@@ -323,12 +343,20 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     kind = datasets.get("kind")
     if kind not in DATASET_KINDS:
         raise _fail(source, "datasets.kind", f"must be one of {DATASET_KINDS}, got {kind!r}")
-    allowed = {"kind", "size", "seeds", "epsilon", "id", "path"}
+    allowed = {"kind", "size", "seeds", *_KIND_KEYS}
     if set(datasets) - allowed:
         raise _fail(source, f"datasets.{sorted(set(datasets) - allowed)[0]}", f"is not a dataset key ({sorted(allowed)})")
-    for key, owner in _KIND_KEYS.items():
-        if key in datasets and kind != owner:
-            raise _fail(source, f"datasets.{key}", f"applies to kind {owner!r} only, not {kind!r}; leave it out")
+    for key, owners in _KIND_KEYS.items():
+        if key in datasets and kind not in owners:
+            kinds = " and ".join(map(repr, owners))
+            raise _fail(source, f"datasets.{key}", f"applies to kind {kinds} only, not {kind!r}; leave it out")
+    if "sample" in datasets:
+        from sb3_bcqq.data.subsets import SAMPLE_UNITS
+
+        if datasets["sample"] not in SAMPLE_UNITS:
+            raise _fail(source, "datasets.sample", f"must be one of {SAMPLE_UNITS}, got {datasets['sample']!r}")
+        if "size" not in datasets:
+            raise _fail(source, "datasets.size", "is required with 'sample' (the transitions each dataset seed draws)")
     if "size" in datasets:
         _int_list(source, "datasets.size", datasets["size"], minimum=1)
     elif kind in ("random", "noisy_expert"):
@@ -363,6 +391,14 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
             raise _fail(source, "datasets.path", f"names {path}, which does not exist")
         datasets["path"] = str(path.resolve())  # the trials run in other working directories
     if kind in ("minari", "file"):
+        if len(all_seeds) > 1 and "sample" not in datasets:
+            raise _fail(
+                source,
+                "datasets.seeds",
+                f"names {len(all_seeds)} datasets of one {kind} dataset, and without 'sample' every one would read the same "
+                "first transitions; set sample: episodes or sample: transitions (each dataset seed draws its own), or "
+                "give one seed",
+            )
         _check_stored_dataset(source, raw["env"], datasets)
     agents = raw["agents"]
     if not isinstance(agents, dict) or not agents:
