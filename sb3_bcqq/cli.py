@@ -639,6 +639,8 @@ def cmd_experiment(args: argparse.Namespace) -> None:
         for keys, what in ((summary.unfinished, "stopped before their end"), (summary.not_started, "not started"))
         if keys
     )
+    if summary.added:
+        print(f"{args.target} adds {summary.added} trials to the run in {summary.out}")
     print(
         f"{len(summary.completed)} trials run, {summary.already_done} were done, {len(summary.failed)} failed"
         f"{stopped}{left} ({summary.wall_s:.0f} s); results in {summary.out}"

@@ -94,6 +94,16 @@ def test_a_grid_gives_exactly_the_expected_rows_and_a_summary(tmp_path):
         run_experiment(other, tmp_path / "out", workers=1, verbose=0, resume=True)
     again = run_experiment(spec, tmp_path / "out", workers=1, verbose=0, resume=True)
     assert again.already_done == 4 and not again.completed and rows_of(tmp_path / "out") == rows
+    # a spec that adds a training seed continues the run: its trials are added, the others kept as they are
+    grown = write_spec(tmp_path / "grown.yml", seeds=[0, 1])
+    more = run_experiment(grown, tmp_path / "out", workers=2, verbose=0, resume=True, agents=["mlp"])
+    assert more.added == 4 and more.already_done == 4 and more.left == 2
+    assert sorted(more.completed) == ["mlp__default__n25__d0__s1", "mlp__default__n25__d1__s1"]
+    grown_rows = rows_of(tmp_path / "out")
+    assert [r for r in grown_rows if r["seed"] == "0"] == rows and len(grown_rows) == 24
+    assert json.loads((tmp_path / "out" / "spec.1.json").read_text()) == json.loads(json.dumps(SPEC))  # kept
+    with pytest.raises(ExperimentError, match=r"keys seeds differ .*; e.g. mlp__default__n25__d0__s1 is left out\)"):
+        run_experiment(spec, tmp_path / "out", workers=1, verbose=0, resume=True)  # it would drop the added trials
 
 
 @pytest.mark.slow

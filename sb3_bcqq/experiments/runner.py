@@ -1,9 +1,10 @@
 """Run an experiment's trials on Ray Tune: a local Ray with N workers, or an existing Ray cluster.
 
-``OUT`` holds everything: ``spec.json`` (the spec the folder belongs to), ``trials/<key>/`` (each trial's
-checkpoints and results, :mod:`~sb3_bcqq.experiments.trial`), ``datasets/`` (the datasets, made once),
-``ray/`` (Tune's own records), ``failures.csv`` (trials that failed, with their errors), and the results that
-:mod:`~sb3_bcqq.experiments.results` writes: ``evaluations.csv``, ``summary.md``, the plots.
+``OUT`` holds everything: ``spec.json`` (the spec the folder belongs to; ``spec.<n>.json``, the specs it had before a
+resumed run's spec added trials), ``trials/<key>/`` (each trial's checkpoints and results,
+:mod:`~sb3_bcqq.experiments.trial`), ``datasets/`` (the datasets, made once), ``ray/`` (Tune's own records),
+``failures.csv`` (trials that failed, with their errors), and the results that :mod:`~sb3_bcqq.experiments.results`
+writes: ``evaluations.csv``, ``summary.md``, the plots.
 
 On a cluster every node needs this package installed and ``OUT`` on a shared filesystem (the trials write their
 checkpoints there). Start one with ``ray start --head --num-cpus N`` on the head node, ``ray start --address
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import itertools
 import json
 import logging
 import os
@@ -48,6 +50,7 @@ class RunSummary:
     left: int = 0  # trials outside ``agents``, neither done nor run: a later run continues them
     unfinished: list[str] = field(default_factory=list)  # started, then stopped without a result or an error
     not_started: list[str] = field(default_factory=list)  # pending when the run was interrupted
+    added: int = 0  # trials that a resumed run's spec added to the folder's
 
 
 @contextmanager
@@ -87,10 +90,14 @@ def _tune_trial(config: dict) -> None:
     run_trial(config["trial"], config["out"], report=tune.report)
 
 
-def prepare_folder(spec: ExperimentSpec, out: pathlib.Path, resume: bool) -> None:
+def prepare_folder(spec: ExperimentSpec, out: pathlib.Path, resume: bool) -> int:
     """Record the spec in ``out`` on the first run; refuse to mix runs of two different specs in one folder, and to
     write a run into a folder that holds other files (its ``summary.md``, ``evaluations.csv``, ... would replace
-    theirs). A ``datasets/`` folder may be there already: the run's own dataset cache, filled in advance."""
+    theirs). A ``datasets/`` folder may be there already: the run's own dataset cache, filled in advance.
+
+    A resumed run may take a spec that adds trials (more training seeds, dataset seeds or sizes, agents, search
+    points) and leaves every trial of the folder as it was: the folder's spec is then the new one (the one it
+    replaces is kept as ``spec.<n>.json``). Returns the number of trials the spec adds (0 on a first run)."""
     out.mkdir(parents=True, exist_ok=True)
     recorded = out / "spec.json"
     if not recorded.exists() and any(p.name != DATASET_CACHE for p in out.iterdir()):
@@ -105,15 +112,36 @@ def prepare_folder(spec: ExperimentSpec, out: pathlib.Path, resume: bool) -> Non
                 f"{out} holds a run of the experiment {saved.get('name')!r}; pass --resume to continue it, or choose "
                 "another --out"
             )
+        added = 0
         if saved != spec.raw:
-            changed = sorted(k for k in set(saved) | set(spec.raw) if saved.get(k) != spec.raw.get(k))
-            raise ExperimentError(
-                f"{out} holds a run of another spec (the keys {', '.join(changed)} differ from {spec.source}); resume it "
-                "with the same spec, or choose another --out"
-            )
+            added = _added_trials(spec, out, saved)
+            previous = next(out / f"spec.{n}.json" for n in itertools.count(1) if not (out / f"spec.{n}.json").exists())
+            recorded.replace(previous)
+            recorded.write_text(json.dumps(spec.raw, indent=1, sort_keys=True) + "\n")
     else:
+        added = 0
         recorded.write_text(json.dumps(spec.raw, indent=1, sort_keys=True) + "\n")
     (out / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()], indent=1) + "\n")
+    return added
+
+
+def _added_trials(spec: ExperimentSpec, out: pathlib.Path, saved: dict) -> int:
+    """The number of trials ``spec`` adds to the run in ``out`` (recorded with the spec ``saved``); an
+    :class:`ExperimentError` where it changes or leaves out any of the run's trials."""
+    changed = sorted(k for k in set(saved) | set(spec.raw) if saved.get(k) != spec.raw.get(k))
+    listed = out / "trials.json"
+    before: dict = {t["key"]: t for t in json.loads(listed.read_text())} if listed.exists() else {}
+    now = {t.key: t.as_dict() for t in spec.trials()}
+    if not before or any(now.get(key) != trial for key, trial in before.items()):
+        kept = [key for key in before if key in now and now[key] != before[key]]
+        dropped = [key for key in before if key not in now]
+        example = f"; e.g. {(kept or dropped)[0]} {'differs' if kept else 'is left out'}" if kept or dropped else ""
+        raise ExperimentError(
+            f"{out} holds a run of another spec (the keys {', '.join(changed)} differ from {spec.source}{example}); "
+            "resume it with the same spec or one that only adds trials (seeds, datasets, sizes, agents, search "
+            "points), or choose another --out"
+        )
+    return len(now) - len(before)
 
 
 def _record_failures(out: pathlib.Path, failed: dict[str, str]) -> None:
@@ -162,7 +190,7 @@ def run_experiment(
     :param workers: trials at a time on a local Ray (default: the CPU count); one torch thread each
     :param address: join this Ray cluster instead of starting a local Ray (``"auto"``, ``"HOST:PORT"``)
     :param resume: continue the run that ``out`` holds (finished trials are kept, interrupted ones continue from
-        their checkpoints)
+        their checkpoints), with its spec or one that adds trials to it (:func:`prepare_folder`)
     :param verbose: Tune's verbosity (0 quiet, 1 status tables)
     :param report: write ``evaluations.csv``, ``summary.md`` and the plots at the end
     :param agents: run only these agents' trials (default: all); the others stay pending for a later ``resume``, and
@@ -180,13 +208,17 @@ def run_experiment(
     started = not ray.is_initialized()
     # a cluster is joined first: a wrong address ends here, before anything is written
     with _joined(ray, address) if started and address is not None else contextlib.nullcontext():
-        prepare_folder(spec, out, resume)
+        added = prepare_folder(spec, out, resume)
         trials = spec.trials()
         # training seed first: a run stopped part-way has sampled every dataset with the first seeds
         incomplete = sorted((t for t in trials if not is_complete(out, t)), key=lambda t: spec.seeds.index(t.seed))
         pending = [t for t in incomplete if agents is None or t.agent in agents]
         summary = RunSummary(
-            out=out, trials=len(trials), already_done=len(trials) - len(incomplete), left=len(incomplete) - len(pending)
+            out=out,
+            trials=len(trials),
+            already_done=len(trials) - len(incomplete),
+            left=len(incomplete) - len(pending),
+            added=added,
         )
         start = time.perf_counter()
         if pending:
