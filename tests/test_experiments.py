@@ -503,6 +503,8 @@ def test_the_spread_between_datasets_and_seeds():
     mixed = [*rows, row("vqc", 1, 2, 490.0)]
     assert dataset_seed_table(mixed, 475.0).splitlines()[2].endswith("| 2 (5 runs) | 1 | 1 | 0 | 0.39 |")
     assert dataset_seed_table([row("mlp", d, 0, 200.0) for d in range(3)], 475.0) == ""  # one seed per dataset
+    one = [row("vqc", 0, s, v) for s, v in enumerate((100.0, 300.0))]  # one dataset has no variance between datasets
+    assert dataset_seed_table(one, 475.0).splitlines()[2] == "| vqc | default | 25 | 1 (2 runs) | 0 | 0 | 1 | - |"
 
 
 def test_the_summary_shows_scores_of_a_fraction_of_one_with_their_digits():

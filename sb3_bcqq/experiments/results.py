@@ -155,7 +155,8 @@ def dataset_seed_table(rows: list[dict], threshold: float) -> str:
     dataset size with more than one training seed on some dataset (empty if there is none). Over the datasets with
     two or more seeds: how many are solved (final score at or above ``threshold``) by every seed, by some, by none,
     and the datasets' share of the variance of the final scores, ``eta^2 = SS_between / SS_total`` (one-way: 1 when
-    the seeds of a dataset always agree, 0 when the datasets do not differ on average)."""
+    the seeds of a dataset always agree, 0 when the datasets do not differ on average; ``-`` for one dataset, or
+    where every score is the same)."""
     lines = []
     for (agent, config, size), runs in sorted(_runs(rows).items(), key=lambda kv: (_size_order(kv[0][2]), kv[0][:2])):
         per_dataset: dict[int, list[float]] = defaultdict(list)
@@ -170,7 +171,7 @@ def dataset_seed_table(rows: list[dict], threshold: float) -> str:
         scores = np.concatenate(groups)
         total = float(((scores - scores.mean()) ** 2).sum())
         between = float(sum(len(g) * (g.mean() - scores.mean()) ** 2 for g in groups))
-        share = f"{between / total:.2f}" if total > 0 else "-"
+        share = f"{between / total:.2f}" if total > 0 and len(groups) > 1 else "-"  # one dataset: nothing between
         lines.append(
             f"| {agent} | {config} | {size or 'all'} | {len(groups)} ({len(scores)} runs) | {every} "
             f"| {len(groups) - every - none} | {none} | {share} |"
