@@ -1,5 +1,6 @@
 """Qiskit export equals our simulator; a missing extra is named."""
 
+import re
 import sys
 
 import numpy as np
@@ -107,6 +108,17 @@ def test_fake_device_without_the_runtime_extra_is_named(monkeypatch):
     monkeypatch.setitem(sys.modules, "qiskit_ibm_runtime.fake_provider", None)
     with pytest.raises(ImportError, match=r"qiskit_ibm_runtime.fake_provider is not installed.*sb3-bcqq\[hardware\]"):
         fake_device("FakeMumbaiV2")
+
+
+def test_any_fake_device_of_the_provider_is_taken_and_a_misspelt_one_is_named():
+    from sb3_bcqq.hardware.backends import fake_device
+
+    assert fake_device("FakeManilaV2").num_qubits == 5  # not one of the paper's devices
+    for name, hint in (("fakemumbaiv2", " (did you mean FakeMumbaiV2?)"), ("FakeKolkata", " (did you mean FakeKolkataV2?)")):
+        with pytest.raises(ValueError, match=re.escape(f"Unknown fake device {name!r}{hint}; give one of the")):
+            fake_device(name)
+    with pytest.raises(ValueError, match=r"'FakeProviderForBackendV2'; give one of the \d+ devices of qiskit_ibm_runtime"):
+        fake_device("FakeProviderForBackendV2")  # a provider, not a device
 
 
 def test_fake_device_noise_and_policy_estimates(cartpole_buffer):

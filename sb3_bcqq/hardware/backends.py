@@ -35,10 +35,20 @@ _RUNTIME_EXTRA = "pip install 'sb3-bcqq[hardware]' (or: pip install qiskit-ibm-r
 
 
 def fake_device(name: str) -> Any:
-    """An IBM fake backend (the devices of the paper: ``FakeMumbaiV2``, ``FakeKolkataV2``, ``FakeAlgiers``)."""
+    """An IBM fake backend of ``qiskit_ibm_runtime.fake_provider`` by name (the devices of the paper: ``FakeMumbaiV2``,
+    ``FakeKolkataV2``, ``FakeAlgiers``)."""
     provider = require("qiskit_ibm_runtime.fake_provider", _RUNTIME_EXTRA)
-    if not hasattr(provider, name):
-        raise ValueError(f"Unknown fake device {name!r}; the paper's are {FAKE_DEVICES}")
+    devices = [n for n in dir(provider) if n.startswith("Fake") and "Provider" not in n]
+    if name not in devices:
+        import difflib
+
+        lowered = {n.lower(): n for n in devices}
+        close = [lowered[n] for n in difflib.get_close_matches(str(name).lower(), lowered, n=3, cutoff=0.8)]
+        hint = f" (did you mean {' or '.join(close)}?)" if close else ""
+        raise ValueError(
+            f"Unknown fake device {name!r}{hint}; give one of the {len(devices)} devices of "
+            f"qiskit_ibm_runtime.fake_provider (the paper's: {', '.join(FAKE_DEVICES)})"
+        )
     return getattr(provider, name)()
 
 
