@@ -289,7 +289,7 @@ def _check_bcqq_keys(settings: dict) -> None:
 
     options = {"self", "policy", "env", "replay_buffer", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model"}
     taken = sorted(set(inspect.signature(BCQQ.__init__).parameters) - options)
-    policy_options = set(inspect.signature(BCQQPolicy.__init__).parameters) - {"self", "observation_space", "action_space"}
+    policy_options = BCQQPolicy.option_names()
     online = [key for key in settings if key in _ONLINE_SETTINGS]
     nested = [key for key in settings if key in policy_options and key not in taken]
     other = [key for key in settings if key not in taken and key not in _ONLINE_SETTINGS and key not in nested]

@@ -165,6 +165,18 @@ class BCQQPolicy(BasePolicy):
             self.input_map,
         )
 
+    @staticmethod
+    def option_names() -> set[str]:
+        """The names a model's ``policy_kwargs`` may set (the constructor's arguments that SB3 does not pass)."""
+        import inspect
+
+        return set(inspect.signature(BCQQPolicy.__init__).parameters) - {
+            "self",
+            "observation_space",
+            "action_space",
+            "lr_schedule",
+        }
+
     @classmethod
     def check_options(cls, **options: Any) -> None:
         """Refuse ``policy_kwargs`` that this policy does not take, or whose values the constructor refuses first,
@@ -173,7 +185,7 @@ class BCQQPolicy(BasePolicy):
         import inspect
 
         parameters = inspect.signature(BCQQPolicy.__init__).parameters
-        names = set(parameters) - {"self", "observation_space", "action_space", "lr_schedule"}
+        names = cls.option_names()
         unknown = sorted(set(options) - names)
         if unknown:
             raise ValueError(

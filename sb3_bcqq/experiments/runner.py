@@ -105,22 +105,20 @@ def prepare_folder(spec: ExperimentSpec, out: pathlib.Path, resume: bool) -> int
             f"{out} holds other files and no experiment; give --out an empty or new folder (the run writes its "
             "checkpoints, evaluations.csv, summary.md and plots there)"
         )
-    if recorded.exists():
-        saved = json.loads(recorded.read_text())
-        if not resume:
-            raise ExperimentError(
-                f"{out} holds a run of the experiment {saved.get('name')!r}; pass --resume to continue it, or choose "
-                "another --out"
-            )
-        added = 0
-        if saved != spec.raw:
+    saved = json.loads(recorded.read_text()) if recorded.exists() else None
+    if saved is not None and not resume:
+        raise ExperimentError(
+            f"{out} holds a run of the experiment {saved.get('name')!r}; pass --resume to continue it, or choose another --out"
+        )
+    added = 0
+    if saved != spec.raw:
+        if saved is not None:
             added = _added_trials(spec, out, saved)
             previous = next(out / f"spec.{n}.json" for n in itertools.count(1) if not (out / f"spec.{n}.json").exists())
-            recorded.replace(previous)
-            recorded.write_text(json.dumps(spec.raw, indent=1, sort_keys=True) + "\n")
-    else:
-        added = 0
-        recorded.write_text(json.dumps(spec.raw, indent=1, sort_keys=True) + "\n")
+            previous.write_text(recorded.read_text())
+        written = out / "spec.json.tmp"  # replaced in one step: the folder always names its spec
+        written.write_text(json.dumps(spec.raw, indent=1, sort_keys=True) + "\n")
+        written.replace(recorded)
     (out / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()], indent=1) + "\n")
     return added
 

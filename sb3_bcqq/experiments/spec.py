@@ -410,7 +410,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
 
     parameters = inspect.signature(BCQQ.__init__).parameters
     bcqq_args = set(parameters) - {"self", "env", "replay_buffer", "_init_setup_model"}
-    policy_options = set(inspect.signature(BCQQPolicy.__init__).parameters) - {"self", "observation_space", "action_space"}
+    policy_options = BCQQPolicy.option_names()
     numeric = {k for k, p in parameters.items() if isinstance(p.default, (int, float)) and not isinstance(p.default, bool)}
 
     def check_number(key: str, argument: str, value: Any) -> None:
