@@ -606,6 +606,21 @@ def cmd_demo(args: argparse.Namespace) -> None:
 def cmd_experiment(args: argparse.Namespace) -> None:
     from sb3_bcqq.experiments.spec import shipped_specs
 
+    run_only = [
+        flag
+        for flag, given in (
+            ("--out", args.out is not None),
+            ("--workers", args.workers is not None),
+            ("--address", args.address is not None),
+            ("--resume", args.resume),
+            ("--agents", args.agents is not None),
+        )
+        if given
+    ]
+    if args.action != "run" and run_only:
+        raise CliError(f"experiment {args.action} takes no {', '.join(run_only)} (options of experiment run)")
+    if args.action == "list" and args.target is not None:
+        raise CliError(f"experiment list takes no argument, got {args.target!r}")
     if args.action == "list":
         for name in shipped_specs():
             print(name)

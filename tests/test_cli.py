@@ -215,6 +215,8 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
         (["experiment", "run", "no-such-spec", "--out", tmp_path / "x"], "No spec at no-such-spec"),
         (["experiment", "run", "noisy-expert", "--out", tmp_path / "x", "--agents", "vqc,dqn"], "has no agent dqn"),
         (["experiment", "run", "noisy-expert", "--out", tmp_path / "x", "-v", "7"], "--verbose must lie in 0..3"),
+        (["experiment", "report", tmp_path, "--out", tmp_path / "x"], "experiment report takes no --out (options of exp"),
+        (["experiment", "list", "noisy-expert"], "experiment list takes no argument, got 'noisy-expert'"),  # was ignored
         (["collect", "--env", "CartPole-v9", "--n", "5"], "Environment version `v9` for environment `CartPole`"),
         (["train", "--data", tmp_path / "d.npz", "--eval-env", "cartpole-v1"], "Did you mean: `CartPole`?"),
         (["train", "--data", tmp_path / "d.npz", "--env", "Acrobot-v1"], "do not match the --env Acrobot-v1's"),
