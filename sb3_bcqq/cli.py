@@ -429,10 +429,15 @@ def cmd_train(args: argparse.Namespace) -> None:
     from sb3_bcqq.data import check_matching_spaces, npz_env_id
     from sb3_bcqq.data.buffers import buffer_fingerprint, env_id_of
 
+    # any evaluation option turns evaluations on (every 1000 steps unless --eval-freq says otherwise)
+    evaluating = bool(args.eval_freq) or any(
+        value is not None for value in (args.stop_at, args.eval_env, args.eval_episodes, args.eval_seed)
+    )
+    args.eval_episodes = 10 if args.eval_episodes is None else args.eval_episodes
+    args.eval_seed = 1000 if args.eval_seed is None else args.eval_seed
     for option, least in (("eval_freq", 0), ("save_freq", 0), ("log_interval", 0), ("eval_episodes", 1), ("eval_seed", 0)):
         if getattr(args, option) < least:
             raise CliError(f"--{option.replace('_', '-')} must be >= {least}, got {getattr(args, option)}")
-    evaluating = bool(args.eval_freq or args.stop_at is not None or args.eval_env)
     out, eval_dir, checkpoint_dir = _train_outputs(args, evaluating)
     buffer = load_data(args.data, args.n_actions)
     if args.env is not None:  # recorded with the model for evaluate: it must be an env the data fits
@@ -444,6 +449,12 @@ def cmd_train(args: argparse.Namespace) -> None:
     steps = args.steps if args.steps is not None else 10_000
     if steps < 1:
         raise CliError(f"--steps must be >= 1, got {steps}")
+    if evaluating and (args.eval_freq or 1000) > steps:
+        print(
+            f"note: evaluations run every {args.eval_freq or 1000} steps, beyond --steps {steps}: none will run "
+            "(set --eval-freq)",
+            file=sys.stderr,
+        )
     eval_id = (args.eval_env or env_id) if evaluating else None
     if evaluating and eval_id is None:
         raise CliError("evaluation needs an env: pass --eval-env ID (the data records none)")
@@ -703,9 +714,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-actions", type=int, default=None, help="number of actions, for data that does not record it")
     p.add_argument("--eval-env", default=None, help="evaluate during training in this env (default: the data's env)")
     p.add_argument("--eval-freq", type=int, default=0, help="evaluate every this many steps (SeededEvalCallback)")
-    p.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default 10)")
+    p.add_argument("--eval-episodes", type=int, default=None, help="episodes per evaluation (default 10)")
     p.add_argument(
-        "--eval-seed", type=int, default=1000, help="every evaluation resets episode i with this seed + i (default 1000)"
+        "--eval-seed", type=int, default=None, help="every evaluation resets episode i with this seed + i (default 1000)"
     )
     p.add_argument("--stop-at", type=float, default=None, help="stop when an evaluation's mean return reaches this")
     p.add_argument("--tensorboard-log", default=None, help="a folder for TensorBoard logs (the extra: sb3-bcqq[extra])")

@@ -167,6 +167,19 @@ def test_train_options_eval_stop_checkpoints_tensorboard_and_conf_file(tmp_path,
     assert "trained 20 gradient steps" in capsys.readouterr().out
 
 
+def test_any_evaluation_option_turns_evaluations_on(tmp_path, capsys):
+    """--eval-episodes or --eval-seed alone were ignored (no evaluation ran); a schedule beyond --steps is said."""
+    run_cli("collect", "--n", "30", "--out", tmp_path / "d.npz")
+    data = str(tmp_path / "d.npz")
+    common = ["train", "--data", data, "--policy", "MlpPolicy", "--hyperparams", "policy_kwargs.net_arch:[4]"]
+    main([*common, "--steps", "1000", "--eval-episodes", "2", "--out", str(tmp_path / "a.zip")])
+    with np.load(tmp_path / "a_eval" / "evaluations.npz") as log:
+        assert log["timesteps"].tolist() == [1000] and log["results"].shape == (1, 2)  # every 1000 steps, 2 episodes
+    main([*common, "--steps", "20", "--stop-at", "100", "--out", str(tmp_path / "b.zip")])
+    note = "note: evaluations run every 1000 steps, beyond --steps 20: none will run (set --eval-freq)"
+    assert note in capsys.readouterr().err
+
+
 def test_hyperparameter_values_are_python_literals_or_names():
     parsed = parse_hyperparams(
         ["gamma:0.95", "loss:huber", "policy_kwargs.net_arch:[64, 64]", "policy_kwargs.activation_fn:Tanh", "fast_paths:False"]
