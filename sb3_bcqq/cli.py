@@ -383,7 +383,7 @@ def _train_callbacks(
             seed=args.eval_seed,
             callback_on_new_best=stop,
             n_eval_episodes=args.eval_episodes,
-            eval_freq=args.eval_freq or 1000,
+            eval_freq=args.eval_freq,
             log_path=str(eval_dir),
             best_model_save_path=str(eval_dir),
             deterministic=True,
@@ -435,6 +435,8 @@ def cmd_train(args: argparse.Namespace) -> None:
     )
     args.eval_episodes = 10 if args.eval_episodes is None else args.eval_episodes
     args.eval_seed = 1000 if args.eval_seed is None else args.eval_seed
+    if evaluating and args.eval_freq == 0:
+        args.eval_freq = 1000
     for option, least in (("eval_freq", 0), ("save_freq", 0), ("log_interval", 0), ("eval_episodes", 1), ("eval_seed", 0)):
         if getattr(args, option) < least:
             raise CliError(f"--{option.replace('_', '-')} must be >= {least}, got {getattr(args, option)}")
@@ -449,10 +451,9 @@ def cmd_train(args: argparse.Namespace) -> None:
     steps = args.steps if args.steps is not None else 10_000
     if steps < 1:
         raise CliError(f"--steps must be >= 1, got {steps}")
-    if evaluating and (args.eval_freq or 1000) > steps:
+    if evaluating and args.eval_freq > steps:
         print(
-            f"note: evaluations run every {args.eval_freq or 1000} steps, beyond --steps {steps}: none will run "
-            "(set --eval-freq)",
+            f"note: evaluations run every {args.eval_freq} steps, beyond --steps {steps}: none will run (set --eval-freq)",
             file=sys.stderr,
         )
     eval_id = (args.eval_env or env_id) if evaluating else None
@@ -466,7 +467,7 @@ def cmd_train(args: argparse.Namespace) -> None:
         settings=json.loads(json.dumps(settings, sort_keys=True, default=repr)),
         seed=args.seed,
         evaluation=dict(
-            env=eval_id, every=args.eval_freq or 1000, episodes=args.eval_episodes, seed=args.eval_seed, stop_at=args.stop_at
+            env=eval_id, every=args.eval_freq, episodes=args.eval_episodes, seed=args.eval_seed, stop_at=args.stop_at
         )
         if evaluating
         else None,
