@@ -85,7 +85,7 @@ def test_arrays_are_refused_with_the_reason():
         from_arrays(obs, action, reward, next_obs=obs, terminated=[0, 1, 0.3, 0, 1], n_actions=3)
     with pytest.raises(ValueError, match=r"truncated must hold booleans or 0 / 1, got nan in row 0"):
         from_arrays(obs, action, reward, next_obs=obs, truncated=np.full(5, np.nan), n_actions=3)
-    for next_obs in (obs[:4], obs[:, :1], obs.reshape(5, 1, 2)):  # (5, 1, 2) was reshaped to (5, 2) in silence
+    for next_obs in (obs[:4], obs[:, :1], obs.reshape(5, 1, 2)):  # (5, 1, 2) is not reshaped into (5, 2) in silence
         shape = re.escape(str(next_obs.shape))
         with pytest.raises(ValueError, match=r"next_obs must have the shape of obs \(5, 2\) .*got " + shape):
             from_arrays(obs, action, reward, next_obs=next_obs, n_actions=3)

@@ -168,7 +168,7 @@ def test_train_options_eval_stop_checkpoints_tensorboard_and_conf_file(tmp_path,
 
 
 def test_any_evaluation_option_turns_evaluations_on(tmp_path, capsys):
-    """--eval-episodes or --eval-seed alone were ignored (no evaluation ran); a schedule beyond --steps is said."""
+    """--eval-episodes or --eval-seed alone run evaluations (every 1000 steps); a schedule beyond --steps is said."""
     run_cli("collect", "--n", "30", "--out", tmp_path / "d.npz")
     data = str(tmp_path / "d.npz")
     common = ["train", "--data", data, "--policy", "MlpPolicy", "--hyperparams", "policy_kwargs.net_arch:[4]"]
@@ -229,7 +229,7 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
         (["experiment", "run", "noisy-expert", "--out", tmp_path / "x", "--agents", "vqc,dqn"], "has no agent dqn"),
         (["experiment", "run", "noisy-expert", "--out", tmp_path / "x", "-v", "7"], "--verbose must lie in 0..3"),
         (["experiment", "report", tmp_path, "--out", tmp_path / "x"], "experiment report takes no --out (options of exp"),
-        (["experiment", "list", "noisy-expert"], "experiment list takes no argument, got 'noisy-expert'"),  # was ignored
+        (["experiment", "list", "noisy-expert"], "experiment list takes no argument, got 'noisy-expert'"),  # not ignored
         (["collect", "--env", "CartPole-v9", "--n", "5"], "Environment version `v9` for environment `CartPole`"),
         (["train", "--data", tmp_path / "d.npz", "--eval-env", "cartpole-v1"], "Did you mean: `CartPole`?"),
         (["train", "--data", tmp_path / "d.npz", "--env", "Acrobot-v1"], "do not match the --env Acrobot-v1's"),

@@ -190,7 +190,7 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(seeds="zero"), "'seeds' must be an integer or a list of integers"),
         (dict(agents=dict(a=dict(policy="MlpPolicy", net_arch=[4]))), "'agents.a.net_arch' is a policy option: put it un"),
         (dict(search=dict(grid={"vqc_kwargs.n_layers": [1]})), "'search.grid.vqc_kwargs.n_layers' is a policy option: wri"),
-        (dict(seeds=[0, 1, 0]), "'seeds' lists 0 more than once; give each value once"),  # was "two trials share a name"
+        (dict(seeds=[0, 1, 0]), "'seeds' lists 0 more than once; give each value once"),  # named as such
         (dict(datasets=dict(kind="random", size=[25, 25])), "'datasets.size' lists 25 more than once"),
         (dict(datasets=dict(kind="random", size=[25], seeds=[3, 3])), "'datasets.seeds' lists 3 more than once"),
         (dict(search=dict(grid=dict(tau=[0.1, 0.1]))), "'search.grid.tau' lists 0.1 more than once"),
@@ -199,13 +199,13 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
             r"two trials share the name mlp__angle_scaling=a_b__n25__d0__s0 \(a trial's name keeps only the letters",
         ),
         (
-            dict(datasets=dict(kind="random", size=[25], epsilon=0.1)),  # was ignored: a random buffer has no epsilon
+            dict(datasets=dict(kind="random", size=[25], epsilon=0.1)),  # a random buffer has no epsilon: refused, not ignored
             "'datasets.epsilon' applies to kind 'noisy_expert' only, not 'random'; leave it out",
         ),
         (dict(datasets=dict(kind="random", size=[25], path="d.npz")), "'datasets.path' applies to kind 'file' only"),
         (
             dict(agents=dict(a=dict(policy="VQCPolicy", policy_kwargs=dict(vqc_kwargs=dict(n_layer=3))))),
-            r"'agents.a' vqc_kwargs 'n_layer': not an argument of the VQC",  # found when every trial failed
+            r"'agents.a' vqc_kwargs 'n_layer': not an argument of the VQC",  # at load, before any trial
         ),
         (dict(seeds=[0, -1]), r"'seeds' must be an integer or a list of integers, each >= 0, got \[0, -1\]"),
         (dict(datasets=dict(kind="random", size=[0], seeds=[0])), "'datasets.size' must be an integer .* each >= 1"),

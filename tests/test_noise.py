@@ -83,10 +83,10 @@ def test_symmetric_readout_error_shrinks_a_z_string_by_1_minus_2p_per_qubit():
 
 
 def test_noise_settings_of_the_wrong_kind_are_named():
-    for value in ("0.1", None, float("nan"), -0.1, 1.5, True):  # a string or None failed to compare inside the check
+    for value in ("0.1", None, float("nan"), -0.1, 1.5, True):  # named, not a failed comparison
         with pytest.raises(ValueError, match=rf"depolarizing_2q must be a number in \[0, 1\], got {re.escape(repr(value))}"):
             NoiseModel(depolarizing_2q=value)
-    for value in ((0.1,), (0.1, 0.2, 0.3), "0.1", (0.1, 2), True):  # tuples of other lengths failed in unpacking
+    for value in ((0.1,), (0.1, 0.2, 0.3), "0.1", (0.1, 2), True):  # named, not an unpacking error
         with pytest.raises(ValueError, match=r"readout must be a flip probability in \[0, 1\] or a pair of them \(p01, p10\)"):
             NoiseModel(readout=value)
     pair = NoiseModel(readout=[0.03, 0.07])

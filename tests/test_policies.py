@@ -110,7 +110,7 @@ def test_mlp_options_torch_would_fail_on_are_named():
         BCQQ("VQCPolicy", None, replay_buffer=buffer, policy_kwargs=dict(output_lr_scale=-1))  # gradient ascent
     for vqc_kwargs, message in (
         (dict(n_layer=3), r"vqc_kwargs 'n_layer': not an argument of the VQC \(its arguments: encoding, .*n_layers,"),
-        (dict(n_outputs=3), r"vqc_kwargs 'n_outputs' is set by the network \(one per action\)"),  # was a TypeError
+        (dict(n_outputs=3), r"vqc_kwargs 'n_outputs' is set by the network \(one per action\)"),  # not a TypeError
         (dict(n_inputs=3), r"vqc_kwargs 'n_inputs' is set by the network \(the features, or n_qubits with an input"),
         ([3], r"vqc_kwargs must be a dict of VQC arguments, got \[3\]"),
     ):

@@ -96,8 +96,8 @@ class _TrainableScaling(AngleScaling):
 
 
 def test_a_scaling_instance_gives_every_network_its_own_copy(tmp_path):
-    """An instance was shared by the Q-network, its target and the generator, so freezing the target froze a
-    trainable scaling everywhere: its weights never moved."""
+    """Each network trains its own copy: one module shared by the Q-network, its target and the generator would be
+    frozen everywhere with the target, and a trainable scaling would never move."""
     buffer = noisy_expert_transitions(50, epsilon=0.1, seed=0)
     given = _TrainableScaling(4)
     weights = {}
