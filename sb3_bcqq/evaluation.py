@@ -10,14 +10,14 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import EvalCallback
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
-from sb3_bcqq.common.actions import action_function
+from sb3_bcqq.common.actions import action_function, check_action
 from sb3_bcqq.common.seeds import is_count, is_seed
 from sb3_bcqq.common.spaces import check_one_env, spaces_match
 
 
-def _check_fits(model: Any, env: gym.Env, name: str) -> None:
+def _check_fits(model: Any, env: gym.Env | VecEnv, name: str) -> None:
     """Raise ``ValueError`` unless a model that states its spaces (a BCQQ or SB3 model, a policy) has the env's
     observations and actions; a plain callable is taken as it is."""
     observation_space, action_space = getattr(model, "observation_space", None), getattr(model, "action_space", None)
@@ -86,11 +86,13 @@ def _run_side_by_side(envs: list[gym.Env], act, seed: int) -> np.ndarray:
     obs = [e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]
     returns = np.zeros(len(envs))
     running = list(range(len(envs)))
+    space = envs[0].action_space
+    n_actions = int(getattr(space, "n", 0))
     while running:
         actions = act(np.stack([obs[i] for i in running]))
         still = []
         for i, action in zip(running, actions, strict=True):
-            obs[i], reward, terminated, truncated, _ = envs[i].step(int(action))
+            obs[i], reward, terminated, truncated, _ = envs[i].step(check_action(int(action), n_actions, space))
             returns[i] += float(reward)
             if not (terminated or truncated):
                 still.append(i)
@@ -119,9 +121,11 @@ def run_until_failure(
     total, steps, terminated = 0.0, 0, False
     try:
         _check_fits(model, environment, str(env))
+        space = environment.action_space
+        n_actions = int(getattr(space, "n", 0))
         obs, _ = environment.reset(seed=seed)
         while total < max_return:
-            obs, reward, terminated, truncated, _ = environment.step(act(obs))
+            obs, reward, terminated, truncated, _ = environment.step(check_action(act(obs), n_actions, space))
             total += float(reward)
             steps += 1
             if terminated or truncated:
@@ -164,9 +168,17 @@ class SeededEvalCallback(EvalCallback):
     def __init__(self, eval_env: str | gym.Env, seed: int = 0, **kwargs: Any) -> None:
         check_one_env(eval_env, "eval_env", "for a VecEnv use SB3's EvalCallback")
         _check_seed(seed)
+        episodes = kwargs.get("n_eval_episodes", 5)
+        if not is_count(episodes):
+            raise ValueError(f"n_eval_episodes must be an integer >= 1, got {episodes!r}")
         env = gym.make(eval_env) if isinstance(eval_env, str) else eval_env
         super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)
         self.reset_seed = int(seed)
+        self._env_name = getattr(env.spec, "id", None) or str(env)
+
+    def _init_callback(self) -> None:
+        _check_fits(self.model, self.eval_env, self._env_name)  # before training, not at the first evaluation
+        super()._init_callback()
 
     def _on_step(self) -> bool:
         if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:

@@ -60,3 +60,21 @@ def test_evaluations_refuse_a_vec_env_and_bad_counts():
         evaluate_seeded(policy, "CartPole-v1", seed=-1)
     with pytest.raises(ValueError, match=r"seed must be a non-negative integer, got 0\.5"):
         run_until_failure(policy, "CartPole-v1", seed=0.5)
+
+
+def test_an_action_outside_the_space_and_an_eval_env_of_other_spaces_are_named():
+    from sb3_bcqq.evaluation import run_until_failure
+
+    for evaluate in (  # gymnasium's own check is an AssertionError from inside step
+        lambda: evaluate_seeded(lambda obs: 2, "CartPole-v1", n_episodes=2),
+        lambda: run_until_failure(lambda obs: -1, "CartPole-v1"),
+    ):
+        with pytest.raises(ValueError, match=r"The policy gave action -?\d, outside the env's Discrete\(2\)"):
+            evaluate()
+    model = BCQQ("MlpPolicy", None, replay_buffer=noisy_expert_transitions(30, seed=0), policy_kwargs=dict(net_arch=[4]))
+    callback = SeededEvalCallback("Acrobot-v1", eval_freq=5)  # named before training, not at the first evaluation
+    with pytest.raises(ValueError, match=r"The model's spaces .* do not match the env Acrobot-v1's"):
+        model.learn(10, callback=callback)
+    assert model.num_timesteps == 0
+    with pytest.raises(ValueError, match="n_eval_episodes must be an integer >= 1, got 0"):  # NaN means otherwise
+        SeededEvalCallback("CartPole-v1", n_eval_episodes=0)

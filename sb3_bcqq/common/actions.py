@@ -24,6 +24,14 @@ def action_index(value: Any) -> int:
     return int(a.reshape(-1)[0])
 
 
+def check_action(action: int, n_actions: int, action_space: Any) -> int:
+    """``action`` if it indexes one of ``n_actions`` actions; else a ``ValueError`` naming it and the env's space
+    (gymnasium's own check is an ``AssertionError`` from inside ``step``)."""
+    if not 0 <= action < n_actions:
+        raise ValueError(f"The policy gave action {action}, outside the env's {action_space}")
+    return action
+
+
 def action_function(actor: Any, batched: bool = False) -> Callable[[np.ndarray], Any]:
     """An ``obs -> action`` function for ``actor``.
 

@@ -9,7 +9,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
-from sb3_bcqq.common.actions import action_function
+from sb3_bcqq.common.actions import action_function, check_action
 from sb3_bcqq.common.seeds import is_count, is_number, is_seed
 from sb3_bcqq.common.spaces import check_one_env, check_spaces, stored_shape
 from sb3_bcqq.data.buffers import arrays_to_buffer, record_env_id
@@ -70,9 +70,7 @@ def collect_transitions(
             if act is None or rng.random() < epsilon:
                 action = int(rng.integers(n_actions))
             else:
-                action = act(obs)
-                if not 0 <= action < n_actions:
-                    raise ValueError(f"The policy gave action {action}, outside the env's {action_space}")
+                action = check_action(act(obs), n_actions, action_space)
             next_obs, reward, terminated, truncated, _ = environment.step(action)
             data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i] = obs, next_obs, action, reward
             data["terminated"][i], data["truncated"][i] = terminated, truncated and not terminated
