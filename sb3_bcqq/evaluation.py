@@ -87,12 +87,11 @@ def _run_side_by_side(envs: list[gym.Env], act, seed: int) -> np.ndarray:
     returns = np.zeros(len(envs))
     running = list(range(len(envs)))
     space = envs[0].action_space
-    n_actions = int(getattr(space, "n", 0))
     while running:
         actions = act(np.stack([obs[i] for i in running]))
         still = []
         for i, action in zip(running, actions, strict=True):
-            obs[i], reward, terminated, truncated, _ = envs[i].step(check_action(int(action), n_actions, space))
+            obs[i], reward, terminated, truncated, _ = envs[i].step(check_action(int(action), space))
             returns[i] += float(reward)
             if not (terminated or truncated):
                 still.append(i)
@@ -121,11 +120,9 @@ def run_until_failure(
     total, steps, terminated = 0.0, 0, False
     try:
         _check_fits(model, environment, str(env))
-        space = environment.action_space
-        n_actions = int(getattr(space, "n", 0))
         obs, _ = environment.reset(seed=seed)
         while total < max_return:
-            obs, reward, terminated, truncated, _ = environment.step(check_action(act(obs), n_actions, space))
+            obs, reward, terminated, truncated, _ = environment.step(check_action(act(obs), environment.action_space))
             total += float(reward)
             steps += 1
             if terminated or truncated:
@@ -168,11 +165,10 @@ class SeededEvalCallback(EvalCallback):
     def __init__(self, eval_env: str | gym.Env, seed: int = 0, **kwargs: Any) -> None:
         check_one_env(eval_env, "eval_env", "for a VecEnv use SB3's EvalCallback")
         _check_seed(seed)
-        episodes = kwargs.get("n_eval_episodes", 5)
-        if not is_count(episodes):
-            raise ValueError(f"n_eval_episodes must be an integer >= 1, got {episodes!r}")
         env = gym.make(eval_env) if isinstance(eval_env, str) else eval_env
         super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)
+        if not is_count(self.n_eval_episodes):  # EvalCallback's default or the one given
+            raise ValueError(f"n_eval_episodes must be an integer >= 1, got {self.n_eval_episodes!r}")
         self.reset_seed = int(seed)
         self._env_name = getattr(env.spec, "id", None) or str(env)
 

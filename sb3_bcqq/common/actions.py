@@ -24,10 +24,10 @@ def action_index(value: Any) -> int:
     return int(a.reshape(-1)[0])
 
 
-def check_action(action: int, n_actions: int, action_space: Any) -> int:
-    """``action`` if it indexes one of ``n_actions`` actions; else a ``ValueError`` naming it and the env's space
-    (gymnasium's own check is an ``AssertionError`` from inside ``step``)."""
-    if not 0 <= action < n_actions:
+def check_action(action: int, action_space: Any) -> int:
+    """``action`` if the env's action space holds it; else a ``ValueError`` naming it and the space (gymnasium's own
+    check is an ``AssertionError`` from inside ``step``)."""
+    if not action_space.contains(action):
         raise ValueError(f"The policy gave action {action}, outside the env's {action_space}")
     return action
 

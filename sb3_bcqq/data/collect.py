@@ -70,7 +70,7 @@ def collect_transitions(
             if act is None or rng.random() < epsilon:
                 action = int(rng.integers(n_actions))
             else:
-                action = check_action(act(obs), n_actions, action_space)
+                action = check_action(act(obs), action_space)
             next_obs, reward, terminated, truncated, _ = environment.step(action)
             data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i] = obs, next_obs, action, reward
             data["terminated"][i], data["truncated"][i] = terminated, truncated and not terminated
