@@ -14,7 +14,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_bcqq.common.actions import action_function, check_action
 from sb3_bcqq.common.seeds import is_count, is_seed
-from sb3_bcqq.common.spaces import check_one_env, spaces_match
+from sb3_bcqq.common.spaces import check_actions_from_zero, check_one_env, spaces_match
 
 
 def _check_fits(model: Any, env: gym.Env | VecEnv, name: str) -> None:
@@ -23,6 +23,8 @@ def _check_fits(model: Any, env: gym.Env | VecEnv, name: str) -> None:
     observation_space, action_space = getattr(model, "observation_space", None), getattr(model, "action_space", None)
     if observation_space is None or action_space is None:
         return
+    if isinstance(env.action_space, gym.spaces.Discrete):
+        check_actions_from_zero(env.action_space)
     if not spaces_match(observation_space, action_space, env.observation_space, env.action_space):
         raise ValueError(
             f"The model's spaces ({observation_space}, {action_space}) do not match the env {name}'s "

@@ -160,3 +160,35 @@ def test_globality_runner_stops_at_the_fall_or_the_cap_with_the_exact_return():
     assert run_until_failure(lambda o: 0, "CartPole-v1", seed=3, max_return=100_000) == (float(steps), steps, True)
     # the expert never drops the pole: the test runs past CartPole's 500-step limit and stops exactly at the cap
     assert run_until_failure(CartPoleExpert(), "CartPole-v1", seed=0, max_return=2_000) == (2000.0, 2000, False)
+
+
+def test_actions_counted_from_one_are_refused_and_the_named_wrapper_fixes_them():
+    class FromOne(gym.Env):  # actions 1, 2, 3; the reward says which one was taken
+        observation_space = gym.spaces.Box(-1, 1, (2,), np.float32)
+        action_space = gym.spaces.Discrete(3, start=1)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self.t = 0
+            return np.zeros(2, np.float32), {}
+
+        def step(self, action):
+            assert self.action_space.contains(action)
+            self.t += 1
+            return np.zeros(2, np.float32), float(action), self.t >= 5, False, {}
+
+    message = r"counts actions from 0 .* got Discrete\(3, start=1\).*TransformAction\(env, lambda a: a \+ 1"
+    with pytest.raises(ValueError, match=message):  # random actions would be 0, 1, 2: one outside the env
+        collect_transitions(FromOne(), 10, seed=0)
+    with pytest.raises(ValueError, match=message):
+        BCQQ("MlpPolicy", FromOne())
+    wrapped = gym.wrappers.TransformAction(FromOne(), lambda a: a + 1, gym.spaces.Discrete(3))
+    buffer = collect_transitions(wrapped, 10, policy=lambda obs: 2, seed=0)
+    data = buffer_arrays(buffer)
+    assert data["action"].tolist() == [2] * 10 and data["reward"].tolist() == [3.0] * 10  # stored 2 is the env's 3
+    model = BCQQ("MlpPolicy", wrapped, replay_buffer=buffer, policy_kwargs=dict(net_arch=[8]), seed=0)
+    model.learn(20)
+    assert evaluate_seeded(model, wrapped, 1).tolist() == [5.0 * (model.predict(np.zeros(2))[0] + 1)]
+    with pytest.raises(ValueError, match=message):  # the model's action 0 is no action of the unwrapped env
+        evaluate_seeded(model, FromOne(), 1)
+    assert evaluate_seeded(lambda obs: 3, FromOne(), 1).tolist() == [15.0]  # a callable gives the env's own actions

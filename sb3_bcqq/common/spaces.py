@@ -17,12 +17,13 @@ OBSERVATION_SPACES = (spaces.Box, spaces.Discrete, spaces.MultiDiscrete, spaces.
 
 def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) -> None:
     """Raise ``ValueError`` unless the actions are ``Discrete`` and the observations one of
-    :data:`OBSERVATION_SPACES` (discrete kinds counted from 0, a one-dimensional ``MultiDiscrete``)."""
+    :data:`OBSERVATION_SPACES` (discrete kinds counted from 0, actions too; a one-dimensional ``MultiDiscrete``)."""
     if not isinstance(action_space, spaces.Discrete):
         raise ValueError(
             f"BCQQ needs a discrete action space (gymnasium.spaces.Discrete), got {action_space}. "
             "Discrete BCQ chooses among a finite set of actions; for continuous control use a continuous offline algorithm."
         )
+    check_actions_from_zero(action_space)
     if not isinstance(observation_space, OBSERVATION_SPACES):
         raise ValueError(
             f"BCQQ needs a Box, Discrete, MultiDiscrete or MultiBinary observation space, got {observation_space}; "
@@ -43,6 +44,18 @@ def check_spaces(observation_space: spaces.Space, action_space: spaces.Space) ->
             f"BCQQ one-hot encodes discrete observations counted from 0, got {observation_space} (start="
             f"{observation_space.start}); shift them to start at 0 (gymnasium.wrappers.TransformObservation with the "
             "space counted from 0) or flatten them (gymnasium.wrappers.FlattenObservation)"
+        )
+
+
+def check_actions_from_zero(action_space: spaces.Discrete) -> None:
+    """Raise ``ValueError`` for a ``Discrete`` action space with a ``start``: the networks' outputs, the stored actions
+    and ``predict`` count actions from 0, as SB3's DQN does."""
+    if int(action_space.start) != 0:
+        n, start = int(action_space.n), int(action_space.start)
+        raise ValueError(
+            f"BCQQ counts actions from 0 (as SB3 does), got {action_space}; wrap the env so that its actions start at "
+            f"0: gymnasium.wrappers.TransformAction(env, lambda a: a + {start}, gymnasium.spaces.Discrete({n})) (stored "
+            f"data: subtract {start} from its actions)"
         )
 
 
