@@ -12,6 +12,7 @@ from gymnasium import spaces
 
 from sb3_bcqq import BCQQ, collect_transitions, from_arrays, from_d3rlpy, from_minari, load_npz, save_npz, to_minari
 from sb3_bcqq.data import buffer_arrays, n_transitions, sample_subset
+from sb3_bcqq.data.buffers import episode_bounds
 
 DATA = pathlib.Path(__file__).parent / "data"
 
@@ -183,7 +184,8 @@ def _expected_d3rlpy_transitions():
             if t == end and not src["terminals"][t]:
                 continue
             nxt = src["observations"][t + 1] if t < end else src["observations"][t]
-            rows.append((src["observations"][t], src["actions"][t], src["rewards"][t], nxt, bool(src["terminals"][t])))
+            cut = t == end - 1 and not src["terminals"][end]  # the episode's last kept row, bootstrapped
+            rows.append((src["observations"][t], src["actions"][t], src["rewards"][t], nxt, bool(src["terminals"][t]), cut))
         start = end + 1
     return src, rows
 
@@ -197,6 +199,9 @@ def test_a_d3rlpy_dump_file_trains_without_d3rlpy():
     np.testing.assert_array_equal(data["obs"], np.array([r[0] for r in rows]))
     np.testing.assert_array_equal(data["action"], np.array([r[1] for r in rows]))
     np.testing.assert_array_equal(data["terminated"], np.array([r[4] for r in rows]))
+    np.testing.assert_array_equal(data["truncated"], np.array([r[5] for r in rows]))
+    assert data["truncated"].sum() >= 1  # the fixture has an episode cut by a time limit
+    assert len(episode_bounds(data)) == int(data["terminated"].sum() + data["truncated"].sum())  # its episodes, kept
     live = ~data["terminated"]
     np.testing.assert_array_equal(data["next_obs"][live], np.array([r[3] for r in rows])[live])
     with pytest.raises(ValueError, match="number of actions is unknown"):

@@ -476,7 +476,8 @@ def from_d3rlpy(
 
     d3rlpy keeps ``T`` observations per episode and no next observation: row ``t`` gets ``obs[t + 1]``; the last row
     of a terminated episode is terminal; the last row of an episode that was not terminated (a time limit) has no
-    next observation and is left out, as d3rlpy's own transition picker does.
+    next observation and is left out, as d3rlpy's own transition picker does, and the row before it ends the episode
+    as a truncation (bootstrapped, as a time limit is).
 
     :param dataset: the dataset object, or the path of a file written by ``dataset.dump(path)``
     :param n_actions: number of discrete actions (an object knows it: ``dataset.dataset_info.action_size``; a file
@@ -514,9 +515,8 @@ def from_d3rlpy(
         if rows <= 0:
             continue
         next_obs = np.concatenate([obs[1:], obs[-1:]])[:rows]
-        flags = np.zeros(rows, dtype=bool)
-        if terminal:
-            flags[-1] = True
+        flags, cut = np.zeros(rows, dtype=bool), np.zeros(rows, dtype=bool)
+        (flags if terminal else cut)[-1] = True  # the episode's end, bootstrapped unless terminal
         parts.append(
             dict(
                 obs=obs[:rows],
@@ -524,6 +524,7 @@ def from_d3rlpy(
                 action=np.asarray(ep["actions"]).reshape(t, -1)[:rows, 0],
                 reward=np.asarray(ep["rewards"]).reshape(t, -1)[:rows, 0],
                 terminated=flags,
+                truncated=cut,
             )
         )
     if not parts:
@@ -542,6 +543,7 @@ def from_d3rlpy(
         data["reward"],
         next_obs=data["next_obs"],
         terminated=data["terminated"],
+        truncated=data["truncated"],
         n_actions=n_actions,
         observation_space=observation_space,
         device=device,
