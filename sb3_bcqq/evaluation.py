@@ -102,19 +102,28 @@ def _run_side_by_side(envs: list[gym.Env], act, seed: int) -> np.ndarray:
 
 
 def run_until_failure(
-    model: Any, env: str | gym.Env = "CartPole-v1", seed: int = 0, max_return: float = 100_000.0
+    model: Any,
+    env: str | gym.Env = "CartPole-v1",
+    seed: int = 0,
+    max_return: float = 100_000.0,
+    max_steps: int | None = 1_000_000,
 ) -> tuple[float, int, bool]:
     """The paper's globality test: one episode with the time limit lifted, until the episode terminates (the pole
-    falls) or the return reaches ``max_return``. Returns ``(return, steps, terminated)``.
+    falls), the return reaches ``max_return`` or ``max_steps`` steps are taken. Returns ``(return, steps,
+    terminated)``.
 
     :param model: a BCQQ model or policy, anything with ``predict``, or a callable ``obs -> action``
     :param env: environment id (made without its time limit) or an environment (used as it is: lift its limit
         yourself, e.g. ``gym.make(id, max_episode_steps=None).unwrapped``)
     :param seed: reset seed
     :param max_return: cap of the return
+    :param max_steps: cap of the episode's length, for envs whose return need not grow (a reward of 0 or less per
+        step); ``None``: none (an episode that never terminates then never ends)
     """
     check_one_env(env, "env", "pass the env id, or one env without its time limit")
     _check_seed(seed)
+    if max_steps is not None and not is_count(max_steps):
+        raise ValueError(f"max_steps must be an integer >= 1 (or None), got {max_steps!r}")
     own = isinstance(env, str)
     # an id is made without its TimeLimit: a 500-step truncation would end the test early
     environment: gym.Env = gym.make(env).unwrapped if isinstance(env, str) else env
@@ -123,7 +132,7 @@ def run_until_failure(
     try:
         _check_fits(model, environment, str(env))
         obs, _ = environment.reset(seed=seed)
-        while total < max_return:
+        while total < max_return and (max_steps is None or steps < max_steps):
             obs, reward, terminated, truncated, _ = environment.step(check_action(act(obs), environment.action_space))
             total += float(reward)
             steps += 1

@@ -1,5 +1,6 @@
 """The paper's globality test: trained agents in CartPole-v1 with the time limit lifted, until the pole falls or the
-return reaches 100,000.
+return reaches 100,000 (an experiment of another env: its episodes without their time limit, until they terminate,
+reach the return cap or ``--max-steps``).
 
     python scripts/globality_test.py --experiment results/random-buffers --out results/globality
 
@@ -37,13 +38,13 @@ def trained_models(experiment: Path) -> list[tuple[dict, Path]]:
     return out
 
 
-def play(job: tuple[dict, Path, int, float]) -> dict:
-    """One episode of one model with the time limit lifted: the CSV row."""
-    trial, path, seed, cap = job
+def play(job: tuple[dict, Path, int, float, int]) -> dict:
+    """One episode of one model in its trial's env with the time limit lifted: the CSV row."""
+    trial, path, seed, cap, max_steps = job
     th.set_num_threads(1)
     model = BCQQ.load(path, device="cpu")
     start = time.perf_counter()
-    total, steps, fell = run_until_failure(model, "CartPole-v1", seed=seed, max_return=cap)
+    total, steps, fell = run_until_failure(model, trial["env"], seed=seed, max_return=cap, max_steps=max_steps)
     return dict(
         trial=trial["key"],
         agent=trial["agent"],
@@ -63,6 +64,7 @@ def main() -> None:
     parser.add_argument("--experiment", type=Path, required=True, help="the folder of an experiment run")
     parser.add_argument("--out", type=Path, default=Path("results/globality"), help="output folder")
     parser.add_argument("--cap", type=float, default=100_000, help="return at which an episode stops")
+    parser.add_argument("--max-steps", type=int, default=1_000_000, help="steps at which an episode stops")
     parser.add_argument("--episode-seeds", type=int, nargs="+", default=[0], help="reset seeds, one episode each")
     parser.add_argument("--workers", type=int, default=1, help="episodes at a time, one process each")
     args = parser.parse_args()
@@ -75,6 +77,8 @@ def main() -> None:
         )
     if args.cap <= 0:
         parser.error(f"--cap must be > 0, got {args.cap:g}")
+    if args.max_steps < 1:
+        parser.error(f"--max-steps must be >= 1, got {args.max_steps}")
     th.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
     csv_path = args.out / "globality.csv"
@@ -83,7 +87,7 @@ def main() -> None:
     if not models:
         raise SystemExit(f"No complete trial in {args.experiment}: run `sb3-bcqq experiment run` first")
     jobs = [
-        (trial, path, seed, args.cap)
+        (trial, path, seed, args.cap, args.max_steps)
         for trial, path in models
         for seed in args.episode_seeds
         if (trial["key"], seed) not in done
@@ -92,7 +96,7 @@ def main() -> None:
     def record(results: Iterable[dict]) -> None:
         for row in results:  # each row written as it comes: an interrupted run loses none
             append_rows(csv_path, [row])
-            outcome = "fell" if row["pole_fell"] else "cap"
+            outcome = "terminated" if row["pole_fell"] else "a cap"
             episode = f"episode seed {row['episode_seed']}: return {row['episode_return']:9.0f} ({outcome})"
             print(f"{row['trial']:45s} {episode}", flush=True)
 
@@ -104,13 +108,16 @@ def main() -> None:
     # in the order of the trials (the CSV's order depends on which worker finished first)
     rows = sorted(read_rows(csv_path), key=lambda r: (r["trial"], int(r["episode_seed"])))
     groups: dict[tuple, list[float]] = {}
+    capped: dict[tuple, int] = {}
     for r in rows:
-        groups.setdefault((r["agent"], int(r["dataset_size"] or 0)), []).append(float(r["episode_return"]))
-    lines = ["| agent | dataset size | runs | returns | reached the cap |", "|---|---|---|---|---|"]
-    for (agent, n), values in sorted(groups.items()):
+        key = (r["agent"], int(r["dataset_size"] or 0))
+        groups.setdefault(key, []).append(float(r["episode_return"]))
+        capped[key] = capped.get(key, 0) + (r["pole_fell"] != "True")  # stopped by a cap, not by termination
+    lines = ["| agent | dataset size | runs | returns | reached a cap |", "|---|---|---|---|---|"]
+    for key, values in sorted(groups.items()):
+        agent, n = key
         lines.append(
-            f"| {agent} | {n:g} | {len(values)} | {', '.join(f'{v:.0f}' for v in values)} "
-            f"| {sum(v >= args.cap for v in values)}/{len(values)} |"
+            f"| {agent} | {n:g} | {len(values)} | {', '.join(f'{v:.0f}' for v in values)} | {capped[key]}/{len(values)} |"
         )
     text = "\n".join(lines) + "\n"
     (args.out / "globality.md").write_text(text)
@@ -124,11 +131,18 @@ def main() -> None:
         values = groups[key]
         ax.scatter(np.full(len(values), i), values, color="tab:purple" if key[0].startswith("vqc") else "tab:gray", s=12)
     ax.set_xticks(range(len(keys)), [f"{a} {n:g}" for a, n in keys], rotation=30, ha="right")
-    ax.set_yscale("log")
+    returns = [v for values in groups.values() for v in values]
+    ax.set_yscale("log" if min(returns) > 0 else "symlog")  # a return of 0 or less has no logarithm
     ax.axhline(args.cap, ls="--", color="k", lw=0.8)
-    ax.axhline(500, ls=":", color="k", lw=0.8)
-    ax.set_ylabel("return until the pole falls")
-    ax.set_title(f"one episode per trained model, time limit lifted (dashed: the cap {args.cap:g}; dotted: 500)")
+    envs = {trial["env"] for trial, _ in models}
+    limit = ""
+    if envs == {"CartPole-v1"}:
+        ax.axhline(500, ls=":", color="k", lw=0.8)
+        limit = "; dotted: 500, the time limit"
+    ax.set_ylabel("return until the episode terminates")
+    ax.set_title(
+        f"{', '.join(sorted(envs))}: one episode per trained model, time limit lifted (dashed: the cap {args.cap:g}{limit})"
+    )
     fig.tight_layout()
     fig.savefig(args.out / "globality.png", dpi=120)
     print(f"wrote {args.out / 'globality.png'}")

@@ -160,6 +160,10 @@ def test_globality_runner_stops_at_the_fall_or_the_cap_with_the_exact_return():
     assert run_until_failure(lambda o: 0, "CartPole-v1", seed=3, max_return=100_000) == (float(steps), steps, True)
     # the expert never drops the pole: the test runs past CartPole's 500-step limit and stops exactly at the cap
     assert run_until_failure(CartPoleExpert(), "CartPole-v1", seed=0, max_return=2_000) == (2000.0, 2000, False)
+    # a return that does not grow (-1 per step, never reaching the goal by pushing nowhere) stops at the step cap
+    assert run_until_failure(lambda o: 1, "MountainCar-v0", seed=0, max_steps=300) == (-300.0, 300, False)
+    with pytest.raises(ValueError, match=r"max_steps must be an integer >= 1 \(or None\), got 0"):
+        run_until_failure(lambda o: 1, "MountainCar-v0", max_steps=0)
 
 
 def test_actions_counted_from_one_are_refused_and_the_named_wrapper_fixes_them():

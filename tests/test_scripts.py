@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from sb3_bcqq import collect_transitions, save_npz
 from sb3_bcqq.experiments.spec import validate
 from sb3_bcqq.experiments.trial import run_trial
 
@@ -47,7 +48,7 @@ def experiment(tmp_path_factory):
 
 def test_globality_test_reads_the_runs_of_an_experiment(experiment, tmp_path):
     text = run("globality_test.py", "--experiment", experiment, "--out", tmp_path, "--cap", 1000)
-    assert "| vqc | 40 | 1 |" in text and "| mlp5 | 40 | 1 |" in text and "reached the cap" in text
+    assert "| vqc | 40 | 1 |" in text and "| mlp5 | 40 | 1 |" in text and "reached a cap" in text
     assert len((tmp_path / "globality.csv").read_text().splitlines()) == 3
     again = run("globality_test.py", "--experiment", experiment, "--out", tmp_path, "--cap", 1000)
     assert "episode seed" not in again and len((tmp_path / "globality.csv").read_text().splitlines()) == 3  # resumed
@@ -67,11 +68,37 @@ def test_globality_test_reads_the_runs_of_an_experiment(experiment, tmp_path):
     )
 
 
+def test_globality_test_plays_each_trial_in_its_own_env(tmp_path):
+    spec = validate(
+        dict(
+            name="lake",
+            env="FrozenLake-v1",
+            datasets=dict(kind="random", size=[40], seeds=[0]),
+            agents=dict(mlp=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4]))),
+            seeds=[0],
+            steps=20,
+            evaluation=dict(every=20, episodes=1),
+        )
+    )
+    (tmp_path / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()]))
+    run_trial(spec.trials()[0], tmp_path)
+    run("globality_test.py", "--experiment", tmp_path, "--out", tmp_path / "out", "--max-steps", 50, "--episode-seeds", 0, 1)
+    with open(tmp_path / "out" / "globality.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    # FrozenLake's return is 0 or 1 (never the cap): an episode ends in a hole or at the goal, or after 50 steps
+    assert len(rows) == 2 and all(r["episode_return"] in ("0.0", "1.0") for r in rows)
+    assert all(r["pole_fell"] == "True" or r["steps"] == "50" for r in rows)
+    assert "--max-steps must be >= 1, got 0" in run("globality_test.py", "--experiment", tmp_path, "--max-steps", 0, ok=False)
+
+
 def test_diagnosis_of_trained_models(experiment, tmp_path):
     models = sorted(experiment.glob("trials/*/checkpoint/model.zip"))
     buffer = next(experiment.glob("datasets/*.npz"))
     text = run("diagnose_models.py", *models, "--buffer", buffer)
     assert text.count("| buffer |") == 2 and text.count("| expert-visited |") == 2
+    lake = save_npz(collect_transitions("FrozenLake-v1", 20, seed=0), tmp_path / "lake")
+    message = "holds data of other spaces than CartPole-v1's: the diagnosis compares with its expert"
+    assert message in run("diagnose_models.py", *models, "--buffer", lake, ok=False)
 
 
 def test_effective_dimension_script(tmp_path):
@@ -135,5 +162,6 @@ def test_script_help_shows_the_whole_docstring_and_the_defaults():
     assert "(default: None)" not in text and "(default: False)" not in text
     help_text = run("globality_test.py", "--help")
     assert (
-        "until the pole falls or the\nreturn reaches 100,000." in help_text and "--workers N`` plays N episodes" in help_text
+        "until the pole falls or the\nreturn reaches 100,000 (an experiment" in help_text
+        and "--workers N`` plays N episodes" in help_text
     )
