@@ -153,7 +153,8 @@ def test_backend_estimator_settings_and_fit_are_checked_when_set(cartpole_buffer
     manila = noisy_simulator("FakeManilaV2", seed=0)  # 5 qubits
     for kwargs, message in [
         (dict(shots=2.5), "shots must be a positive integer, got 2.5"),
-        (dict(zne_scales=(3,)), r"at least two distinct scale factors, e\.g\. \(1, 3\), got \(3,\)"),
+        (dict(zne_scales=(3,)), r"two or more scale factors, each given once, e\.g\. \(1, 3\), got \(3,\)"),
+        (dict(zne_scales=(1, 1, 3)), r"each given once, e\.g\. \(1, 3\), got \(1, 1, 3\)"),
         (dict(optimization_level=5), "optimization_level must be one of Qiskit's transpiler levels 0, 1, 2, 3, got 5"),
     ]:
         with pytest.raises(ValueError, match=message):

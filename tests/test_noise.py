@@ -97,8 +97,9 @@ def test_noise_settings_of_the_wrong_kind_are_named():
 
 def test_richardson_is_exact_for_polynomials_and_zne_beats_the_raw_noisy_value():
     assert richardson_extrapolate([1, 2, 3], np.array([1 + 2 * c + 3 * c**2 for c in (1, 2, 3)])) == pytest.approx(1.0)
-    with pytest.raises(ValueError, match="distinct"):
-        richardson_extrapolate([1, 1], np.zeros(2))
+    for scales in ([1, 1], [1, 1, 3], [3]):
+        with pytest.raises(ValueError, match=rf"two or more scale factors, each given once, got \[{scales[0]}\.0"):
+            richardson_extrapolate(scales, np.zeros(len(scales)))
     circuit = build_circuit(4, 5, 2, "cyclic", "chain", None)
     kernel = DensityMatrixKernel(circuit, NoiseModel(depolarizing_1q=0.01, depolarizing_2q=0.03))
     rng = np.random.default_rng(2)

@@ -32,8 +32,17 @@ def test_estimator_settings_are_refused_when_they_cannot_mean_what_they_say():
         (dict(shots=2.5), ValueError, r"shots must be None \(exact\) or a positive integer, got 2.5"),
         (dict(shots=True), ValueError, "positive integer, got True"),
         (dict(noise=0.01), TypeError, r"noise must be a NoiseModel, e.g. NoiseModel\(depolarizing_1q=0.01"),
-        (dict(noise=noise, zne_scales=(0, 1)), ValueError, r"each >= 1 \(1: the noise as it is\), got \[0, 1\]"),
-        (dict(noise=noise, zne_scales=(1, 1)), ValueError, "at least two distinct noise amplifications"),
+        (
+            dict(noise=noise, zne_scales=(0, 1)),
+            ValueError,
+            r"each given once and >= 1 \(1: the noise as it is\), got \[0, 1\]",
+        ),
+        (
+            dict(noise=noise, zne_scales=(1, 1)),
+            ValueError,
+            r"two or more noise amplifications, each given once .* got \[1, 1\]",
+        ),
+        (dict(noise=noise, zne_scales=(1, 1, 3)), ValueError, r"each given once .* got \[1, 1, 3\]"),
         (dict(zne_scales=(1, 3)), ValueError, "give a noise= model as well"),
     ]
     for settings, error, message in cases:

@@ -158,7 +158,7 @@ def richardson_extrapolate(scales: Sequence[float] | np.ndarray, values: Any) ->
     """
     c = np.asarray(scales, dtype=np.float64)
     if len(set(c.tolist())) != len(c) or len(c) < 2:
-        raise ValueError(f"Richardson extrapolation needs at least two distinct scale factors, got {list(c)}")
+        raise ValueError(f"Richardson extrapolation needs two or more scale factors, each given once, got {c.tolist()}")
     gammas = [math.prod(c[j] / (c[j] - c[i]) for j in range(len(c)) if j != i) for i in range(len(c))]
     if isinstance(values, th.Tensor):
         return sum(g * values[i] for i, g in enumerate(gammas))

@@ -117,10 +117,10 @@ class VQC(nn.Module):
             if noise is None:
                 raise ValueError("zne_scales extrapolates noisy values to zero noise: give a noise= model as well")
             scales = [float(c) for c in zne_scales]
-            if len(set(scales)) < 2 or min(scales) < 1:
+            if len(set(scales)) < 2 or len(set(scales)) != len(scales) or min(scales) < 1:
                 raise ValueError(
-                    "zne_scales must be at least two distinct noise amplifications, each >= 1 (1: the noise as it is), "
-                    f"got {list(zne_scales)}"
+                    "zne_scales must be two or more noise amplifications, each given once and >= 1 (1: the noise as it "
+                    f"is), got {list(zne_scales)}"
                 )
         if noise is not None:
             check_qubit_budget(self.circuit.n_qubits, density_matrix=True)
