@@ -8,10 +8,12 @@ from conftest import capture_logs
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import (
+    CallbackList,
     CheckpointCallback,
     ConvertCallback,
     EvalCallback,
     EveryNTimesteps,
+    StopTrainingOnMaxEpisodes,
     StopTrainingOnRewardThreshold,
 )
 from stable_baselines3.common.monitor import Monitor
@@ -118,6 +120,13 @@ def test_callbacks(cartpole_buffer, tmp_path):
         "bcqq_60_steps.zip",
     ]
     assert len(list((tmp_path / "every").glob("*.zip"))) == 2
+    # counting episodes means nothing offline: named before training, wherever the callback sits
+    episodes = StopTrainingOnMaxEpisodes(max_episodes=3)
+    nested = EvalCallback(Monitor(gym.make("CartPole-v1")), callback_after_eval=episodes)
+    for callback in (episodes, [checkpoint, episodes], CallbackList([EveryNTimesteps(5, episodes)]), nested):
+        with pytest.raises(ValueError, match="StopTrainingOnMaxEpisodes counts the episodes of the training env"):
+            model.learn(10, callback=callback, reset_num_timesteps=False)
+    assert model.num_timesteps == 60 and checkpoint.n_calls == 60
 
 
 def test_buffer_smaller_than_a_batch_and_mixed_policies_train():

@@ -15,7 +15,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common import utils
 from stable_baselines3.common.buffers import ReplayBuffer
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, StopTrainingOnMaxEpisodes
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
@@ -82,6 +82,29 @@ def _pickled_class_name(serialized: str) -> str | None:
         if module.startswith("sb3_bcqq") and name.isidentifier():
             return name
     return None
+
+
+def _callbacks_in(callback: Any) -> list[Any]:
+    """A callback and every callback it holds (``CallbackList``, ``EventCallback`` children such as an
+    ``EvalCallback``'s ``callback_on_new_best`` and ``callback_after_eval``), or the callbacks of a list."""
+    if isinstance(callback, (list, tuple)):
+        return [inner for item in callback for inner in _callbacks_in(item)]
+    if not isinstance(callback, BaseCallback):
+        return []
+    held = [*getattr(callback, "callbacks", []), getattr(callback, "callback", None)]
+    held += [getattr(callback, "callback_on_new_best", None)]
+    return [callback, *(inner for item in held if item is not None for inner in _callbacks_in(item))]
+
+
+def _check_callbacks(callback: MaybeCallback) -> None:
+    """Raise ``ValueError`` for a callback that counts episodes of the training env: BCQQ runs none."""
+    for item in _callbacks_in(callback):
+        if isinstance(item, StopTrainingOnMaxEpisodes):
+            raise ValueError(
+                "StopTrainingOnMaxEpisodes counts the episodes of the training env, and BCQQ trains offline and plays "
+                "none; give the gradient steps as total_timesteps, or stop on evaluations (EvalCallback with "
+                "StopTrainingOnRewardThreshold or StopTrainingOnNoModelImprovement)"
+            )
 
 
 class BCQQ(OffPolicyAlgorithm):
@@ -472,6 +495,7 @@ class BCQQ(OffPolicyAlgorithm):
         total_timesteps = int(total_timesteps)  # 1e4 as SB3 takes it
         if not (is_seed(log_interval) or log_interval is None):
             raise ValueError(f"log_interval must be an integer >= 0 (0: log at the end only), got {log_interval!r}")
+        _check_callbacks(callback)
         self._setup_data()
         if self.flush_denormal:
             th.set_flush_denormal(True)
