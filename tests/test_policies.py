@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch as th
 
-from sb3_bcqq import BCQQ, VQCPolicy, collect_transitions, noisy_expert_transitions
+from sb3_bcqq import BCQQ, MlpPolicy, VQCPolicy, collect_transitions, noisy_expert_transitions
 from sb3_bcqq.bcqq.losses import allowed_actions
 
 
@@ -118,5 +118,25 @@ def test_mlp_options_torch_would_fail_on_are_named():
             BCQQ("VQCPolicy", None, replay_buffer=buffer, policy_kwargs=dict(vqc_kwargs=vqc_kwargs))
         with pytest.raises(ValueError, match=message):  # as an experiment spec's agents are checked, building nothing
             VQCPolicy.check_options(vqc_kwargs=vqc_kwargs)
+    for options, message in (
+        (dict(optimizer_class="RMSprop"), r"optimizer_class must be a torch.optim.Optimizer class, e.g. torch.optim.Adam"),
+        (
+            dict(optimizer_kwargs=dict(amsgrd=True)),
+            r"optimizer_kwargs 'amsgrd': not an argument of Adam \(its arguments: amsgrad",
+        ),
+        (dict(optimizer_class=th.optim.SGD, optimizer_kwargs=dict(betas=(0.9, 0.99))), "'betas': not an argument of SGD"),
+        (dict(optimizer_kwargs=[("lr", 1)]), r"optimizer_kwargs must be a mapping, e.g. dict\(amsgrad=True\)"),
+    ):
+        with pytest.raises(TypeError, match=message):
+            BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=options)
+        with pytest.raises(TypeError, match=message):
+            MlpPolicy.check_options(**options)
+    # an option for networks the policy does not have is said (a warning; an experiment spec refuses it)
+    assert "angle_scaling shapes networks this policy does not have (Q-network 'mlp', generator 'mlp')" in str(
+        MlpPolicy.unused_options(angle_scaling="cartpole")
+    )
+    assert VQCPolicy.unused_options(angle_scaling="cartpole") is None and MlpPolicy.unused_options(net_arch=[4]) is None
+    with pytest.warns(UserWarning, match="net_arch shapes networks this policy does not have"):
+        BCQQ("VQCPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=[4]))
     linear = BCQQ("MlpPolicy", None, replay_buffer=buffer, policy_kwargs=dict(net_arch=(), activation_fn=th.nn.Tanh))
     assert [m.out_features for m in linear.policy.q_net.modules() if isinstance(m, th.nn.Linear)] == [2]

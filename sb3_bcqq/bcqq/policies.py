@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import inspect
 import warnings
 from typing import TYPE_CHECKING, Any, NamedTuple, cast
 
@@ -106,6 +107,17 @@ class BCQQPolicy(BasePolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
     ):
         check_spaces(observation_space, action_space)
+        self._check_settings(
+            q_network,
+            generator_network,
+            net_arch,
+            activation_fn,
+            exploration_rate,
+            output_lr_scale,
+            vqc_kwargs,
+            optimizer_class,
+            optimizer_kwargs,
+        )
         optimizer_kwargs = dict(optimizer_kwargs or {})
         if optimizer_class in (th.optim.Adam, th.optim.AdamW) and not {"fused", "foreach"} & set(optimizer_kwargs):
             optimizer_kwargs["fused"] = True  # the same update, one kernel for all parameters
@@ -116,29 +128,11 @@ class BCQQPolicy(BasePolicy):
             optimizer_kwargs=optimizer_kwargs,
             normalize_images=normalize_images,
         )
-        self._check_settings(
-            q_network, generator_network, net_arch, activation_fn, exploration_rate, output_lr_scale, vqc_kwargs
-        )
+        unused = self._unused(q_network, generator_network, net_arch, activation_fn, angle_scaling, vqc_kwargs, input_map)
+        if unused:
+            warnings.warn(unused, stacklevel=2)
         generator_network = q_network if generator_network is None else generator_network
         self.q_network, self.generator_network = q_network, generator_network
-        kinds = {q_network, generator_network}
-        unused = [
-            name
-            for name, given, kind in (
-                ("net_arch", net_arch is not None, "mlp"),
-                ("activation_fn", activation_fn is not nn.ReLU, "mlp"),
-                ("vqc_kwargs", bool(vqc_kwargs), "vqc"),
-                ("input_map", input_map is not None, "vqc"),
-            )
-            if given and kind not in kinds
-        ]
-        if unused:
-            warnings.warn(
-                f"{', '.join(unused)} shape{'s' if len(unused) == 1 else ''} networks this policy does not have (Q-network "
-                f"{q_network!r}, generator {generator_network!r}) and {'is' if len(unused) == 1 else 'are'} ignored; "
-                "mixed policies take q_network= / generator_network=",
-                stacklevel=2,
-            )
         self.net_arch = [256, 256] if net_arch is None else list(net_arch)
         self.activation_fn = activation_fn
         self.angle_scaling = angle_scaling
@@ -168,8 +162,6 @@ class BCQQPolicy(BasePolicy):
     @staticmethod
     def option_names() -> set[str]:
         """The names a model's ``policy_kwargs`` may set (the constructor's arguments that SB3 does not pass)."""
-        import inspect
-
         return set(inspect.signature(BCQQPolicy.__init__).parameters) - {
             "self",
             "observation_space",
@@ -182,8 +174,6 @@ class BCQQPolicy(BasePolicy):
         """Refuse ``policy_kwargs`` that this policy does not take, or whose values the constructor refuses first,
         naming them, without building anything (options left out take their defaults). E.g. an experiment spec's
         agents are checked so before any trial starts."""
-        import inspect
-
         parameters = inspect.signature(BCQQPolicy.__init__).parameters
         names = cls.option_names()
         unknown = sorted(set(options) - names)
@@ -194,6 +184,45 @@ class BCQQPolicy(BasePolicy):
             )
         values = {**{k: p.default for k, p in parameters.items()}, **cls._default_options(), **options}
         cls._check_settings(**{k: values[k] for k in inspect.signature(cls._check_settings).parameters})
+
+    @classmethod
+    def unused_options(cls, **options: Any) -> str | None:
+        """What in ``policy_kwargs`` shapes networks this policy does not have (``vqc_kwargs`` for MLPs, ``net_arch``
+        for VQCs, ...), said in a sentence, or ``None``; the policy warns of it, an experiment spec refuses it."""
+        parameters = inspect.signature(BCQQPolicy.__init__).parameters
+        values = {**{k: p.default for k, p in parameters.items()}, **cls._default_options(), **options}
+        return cls._unused(**{k: values[k] for k in inspect.signature(cls._unused).parameters})
+
+    @staticmethod
+    def _unused(
+        q_network: str,
+        generator_network: str | None,
+        net_arch: Any,
+        activation_fn: Any,
+        angle_scaling: Any,
+        vqc_kwargs: Any,
+        input_map: Any,
+    ) -> str | None:
+        generator_network = q_network if generator_network is None else generator_network
+        kinds = {q_network, generator_network}
+        unused = [
+            name
+            for name, given, kind in (
+                ("net_arch", net_arch is not None, "mlp"),
+                ("activation_fn", activation_fn is not nn.ReLU, "mlp"),
+                ("angle_scaling", not (isinstance(angle_scaling, str) and angle_scaling == "fitted"), "vqc"),
+                ("vqc_kwargs", bool(vqc_kwargs), "vqc"),
+                ("input_map", input_map is not None, "vqc"),
+            )
+            if given and kind not in kinds
+        ]
+        if not unused:
+            return None
+        return (
+            f"{', '.join(unused)} shape{'s' if len(unused) == 1 else ''} networks this policy does not have (Q-network "
+            f"{q_network!r}, generator {generator_network!r}) and {'is' if len(unused) == 1 else 'are'} ignored; "
+            "mixed policies take q_network= / generator_network="
+        )
 
     @classmethod
     def _default_options(cls) -> dict[str, Any]:
@@ -209,8 +238,26 @@ class BCQQPolicy(BasePolicy):
         exploration_rate: Any,
         output_lr_scale: Any,
         vqc_kwargs: Any = None,
+        optimizer_class: Any = th.optim.Adam,
+        optimizer_kwargs: Any = None,
     ) -> None:
         """Refuse options of the wrong kind or outside their range, naming the option."""
+        if not (isinstance(optimizer_class, type) and issubclass(optimizer_class, th.optim.Optimizer)):
+            raise TypeError(
+                "optimizer_class must be a torch.optim.Optimizer class, e.g. torch.optim.Adam (not a name or an "
+                f"instance), got {optimizer_class!r}"
+            )
+        if optimizer_kwargs is not None and not isinstance(optimizer_kwargs, dict):
+            raise TypeError(f"optimizer_kwargs must be a mapping, e.g. dict(amsgrad=True), got {optimizer_kwargs!r}")
+        accepted = inspect.signature(optimizer_class.__init__).parameters
+        if not any(p.kind is p.VAR_KEYWORD for p in accepted.values()):
+            unknown = sorted(set(optimizer_kwargs or {}) - set(accepted))
+            if unknown:
+                options = sorted(set(accepted) - {"self", "params"})
+                raise TypeError(
+                    f"optimizer_kwargs {', '.join(map(repr, unknown))}: not an argument of {optimizer_class.__name__} "
+                    f"(its arguments: {', '.join(options)})"
+                )
         for kind in (q_network, q_network if generator_network is None else generator_network):
             if kind not in NETWORK_KINDS:
                 raise ValueError(f"Unknown network kind {kind!r}; use one of {NETWORK_KINDS}")
