@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import os
 import pathlib
 import sys
 import time
@@ -16,9 +17,9 @@ import numpy as np
 import torch as th
 from gymnasium import error as gym_error
 
+from sb3_bcqq.common.classes import ACTIVATIONS, OPTIMIZERS, class_named, with_classes
+
 PROG = "sb3-bcqq"
-ACTIVATIONS = {"ReLU": th.nn.ReLU, "Tanh": th.nn.Tanh, "ELU": th.nn.ELU, "LeakyReLU": th.nn.LeakyReLU, "GELU": th.nn.GELU}
-OPTIMIZERS = {"Adam": th.optim.Adam, "AdamW": th.optim.AdamW, "SGD": th.optim.SGD, "RMSprop": th.optim.RMSprop}
 
 
 class CliError(Exception):
@@ -33,12 +34,6 @@ class _Parser(argparse.ArgumentParser):
 
 
 # ------------------------------------------------------------------------------------------------ values
-def _class_named(name: str) -> Any:
-    """An activation or optimizer class by its name, with or without its module (``Tanh``, ``nn.Tanh``)."""
-    name = name.split(".")[-1]
-    return ACTIVATIONS.get(name) or OPTIMIZERS.get(name)
-
-
 def _expression(node: ast.AST) -> Any:
     """The value of a settings expression as rl-zoo writes them (``dict(net_arch=[64, 64], activation_fn=nn.ReLU)``):
     literals, lists, tuples, mappings, ``dict(...)`` with keywords, and activation and optimizer classes by name;
@@ -55,7 +50,7 @@ def _expression(node: ast.AST) -> Any:
             raise ValueError("{**...} is not read")
         return {_expression(k): _expression(v) for k, v in zip(node.keys, node.values, strict=True) if k is not None}
     if isinstance(node, (ast.Name, ast.Attribute)):
-        cls = _class_named(ast.unparse(node))
+        cls = class_named(ast.unparse(node))
         if cls is None:
             raise ValueError(f"{ast.unparse(node)} is not an activation or optimizer class known here")
         return cls
@@ -71,7 +66,7 @@ def parse_value(text: str) -> Any:
     """A hyperparameter value: a Python literal (``0.95``, ``[64, 64]``, ``{'net_arch': [8]}``, ``True``), rl-zoo's
     ``dict(...)`` form (:func:`_expression`), the name of an activation (``Tanh``) or optimizer (``SGD``) class, or
     else the text itself (``huber``)."""
-    cls = _class_named(text)
+    cls = class_named(text)
     if cls is not None:
         return cls
     try:
@@ -96,8 +91,11 @@ def _named_classes(value: Any) -> Any:
                         f"policy_kwargs {value[k]!r} cannot be read ({err}): write a YAML mapping, or dict(...) of "
                         f"literals and activation ({', '.join(ACTIVATIONS)}) or optimizer ({', '.join(OPTIMIZERS)}) classes"
                     ) from err
-            out[k] = parse_value(v) if k in ("activation_fn", "optimizer_class") and isinstance(v, str) else _named_classes(v)
-        return out
+            out[k] = v if k in ("activation_fn", "optimizer_class") else _named_classes(v)
+        try:
+            return with_classes(out)
+        except ValueError as err:
+            raise CliError(str(err)) from err
     return value
 
 
@@ -790,6 +788,8 @@ def main(argv: list[str] | None = None) -> None:
     if args.command == "experiment" and args.action in ("run", "report") and args.target is None:
         parser.error(f"experiment {args.action} needs a {'spec' if args.action == 'run' else 'folder'}")
     th.set_num_threads(args.threads)
+    if "" not in sys.path and os.getcwd() not in sys.path:
+        sys.path.insert(0, os.getcwd())  # env ids such as my_module:MyEnv-v0 find my_module here, as python -m does
     try:
         args.func(args)
     except (CliError, ValueError, TypeError, FileNotFoundError, ImportError, KeyError, gym_error.Error) as err:

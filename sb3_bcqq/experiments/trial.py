@@ -29,6 +29,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_bcqq.bcqq.bcqq import BCQQ
+from sb3_bcqq.common.classes import with_classes
 from sb3_bcqq.evaluation import evaluate_seeded
 from sb3_bcqq.experiments.datasets import load_dataset
 from sb3_bcqq.experiments.spec import Trial
@@ -171,6 +172,8 @@ class TrialRunner:
             return BCQQ.load(checkpoint / "model.zip", replay_buffer=buffer, device="cpu")
         kwargs = dict(self.trial.kwargs)
         policy = kwargs.pop("policy")
+        if "policy_kwargs" in kwargs:
+            kwargs["policy_kwargs"] = with_classes(kwargs["policy_kwargs"])  # names in the spec: Tanh, RMSprop
         return BCQQ(policy, None, replay_buffer=buffer, seed=self.trial.seed, device="cpu", verbose=0, **kwargs)
 
     def run(self) -> dict:
