@@ -142,28 +142,49 @@ def test_a_run_killed_mid_trial_and_resumed_gives_the_uninterrupted_table(tmp_pa
     assert (out / "summary.md").read_text() == (tmp_path / "straight" / "summary.md").read_text()
 
 
-def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
+FAULTY_ENV = """
+import gymnasium as gym
+from gymnasium.envs.classic_control import CartPoleEnv
+
+
+class FaultyCartPole(CartPoleEnv):
+    def reset(self, *, seed=None, options=None):
+        if seed == BAD_SEED:
+            raise RuntimeError(f"cannot start from seed {seed}")
+        return super().reset(seed=seed, options=options)
+
+
+gym.register("FaultyCartPole-v1", entry_point=FaultyCartPole, max_episode_steps=500, reward_threshold=475.0)
+"""
+
+
+def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path, monkeypatch):
+    # a user's env (a module of theirs, on the driver's sys.path, imported by the workers too) with a fault that only
+    # one trial meets: the first reset of collecting dataset seed 7 (collect_transitions draws it from default_rng(7))
+    bad_seed = int(np.random.default_rng(7).integers(2**31))
+    (tmp_path / "faulty_env.py").write_text(f"BAD_SEED = {bad_seed}\n" + FAULTY_ENV)
+    monkeypatch.syspath_prepend(str(tmp_path))
     spec = write_spec(
         tmp_path / "bad.yml",
+        env="faulty_env:FaultyCartPole-v1",
         agents=dict(
-            good=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4])),
-            # an option only the optimizer refuses, when the trial builds it
-            bad=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4], optimizer_kwargs=dict(eps=-1.0))),
+            good=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4]), dataset_seeds=[0]),
+            bad=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4]), dataset_seeds=[7]),
         ),
-        datasets=dict(kind="noisy_expert", size=[25], epsilon=0.1, seeds=[0]),
+        datasets=dict(kind="random", size=[25], seeds=[0, 7]),
         steps=200,
     )
     summary = run_experiment(spec, tmp_path / "out", workers=2, verbose=0)
     assert summary.completed == ["good__default__n25__d0__s0"]
     assert (
-        list(summary.failed) == ["bad__default__n25__d0__s0"]
-        and "Invalid epsilon value: -1.0" in summary.failed["bad__default__n25__d0__s0"]
+        list(summary.failed) == ["bad__default__n25__d7__s0"]
+        and f"cannot start from seed {bad_seed}" in summary.failed["bad__default__n25__d7__s0"]
     )
     with open(tmp_path / "out" / "failures.csv", newline="") as fh:
-        assert [r["trial"] for r in csv.DictReader(fh)] == ["bad__default__n25__d0__s0"]
+        assert [r["trial"] for r in csv.DictReader(fh)] == ["bad__default__n25__d7__s0"]
     assert {r["agent"] for r in rows_of(tmp_path / "out")} == {"good"}
     listed = (tmp_path / "out" / "summary.md").read_text().split("Trials not complete:")[1]
-    assert "bad__default__n25__d0__s0: " in listed and "Invalid epsilon value" in listed and "good__" not in listed
+    assert "bad__default__n25__d7__s0: " in listed and "cannot start from seed" in listed and "good__" not in listed
     # a record left by an earlier, interrupted run does not outlive the trial's completion
     with open(tmp_path / "out" / "failures.csv", "a", newline="") as fh:
         csv.writer(fh).writerow(["good__default__n25__d0__s0", "did not finish (interrupted: continue with --resume)"])
@@ -172,7 +193,7 @@ def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path):
     shutil.rmtree(tmp_path / "out" / "trials" / "good__default__n25__d0__s0")
     text = write_report(tmp_path / "out", plots=False)
     assert "0 of 2 trials complete" in text and "No trial is complete yet." in text
-    assert "bad__default__n25__d0__s0: " in text.split("Trials not complete:")[1] and "Invalid epsilon value" in text
+    assert "bad__default__n25__d7__s0: " in text.split("Trials not complete:")[1] and "cannot start from seed" in text
 
 
 def test_spec_errors_name_the_file_and_the_key(tmp_path):
@@ -235,6 +256,31 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
             dict(search=dict(grid={"policy_kwargs.net_arch": [[4], [0]]})),
             r"'agents.mlp \(search point net_arch=\[0\]\)' net_arch must be a list of hidden-layer sizes",
         ),
+        # values only building the networks refuses: at load, not in every trial of the grid
+        (
+            dict(agents=dict(a=dict(policy="VQCPolicy", policy_kwargs=dict(vqc_kwargs=dict(n_layers=0))))),
+            "'agents.a' n_qubits and n_layers must be >= 1, got 4 and 0",
+        ),
+        (
+            dict(agents=dict(a=dict(policy="VQCPolicy", policy_kwargs=dict(angle_scaling="cartpol")))),
+            "'agents.a' Unknown angle scaling 'cartpol'; use one of",
+        ),
+        (
+            dict(agents=dict(a=dict(policy="VQCPolicy", policy_kwargs=dict(vqc_kwargs=dict(n_qubits=30))))),
+            "'agents.a' A VQC on 30 qubits .* over the simulator's limit of 20 qubits",
+        ),
+        (
+            dict(agents=dict(a=dict(policy="MlpPolicy", policy_kwargs=dict(optimizer_kwargs=dict(amsgrd=True))))),
+            r"'agents.a' optimizer_kwargs 'amsgrd': not an argument of Adam \(its arguments: amsgrad,",
+        ),
+        (
+            dict(agents=dict(a=dict(policy="MlpPolicy", policy_kwargs=dict(optimizer_class="Adamax")))),
+            "'agents.a' optimizer_class 'Adamax' is not a class known by name here; use one of Adam, AdamW, SGD, RMSprop",
+        ),
+        (  # a VQC option on an MLP agent would be ignored
+            dict(agents=dict(a=dict(policy="MlpPolicy", policy_kwargs=dict(angle_scaling="cartpole")))),
+            r"'agents.a' angle_scaling shapes networks this policy does not have \(Q-network 'mlp', .* leave it out",
+        ),
     ]
     for changes, message in cases:
         path = write_spec(tmp_path / "spec.yml", **changes)
@@ -267,7 +313,8 @@ def test_a_stored_dataset_is_checked_against_the_env_when_the_spec_loads(tmp_pat
     save_npz(collect_transitions("Acrobot-v1", 30, seed=0), tmp_path / "acrobot.npz")
     monkeypatch.chdir(tmp_path)
     file_data = dict(kind="file", path="acrobot.npz", size=[20])
-    spec = load_spec(write_spec(tmp_path / "spec.yml", env="Acrobot-v1", datasets=file_data))
+    agents = dict(mlp=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[8])))  # SPEC's VQC has CartPole's scaling
+    spec = load_spec(write_spec(tmp_path / "spec.yml", env="Acrobot-v1", datasets=file_data, agents=agents))
     assert spec.datasets["path"] == str(tmp_path / "acrobot.npz")  # absolute: trials run in other folders
     cases = [
         (dict(datasets=file_data), r"'datasets.path' holds data of the spaces Box.*not those of env CartPole-v1"),
@@ -288,10 +335,9 @@ def test_a_stored_dataset_is_checked_against_the_env_when_the_spec_loads(tmp_pat
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     for changes, message in cases:
         with pytest.raises(SpecError, match=message):
-            load_spec(write_spec(tmp_path / "spec.yml", **changes))
+            load_spec(write_spec(tmp_path / "spec.yml", agents=agents, **changes))
     # with sample, each dataset seed trains on its own draw from the file
     sampled = dict(file_data, seeds=[0, 1], sample="transitions")
-    agents = dict(mlp=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[8])))
     path = write_spec(tmp_path / "spec.yml", env="Acrobot-v1", datasets=sampled, agents=agents, steps=20)
     run_in_process_pool(path, tmp_path / "out", workers=1)
     write_report(tmp_path / "out", plots=False)
@@ -300,6 +346,22 @@ def test_a_stored_dataset_is_checked_against_the_env_when_the_spec_loads(tmp_pat
     assert sorted(cached) == ["file_acrobot-npz_transitions_n20_d0", "file_acrobot-npz_transitions_n20_d1"]
     first, second = cached.values()
     assert len(first) == len(second) == 20 and not np.array_equal(first, second)
+
+
+def test_activation_and_optimizer_classes_are_named_in_a_spec(tmp_path):
+    import torch as th
+
+    from sb3_bcqq import BCQQ
+    from sb3_bcqq.experiments.trial import run_trial
+
+    named = dict(net_arch=[4], activation_fn="Tanh", optimizer_class="torch.optim.RMSprop", optimizer_kwargs=dict(alpha=0.9))
+    spec = load_spec(write_spec(tmp_path / "spec.yml", agents=dict(m=dict(policy="MlpPolicy", policy_kwargs=named)), steps=10))
+    assert spec.trials()[0].kwargs["policy_kwargs"]["activation_fn"] == "Tanh"  # trial.json keeps the names
+    (tmp_path / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()]))
+    run_trial(spec.trials()[0], tmp_path)
+    model = BCQQ.load(tmp_path / "trials" / spec.trials()[0].key / "checkpoint" / "model.zip")
+    assert [type(m) for m in model.q_net.modules() if not isinstance(m, (th.nn.Linear, th.nn.Sequential))][-1:] == [th.nn.Tanh]
+    assert isinstance(model.policy.optimizer, th.optim.RMSprop) and model.policy.optimizer.defaults["alpha"] == 0.9
 
 
 def test_exponent_floats_in_a_spec_are_numbers(tmp_path):
@@ -313,14 +375,23 @@ def test_exponent_floats_in_a_spec_are_numbers(tmp_path):
 
 
 def test_the_summary_counts_runs_solved_at_the_envs_registered_threshold(tmp_path):
-    lake = dict(env="FrozenLake-v1", datasets=dict(kind="random", size=[25], seeds=[0]))
-    envs = [("CartPole-v1", 475.0), ("FrozenLake-v1", 0.7), ("Blackjack-v1", 475.0)]  # Blackjack: none registered
+    mlp = dict(mlp=SPEC["agents"]["mlp"])  # the VQC agent's CartPole angle scaling needs CartPole's 4 features
+    lake = dict(env="FrozenLake-v1", datasets=dict(kind="random", size=[25], seeds=[0]), agents=mlp)
+    envs = [("CartPole-v1", 475.0), ("FrozenLake-v1", 0.7)]
     envs.append(("gymnasium.envs.toy_text:FrozenLake-v1", 0.7))  # gymnasium.make's module:id form
     for env, threshold in envs:
-        spec = load_spec(write_spec(tmp_path / "spec.yml", env=env, datasets=lake["datasets"]))
+        spec = load_spec(write_spec(tmp_path / "spec.yml", env=env, datasets=lake["datasets"], agents=mlp))
         assert spec.summary["threshold"] == threshold
     given = write_spec(tmp_path / "spec.yml", **lake, summary=dict(threshold=0.5))
     assert load_spec(given).summary["threshold"] == 0.5
+    # an env that registers none (CliffWalking-v1, a user's own env): the spec says it, not CartPole's 475
+    message = r"'summary.threshold' is needed: env CliffWalking-v1 registers no reward_threshold"
+    with pytest.raises(SpecError, match=message):
+        load_spec(write_spec(tmp_path / "spec.yml", env="CliffWalking-v1", datasets=lake["datasets"], agents=mlp))
+    cliff = write_spec(
+        tmp_path / "spec.yml", env="CliffWalking-v1", datasets=lake["datasets"], agents=mlp, summary=dict(threshold=1)
+    )
+    assert load_spec(cliff).summary["threshold"] == 1
 
 
 def test_the_shipped_specs_load_and_expand():

@@ -281,7 +281,13 @@ def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
     rows = collect_rows(out)
     write_evaluations(out, rows)
     summary = spec.get("summary") or {}
-    threshold = float(summary["threshold"] if "threshold" in summary else registered_threshold(spec["env"]))
+    given = summary["threshold"] if "threshold" in summary else registered_threshold(spec["env"])
+    if given is None:
+        raise ValueError(
+            f"{out / 'spec.json'} gives no summary.threshold and env {spec['env']} registers no reward_threshold: add "
+            '"summary": {"threshold": ...} to it, the return its runs are counted solved at'
+        )
+    threshold = float(given)
     reps = int(summary.get("bootstrap", 2000))
     complete = sum(is_complete(out, t) for t in trials)
     header = f"# {spec['name']}\n\n{complete} of {len(trials)} trials complete; {len(rows)} evaluation rows.\n\n"

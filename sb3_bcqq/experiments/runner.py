@@ -68,6 +68,26 @@ def _environment(**values: str) -> Iterator[None]:
                 os.environ[key] = value
 
 
+def _env_module_path(env_id: str) -> dict[str, str]:
+    """``PYTHONPATH`` with the folder the module of an env id such as ``my_module:MyEnv-v0`` is imported from first,
+    so that worker processes import it as the driver did; nothing for a registered id or a module already found
+    there."""
+    import importlib.util
+    import sysconfig
+
+    module = env_id.rpartition(":")[0]
+    found = importlib.util.find_spec(module.split(".")[0]) if module else None
+    if found is None or found.origin is None:
+        return {}
+    origin = pathlib.Path(found.origin)
+    root = str((origin.parent.parent if origin.name == "__init__.py" else origin.parent).resolve())
+    paths = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    installed = [sysconfig.get_paths()[key] for key in ("stdlib", "platstdlib", "purelib", "platlib")]
+    if root in {str(pathlib.Path(p).resolve()) for p in [*paths, *installed]}:  # every process finds it already
+        return {}
+    return {"PYTHONPATH": os.pathsep.join([root, *paths])}
+
+
 @contextmanager
 def _without_tune_loggers() -> Iterator[None]:
     """Tune's own CSV / JSON / TensorBoard result loggers off while it runs (each trial writes its rows and checkpoints
@@ -224,9 +244,13 @@ def run_experiment(
             # Tune's large import runs while ray.init waits for Ray's daemons to start
             tune_module = require_in_background("ray.tune", EXTRA) if local else (lambda: require("ray.tune", EXTRA))
             if local:
-                ray.init(
-                    address="local", num_cpus=workers or os.cpu_count() or 1, include_dashboard=False, log_to_driver=False
-                )
+                with _environment(**_env_module_path(spec.env)):  # Ray's workers inherit it from its daemons
+                    ray.init(
+                        address="local",
+                        num_cpus=workers or os.cpu_count() or 1,
+                        include_dashboard=False,
+                        log_to_driver=False,
+                    )
             try:
                 tune = tune_module()
                 concurrent = workers if workers is not None else None

@@ -27,9 +27,9 @@ required):
   ``file`` dataset must be of the env's spaces; every list (sizes, seeds, a search's values) names each value once;
 * ``agents`` *: name -> the keyword arguments of :class:`~sb3_bcqq.bcqq.bcqq.BCQQ` (``policy`` *, ``learning_rate``,
   ``policy_kwargs``, ...), plus optionally ``dataset_seeds`` (a subset of the datasets' seeds for this agent) and
-  ``steps`` (its own budget); every configuration's arguments and policy options are checked on load
-  (``BCQQ.check_arguments``, ``BCQQPolicy.check_options``, the VQC's argument names included), what only building
-  the networks finds fails the trial;
+  ``steps`` (its own budget); every configuration is checked on load (``BCQQ.check_arguments``,
+  ``BCQQPolicy.check_options``, options its networks would ignore, and its policy built once on the env's spaces);
+  ``activation_fn`` and ``optimizer_class`` are given by name (``Tanh``, ``RMSprop``: :mod:`sb3_bcqq.common.classes`);
 * ``seeds`` *: training seeds; ``steps`` *: gradient steps per trial;
 * ``evaluation``: ``every`` (steps between evaluations, default 1000), ``episodes`` (10), ``seed`` (1000: episode
   ``i`` is reset with ``seed + i``);
@@ -39,7 +39,7 @@ required):
 * ``search``: a grid over agent keyword arguments, ``agents`` (names, default all) and ``grid`` (dotted key ->
   list of values, e.g. ``policy_kwargs.output_lr_scale: [1, 10]``); every point is a configuration of its own;
 * ``summary``: ``threshold`` (return counted as solved; default the env's registered ``reward_threshold``, 475 for
-  CartPole-v1, or 475 where none is registered), ``bootstrap`` (resamples, default 2000);
+  CartPole-v1; needed for an env that registers none), ``bootstrap`` (resamples, default 2000);
 * ``checkpoint_every``: evaluations between checkpoints of a trial (default 1: after every evaluation).
 """
 
@@ -254,15 +254,15 @@ def _env_spec(env_id: str) -> Any:
     return gym.spec(name)
 
 
-def registered_threshold(env_id: str, default: float = 475.0) -> float:
-    """The return at which gymnasium counts ``env_id`` solved (its spec's ``reward_threshold``), else ``default``."""
+def registered_threshold(env_id: str) -> float | None:
+    """The return at which gymnasium counts ``env_id`` solved (its spec's ``reward_threshold``), or ``None``."""
     import gymnasium as gym
 
     try:
         threshold = _env_spec(env_id).reward_threshold
     except (gym.error.Error, ImportError):
-        return default
-    return default if threshold is None else float(threshold)
+        return None
+    return None if threshold is None else float(threshold)
 
 
 def _check_registered(source: str, env_id: str) -> None:
@@ -485,6 +485,13 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     if not isinstance(given, dict) or set(given) - set(summary):
         raise _fail(source, "summary", f"takes the keys {sorted(summary)}")
     summary.update(given)
+    if summary["threshold"] is None:
+        raise _fail(
+            source,
+            "summary.threshold",
+            f"is needed: env {raw['env']} registers no reward_threshold, the return its runs are counted solved at; "
+            "give one, e.g. summary: {threshold: 1.0}",
+        )
     _number(source, "summary.threshold", summary["threshold"])
     _positive_int(source, "summary.bootstrap", summary["bootstrap"])
     every = _positive_int(source, "checkpoint_every", raw.get("checkpoint_every", 1))
@@ -504,19 +511,44 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         source=source,
         raw=json.loads(json.dumps(raw)),
     )
+    from sb3_bcqq.common.classes import with_classes
+    from sb3_bcqq.common.spaces import env_spaces
+
     checked = set()
-    for trial in spec.trials():  # names unique; every configuration's BCQQ arguments and policy options checked
+    observation_space, action_space = env_spaces(spec.env)
+    for trial in spec.trials():  # names unique; every configuration's BCQQ arguments and policy built once
         if (trial.agent, trial.config) not in checked:
             checked.add((trial.agent, trial.config))
             arguments = {k: v for k, v in trial.kwargs.items() if k not in ("policy", "policy_kwargs")}
+            where = f"agents.{trial.agent}" + ("" if trial.config == "default" else f" (search point {trial.config})")
             try:
                 BCQQ.check_arguments(**arguments)
                 policy = cast(type[BCQQPolicy], BCQQ.policy_aliases[trial.kwargs["policy"]])
-                policy.check_options(**trial.kwargs.get("policy_kwargs", {}))
+                options = with_classes(trial.kwargs.get("policy_kwargs", {}))
+                policy.check_options(**options)
+                unused = policy.unused_options(**options)
+                if unused:
+                    raise ValueError(f"{unused}; leave it out")
+                # what only building tells (a circuit's size and layers, an angle scaling's name), before any trial
+                # starts: the networks on the env's spaces, without their optimizer (check_options checked its
+                # arguments' names; making one imports torch._dynamo, which takes seconds)
+                policy(observation_space, action_space, lambda _: 1e-3, **{**options, **_unbuilt_optimizer()})
             except (ValueError, TypeError) as err:
-                where = f"agents.{trial.agent}" + ("" if trial.config == "default" else f" (search point {trial.config})")
                 raise _fail(source, where, str(err)) from err
     return spec
+
+
+def _unbuilt_optimizer() -> dict[str, Any]:
+    import torch as th
+
+    class Unbuilt(th.optim.Optimizer):
+        """Stands in for a policy's optimizer where its networks are built only to be checked: it skips torch's
+        ``Optimizer.__init__``."""
+
+        def __init__(self, params: Any, **kwargs: Any) -> None:
+            pass
+
+    return dict(optimizer_class=Unbuilt, optimizer_kwargs={})
 
 
 def resolve(path_or_name: str | pathlib.Path) -> pathlib.Path:
