@@ -665,9 +665,10 @@ def cmd_experiment(args: argparse.Namespace) -> None:
         if keys
     )
     if summary.added:
-        print(f"{args.target} adds {summary.added} trials to the run in {summary.out}")
+        print(f"{args.target} adds {summary.added} trial{'s' * (summary.added != 1)} to the run in {summary.out}")
+    ran = len(summary.completed)
     print(
-        f"{len(summary.completed)} trials run, {summary.already_done} were done, {len(summary.failed)} failed"
+        f"{ran} trial{'s' * (ran != 1)} run, {summary.already_done} already done, {len(summary.failed)} failed"
         f"{stopped}{left} ({summary.wall_s:.0f} s); results in {summary.out}"
     )
     for key, error in summary.failed.items():

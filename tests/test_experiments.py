@@ -475,7 +475,7 @@ def test_joining_a_ray_cluster_by_address(tmp_path):
                 break
             time.sleep(1)  # the head is still starting
         assert out.returncode == 0, out.stderr[-2000:]
-        assert "2 trials run, 0 were done, 0 failed" in out.stdout
+        assert "2 trials run, 0 already done, 0 failed" in out.stdout
         assert len(rows_of(tmp_path / "out")) == 4
     finally:
         kill_session(head.pid)
