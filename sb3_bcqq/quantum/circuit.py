@@ -16,6 +16,7 @@ import itertools
 import math
 import numbers
 from dataclasses import dataclass, field
+from typing import Any
 
 ROTATIONS = ("rx", "ry", "rz")
 FIXED_GATES = ("cz", "cx", "swap", "h", "x", "z")
@@ -156,8 +157,18 @@ def max_outputs_qubits(n_outputs: int) -> int:
     return max(1, math.ceil(math.log2(n_outputs + 1)))
 
 
+def _is_wire(value: Any) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
 def parse_observables(observables: list | tuple, n_qubits: int) -> tuple[tuple[int, ...], ...]:
-    """Turn Z-strings (``"ZZII"``, character ``k`` is qubit ``k``) or wire tuples into wire tuples."""
+    """Turn Z-strings (``"ZZII"``, character ``k`` is qubit ``k``), wire tuples or single wires (``3`` for ``Z3``)
+    into wire tuples."""
+    if isinstance(observables, str) or not isinstance(observables, (list, tuple)):
+        raise ValueError(
+            f"observables must be a list with one Z-string (e.g. 'ZZII') or wire tuple (e.g. (0, 1)) per output, got "
+            f"{observables!r}"
+        )
     parsed = []
     for obs in observables:
         if isinstance(obs, str):
@@ -167,8 +178,11 @@ def parse_observables(observables: list | tuple, n_qubits: int) -> tuple[tuple[i
                     f"Observable {obs!r} must be a string of {n_qubits} characters from 'Z' and 'I' (character k is qubit k)"
                 )
             parsed.append(tuple(k for k, c in enumerate(text) if c == "Z"))
-        else:
-            parsed.append(tuple(int(w) for w in obs))
+            continue
+        wires = [obs] if _is_wire(obs) else obs
+        if not isinstance(wires, (list, tuple)) or not all(_is_wire(w) for w in wires):
+            raise ValueError(f"Observable {obs!r} must be a Z-string, a tuple of wire numbers or one wire number")
+        parsed.append(tuple(int(w) for w in wires))
     return tuple(parsed)
 
 

@@ -32,7 +32,7 @@ class VQC(nn.Module):
     :param n_outputs: number of outputs (actions)
     :param encoding: ``"cyclic"``, ``"standard"`` or ``"none"`` re-uploading
     :param entanglement: ``"chain"`` or ``"ring"`` of CZ gates
-    :param observables: Z-strings (``"ZZII"``, character k is qubit k) or wire tuples, one per output; ``None`` for
+    :param observables: Z-strings (``"ZZII"``, character k is qubit k), wire tuples or wires, one per output; ``None`` for
         the default rule (:func:`~sb3_bcqq.quantum.circuit.default_observables`: Z0Z1, Z2Z3 for 4 qubits, 2 outputs)
     :param output_scaling: ``"per_output"`` (one trainable weight per output, the paper's 40 + 2 = 42 parameters),
         ``"shared"`` (one trainable scale, the authors' code: 41) or ``"none"``
