@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Any
 
 import torch as th
@@ -85,8 +86,9 @@ class VQC(nn.Module):
         self.n_inputs = self.circuit.n_features
         self.encoding, self.entanglement, self.output_scaling = encoding, entanglement, output_scaling
         self.gradient_method = gradient_method
-        if not spsa_epsilon > 0:
-            raise ValueError(f"spsa_epsilon must be > 0 (the perturbation size), got {spsa_epsilon}")
+        epsilon: Any = spsa_epsilon  # any value a user passes, checked
+        if isinstance(epsilon, bool) or not isinstance(epsilon, numbers.Real) or not float(epsilon) > 0:
+            raise ValueError(f"spsa_epsilon must be a number > 0 (the perturbation size), got {spsa_epsilon!r}")
         if isinstance(spsa_directions, bool) or int(spsa_directions) != spsa_directions or spsa_directions < 1:
             raise ValueError(f"spsa_directions must be a positive integer, got {spsa_directions!r}")
         self.spsa_epsilon, self.spsa_directions = float(spsa_epsilon), int(spsa_directions)
