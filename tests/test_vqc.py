@@ -209,3 +209,30 @@ def test_joint_estimate_equals_each_estimate_with_output_weight_gradients_only()
         joint_estimate([a, b], x)
     with pytest.raises(ValueError, match="one circuit"):
         joint_estimate([a, VQC(n_qubits=4, n_layers=3)], x)
+
+
+def test_saving_a_model_whose_estimates_were_set_says_they_are_not_kept(tmp_path):
+    import warnings
+
+    from sb3_bcqq import BCQQ, noisy_expert_transitions, set_estimates
+
+    buffer = noisy_expert_transitions(20, epsilon=0.1, seed=0)
+    model = BCQQ("VQCPolicy", None, replay_buffer=buffer, seed=0, policy_kwargs=dict(vqc_kwargs=dict(n_layers=2)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # estimates as built: nothing to say
+        model.save(tmp_path / "exact.zip")
+    set_estimates(model, shots=64, noise=NoiseModel(depolarizing_1q=0.01), zne_scales=(1, 3))
+    message = r"The VQCs estimate with shots=64, noise=NoiseModel\(.*zne_scales=\(1.0, 3.0\) \(set_estimates\), which"
+    with pytest.warns(UserWarning, match=message):
+        model.save(tmp_path / "noisy.zip")
+    loaded = BCQQ.load(tmp_path / "noisy.zip").policy.q_net.vqc
+    assert (loaded.shots, loaded.noise, loaded.zne_scales) == (None, None, None)  # what the warning said
+    built = dict(n_layers=2, shots=64, gradient_method="spsa")  # shots as built are kept; set back to exact, not
+    model = BCQQ("VQCPolicy", None, replay_buffer=buffer, seed=0, policy_kwargs=dict(vqc_kwargs=built))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model.save(tmp_path / "shots.zip")
+    assert BCQQ.load(tmp_path / "shots.zip").policy.generator.vqc.shots == 64
+    set_estimates(model)
+    with pytest.warns(UserWarning, match=r"The VQCs estimate with shots=None \(set_estimates\)"):
+        model.save(tmp_path / "shots.zip")

@@ -6,6 +6,7 @@ import io
 import itertools
 import pathlib
 import time
+import warnings
 from collections import deque
 from typing import Any, ClassVar, TypeVar, cast
 
@@ -576,6 +577,9 @@ class BCQQ(OffPolicyAlgorithm):
         """Save the model (SB3's ``.zip``), with the SPSA generator's state so that a loaded model continues the same
         random stream. The dataset is not saved (``save_replay_buffer`` does that)."""
         self._sync_sampling()
+        unsaved = self.policy.unsaved_estimates()
+        if unsaved:
+            warnings.warn(unsaved[0].upper() + unsaved[1:], stacklevel=2)
         if self._spsa_generator is not None:
             self._spsa_generator_state = self._spsa_generator.get_state().numpy()
         super().save(path, exclude=exclude, include=include)

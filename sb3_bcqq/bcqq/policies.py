@@ -324,6 +324,30 @@ class BCQQPolicy(BasePolicy):
                 net.scaling.fit(observations)
         self._joint_structure = None
 
+    def unsaved_estimates(self) -> str | None:
+        """What :func:`~sb3_bcqq.quantum.set_estimates` set on this policy's VQCs beyond their ``vqc_kwargs`` (shots,
+        a noise model, zero-noise extrapolation, a backend), said in a sentence, or ``None``: a saved model keeps its
+        ``vqc_kwargs``, and a loaded one estimates as they say."""
+        shots, scales = self.vqc_kwargs.get("shots"), self.vqc_kwargs.get("zne_scales")
+        built = (
+            None if shots is None else int(shots),
+            self.vqc_kwargs.get("noise"),
+            None if scales is None else tuple(float(c) for c in scales),
+            None,
+        )
+        for network in self.modules():
+            if isinstance(network, VQCNetwork):
+                vqc = network.vqc
+                live = (vqc.shots, vqc.noise, vqc.zne_scales, vqc.backend_estimator)
+                if live != built:
+                    names = ("shots", "noise", "zne_scales", "backend_estimator")
+                    setting = ", ".join(f"{k}={v!r}" for k, v, b in zip(names, live, built, strict=True) if v != b)
+                    return (
+                        f"the VQCs estimate with {setting} (set_estimates), which the saved model does not keep: a "
+                        "loaded one estimates as its vqc_kwargs say; call set_estimates again after loading it"
+                    )
+        return None
+
     def angles(self, obs: np.ndarray | th.Tensor, network: str = "q_net") -> np.ndarray:
         """The rotation angles ``(B, n_features)`` (radians) that a VQC network uploads for a batch of observations
         (``(B, n_qubits)`` after a linear input map).

@@ -359,7 +359,8 @@ def set_estimates(model: Any, **estimator: Any) -> list[VQC]:
     """Set how every VQC of a model, policy or module (a BCQQ model's Q-network, target and generator) estimates its
     values, e.g. ``set_estimates(model, shots=1024)``, ``set_estimates(model, noise=NoiseModel(...), zne_scales=(1, 2,
     3))`` (:class:`sb3_bcqq.quantum.NoiseModel`) or ``set_estimates(model, backend_estimator=BackendEstimator(...))``;
-    no arguments: exact again. Returns the VQCs. See :meth:`VQC.set_estimator`."""
+    no arguments: exact again. Returns the VQCs. See :meth:`VQC.set_estimator`. The setting is not saved with a
+    model (a loaded one estimates as its ``vqc_kwargs`` say; ``save`` warns of it): set it again after loading."""
     module = getattr(model, "policy", model)
     vqcs = [m for m in module.modules() if isinstance(m, VQC)]
     if not vqcs:
