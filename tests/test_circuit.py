@@ -60,11 +60,11 @@ def test_the_readout_rule_gives_distinct_observables_for_any_action_count():
     with pytest.raises(ValueError, match="not distinct"):
         build_circuit(2, 1, 2, observables=["ZI", "ZI"])
     assert parse_observables([0, (1, 2), np.int64(3), [0, 3]], 4) == ((0,), (1, 2), (3,), (0, 3))  # a wire is its Z
-    for bad in ([(0.5,), (2,)], [True, 2]):  # 0.5 was read as wire 0
+    for bad in ([(0.5,), (2,)], [True, 2]):  # 0.5 is no wire (int() would make it wire 0)
         with pytest.raises(ValueError, match=r"must be a Z-string, a tuple of wire numbers or one wire number"):
             parse_observables(bad, 4)
     with pytest.raises(ValueError, match=r"observables must be a list with one Z-string .* per output, got 'ZZII'"):
-        parse_observables("ZZII", 4)  # its characters were read as four observables
+        parse_observables("ZZII", 4)  # a lone string, not a list of observables
 
 
 def test_circuit_sizes_must_be_integers():

@@ -195,7 +195,7 @@ def test_hyperparameter_values_are_python_literals_or_names():
     with pytest.raises(cli.CliError, match=r"cannot be read \(nn.Mish is not an activation or optimizer class known"):
         parse_hyperparams(["policy_kwargs:dict(activation_fn=nn.Mish)"])
     with pytest.raises(cli.CliError, match="optimizer_class 'Adamax' is not a class known by name here; use one of Adam,"):
-        parse_hyperparams(["policy_kwargs.optimizer_class:Adamax"])  # not passed on as text to fail in the policy
+        parse_hyperparams(["policy_kwargs.optimizer_class:Adamax"])  # refused where it is read
 
 
 def test_bad_values_give_one_line_and_no_traceback(tmp_path):

@@ -384,7 +384,7 @@ def test_the_summary_counts_runs_solved_at_the_envs_registered_threshold(tmp_pat
         assert spec.summary["threshold"] == threshold
     given = write_spec(tmp_path / "spec.yml", **lake, summary=dict(threshold=0.5))
     assert load_spec(given).summary["threshold"] == 0.5
-    # an env that registers none (CliffWalking-v1, a user's own env): the spec says it, not CartPole's 475
+    # an env that registers none (CliffWalking-v1, a user's own env): the spec must give it
     message = r"'summary.threshold' is needed: env CliffWalking-v1 registers no reward_threshold"
     with pytest.raises(SpecError, match=message):
         load_spec(write_spec(tmp_path / "spec.yml", env="CliffWalking-v1", datasets=lake["datasets"], agents=mlp))

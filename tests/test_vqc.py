@@ -50,7 +50,7 @@ def test_estimator_settings_are_refused_when_they_cannot_mean_what_they_say():
             vqc.set_estimator(**settings)
     vqc.set_estimator(shots=th.tensor(64).item(), noise=noise, zne_scales=(3, 1))
     assert vqc.shots == 64 and vqc.zne_scales == (3.0, 1.0)
-    for epsilon in (0, "0.1", True):  # the string failed in a comparison, True was taken as 1
+    for epsilon in (0, "0.1", True):  # text and bools are no numbers
         with pytest.raises(
             ValueError, match=f"spsa_epsilon must be a number > 0 \\(the perturbation size\\), got {epsilon!r}"
         ):

@@ -23,10 +23,13 @@ OPTIMIZERS: dict[str, type[th.optim.Optimizer]] = {
 _KNOWN: dict[str, dict[str, type]] = {"activation_fn": ACTIVATIONS, "optimizer_class": OPTIMIZERS}
 
 
+def _named(table: dict[str, type], name: str) -> Any:
+    return table.get(name.split(".")[-1])  # with or without its module: Tanh, nn.Tanh, torch.nn.Tanh
+
+
 def class_named(name: str) -> Any:
     """An activation or optimizer class by its name, with or without its module (``Tanh``, ``nn.Tanh``), or ``None``."""
-    name = name.split(".")[-1]
-    return ACTIVATIONS.get(name) or OPTIMIZERS.get(name)
+    return _named(ACTIVATIONS, name) or _named(OPTIMIZERS, name)
 
 
 def with_classes(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
@@ -36,7 +39,7 @@ def with_classes(policy_kwargs: dict[str, Any]) -> dict[str, Any]:
     for key, known in _KNOWN.items():
         value = out.get(key)
         if isinstance(value, str):
-            cls = known.get(value.split(".")[-1])
+            cls = _named(known, value)
             if cls is None:
                 raise ValueError(f"{key} {value!r} is not a class known by name here; use one of {', '.join(known)}")
             out[key] = cls

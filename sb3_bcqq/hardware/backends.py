@@ -166,7 +166,7 @@ class BackendEstimator:
             raise ValueError(f"shots must be a positive integer, got {shots!r}")
         if zne_scales is not None and any(int(c) != c or c < 1 or int(c) % 2 == 0 for c in zne_scales):
             raise ValueError(f"Unitary folding needs odd integer scale factors (1, 3, 5, ...), got {zne_scales}")
-        if zne_scales is not None and (len(set(zne_scales)) < 2 or len(set(zne_scales)) != len(zne_scales)):
+        if zne_scales is not None and (len(zne_scales) < 2 or len(set(zne_scales)) != len(zne_scales)):
             raise ValueError(
                 f"zne_scales extrapolates from two or more scale factors, each given once, e.g. (1, 3), got {zne_scales}"
             )

@@ -86,7 +86,7 @@ class VQC(nn.Module):
         self.n_inputs = self.circuit.n_features
         self.encoding, self.entanglement, self.output_scaling = encoding, entanglement, output_scaling
         self.gradient_method = gradient_method
-        epsilon: Any = spsa_epsilon  # any value a user passes, checked
+        epsilon: Any = spsa_epsilon  # whatever was passed, before it is known to be a number
         if isinstance(epsilon, bool) or not isinstance(epsilon, numbers.Real) or not float(epsilon) > 0:
             raise ValueError(f"spsa_epsilon must be a number > 0 (the perturbation size), got {spsa_epsilon!r}")
         if isinstance(spsa_directions, bool) or int(spsa_directions) != spsa_directions or spsa_directions < 1:
@@ -119,7 +119,7 @@ class VQC(nn.Module):
             if noise is None:
                 raise ValueError("zne_scales extrapolates noisy values to zero noise: give a noise= model as well")
             scales = [float(c) for c in zne_scales]
-            if len(set(scales)) < 2 or len(set(scales)) != len(scales) or min(scales) < 1:
+            if len(scales) < 2 or len(set(scales)) != len(scales) or min(scales) < 1:
                 raise ValueError(
                     "zne_scales must be two or more noise amplifications, each given once and >= 1 (1: the noise as it "
                     f"is), got {list(zne_scales)}"
