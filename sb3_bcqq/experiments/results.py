@@ -232,7 +232,11 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
                 bounds.append(interval["x"][:, 0])
             ci = np.array(bounds)
             label = agent if config == "default" else f"{agent} ({config})"
-            ax.plot(steps, iqm, label=f"{label}, {matrix.shape[0]} runs")
+            runs = matrix.shape[0]
+            # a marker per evaluation where there are few of them (a single one is no line)
+            ax.plot(
+                steps, iqm, marker="o" if len(steps) <= 20 else None, ms=3, label=f"{label}, {runs} run{'s' * (runs != 1)}"
+            )
             ax.fill_between(steps, ci[:, 0], ci[:, 1], alpha=0.2)
         ax.set_title(f"dataset size {size or 'all'}")
         ax.set_xlabel("gradient steps")
@@ -290,7 +294,8 @@ def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
     threshold = float(given)
     reps = int(summary.get("bootstrap", 2000))
     complete = sum(is_complete(out, t) for t in trials)
-    header = f"# {spec['name']}\n\n{complete} of {len(trials)} trials complete; {len(rows)} evaluation rows.\n\n"
+    counts = f"{complete} of {len(trials)} trials complete; {len(rows)} evaluation row{'s' * (len(rows) != 1)}"
+    header = f"# {spec['name']}\n\n{counts}.\n\n"
     # from the folder, not from failures.csv: a trial completed on a later --resume is not listed
     unfinished = [f"* {t.key}: {why_incomplete(out, t)}\n" for t in trials if not is_complete(out, t)]
     failed = "\nTrials not complete:\n\n" + "".join(unfinished) if unfinished else ""
