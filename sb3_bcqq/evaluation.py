@@ -32,9 +32,12 @@ def _check_fits(model: Any, env: gym.Env | VecEnv, name: str) -> None:
         )
 
 
-def _check_seed(seed: Any) -> None:
+def _check_seed(seed: Any) -> int:
+    """The seed as gymnasium's ``reset`` takes it (a Python int, also for a numpy integer); ``ValueError`` unless it
+    is a non-negative integer."""
     if not is_seed(seed):
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    return int(seed)
 
 
 def evaluate_seeded(
@@ -62,7 +65,7 @@ def evaluate_seeded(
     check_one_env(env, "env", "for a VecEnv use SB3's evaluate_policy, or pass the env id")
     if not is_count(n_episodes):
         raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
-    _check_seed(seed)
+    seed = _check_seed(seed)
     if max_episode_steps is not None and (
         isinstance(max_episode_steps, bool) or int(max_episode_steps) != max_episode_steps or max_episode_steps < 1
     ):
@@ -121,7 +124,7 @@ def run_until_failure(
         step); ``None``: none (an episode that never terminates then never ends)
     """
     check_one_env(env, "env", "pass the env id, or one env without its time limit")
-    _check_seed(seed)
+    seed = _check_seed(seed)
     if max_steps is not None and not is_count(max_steps):
         raise ValueError(f"max_steps must be an integer >= 1 (or None), got {max_steps!r}")
     own = isinstance(env, str)
@@ -175,12 +178,12 @@ class SeededEvalCallback(EvalCallback):
 
     def __init__(self, eval_env: str | gym.Env, seed: int = 0, **kwargs: Any) -> None:
         check_one_env(eval_env, "eval_env", "for a VecEnv use SB3's EvalCallback")
-        _check_seed(seed)
+        seed = _check_seed(seed)
         env = gym.make(eval_env) if isinstance(eval_env, str) else eval_env
         super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)
         if not is_count(self.n_eval_episodes):  # EvalCallback's default or the one given
             raise ValueError(f"n_eval_episodes must be an integer >= 1, got {self.n_eval_episodes!r}")
-        self.reset_seed = int(seed)
+        self.reset_seed = seed
         self._env_name = getattr(env.spec, "id", None) or str(env)
 
     def _init_callback(self) -> None:

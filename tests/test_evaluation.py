@@ -1,7 +1,9 @@
 """Seeded evaluation during training: SeededEvalCallback's episodes are evaluate_seeded's, the same in every run."""
 
+import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3.common.env_util import make_vec_env
 
 from sb3_bcqq import BCQQ, SeededEvalCallback, evaluate_seeded, noisy_expert_transitions
@@ -60,6 +62,19 @@ def test_evaluations_refuse_a_vec_env_and_bad_counts():
         evaluate_seeded(policy, "CartPole-v1", seed=-1)
     with pytest.raises(ValueError, match=r"seed must be a non-negative integer, got 0\.5"):
         run_until_failure(policy, "CartPole-v1", seed=0.5)
+    # a numpy integer is a seed as a Python one is (gymnasium's reset takes Python ints only)
+    for env in ("CartPole-v1", gym.make("CartPole-v1")):
+        assert evaluate_seeded(policy, env, 2, seed=np.int64(5)).tolist() == evaluate_seeded(policy, env, 2, seed=5).tolist()
+    assert run_until_failure(policy, "CartPole-v1", seed=np.int64(3)) == run_until_failure(policy, "CartPole-v1", seed=3)
+    assert SeededEvalCallback("CartPole-v1", seed=np.int64(7)).reset_seed == 7
+    buffer = noisy_expert_transitions(30, seed=0)
+    numpy_seeded = BCQQ("MlpPolicy", None, replay_buffer=buffer, seed=np.int64(3), policy_kwargs=dict(net_arch=[4]))
+    python_seeded = BCQQ("MlpPolicy", None, replay_buffer=buffer, seed=3, policy_kwargs=dict(net_arch=[4]))
+    numpy_seeded.learn(5)
+    python_seeded.learn(5)
+    assert all(
+        th.equal(a, b) for a, b in zip(numpy_seeded.policy.parameters(), python_seeded.policy.parameters(), strict=True)
+    )
 
 
 def test_an_action_outside_the_space_and_an_eval_env_of_other_spaces_are_named():

@@ -212,7 +212,7 @@ class BCQQ(OffPolicyAlgorithm):
             tensorboard_log=tensorboard_log,
             verbose=verbose,
             device=device,
-            seed=seed,
+            seed=None if seed is None else int(seed),  # a numpy integer as Python's random.seed takes it
             sde_support=False,
             supported_action_spaces=(spaces.Discrete,),
             support_multi_env=True,
