@@ -180,7 +180,12 @@ def load_data(source: str, n_actions: int | None = None):
     from sb3_bcqq.data import from_d3rlpy, from_minari, load_npz
 
     if source.startswith("minari:"):
-        return from_minari(source.removeprefix("minari:"))
+        dataset_id = source.removeprefix("minari:")
+        try:
+            return from_minari(dataset_id)
+        except FileNotFoundError as err:  # Minari's message offers load_dataset's download=True
+            where = str(err).split(". ")[0]  # without Minari's advice to pass download=True, an API argument
+            raise CliError(f"{where}: download it first (`minari download {dataset_id}`) or give its folder") from err
     p = pathlib.Path(source)
     if not p.exists():
         raise CliError(f"no dataset at {p}; make one with `{PROG} collect --out {p}`")

@@ -1,6 +1,7 @@
 """The command line as an experiment tool (rl-zoo's conventions): collect -> train -> evaluate, options, errors."""
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -108,6 +109,10 @@ def test_collect_with_any_sb3_algorithm_and_into_minari(tmp_path, monkeypatch, c
     main(["train", "--data", "minari:cartpole/ppo-v0", "--steps", "5", "--out", str(tmp_path / "m")])
     main(["train", "--data", str(tmp_path / "p.pkl"), "--steps", "5", "--policy", "MlpPolicy", "--out", str(tmp_path / "p")])
     assert BCQQ.load(tmp_path / "m.zip").env_id == "CartPole-v1"
+    with pytest.raises(SystemExit) as exit_info:  # the command line has no download=True, which Minari suggests
+        main(["train", "--data", "minari:cartpole/none-v0", "--steps", "5", "--out", str(tmp_path / "n")])
+    message = "Dataset cartpole/none-v0 not found locally at .*: download it first \\(`minari download cartpole/none-v0`\\)"
+    assert exit_info.value.code == 2 and re.search(message, capsys.readouterr().err)
 
 
 def test_the_cli_defaults_are_the_apis(tmp_path):
