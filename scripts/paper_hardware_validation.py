@@ -83,6 +83,13 @@ def main() -> None:
 
     model_path = args.model or args.out / "expert_vqc_n100_s0.zip"
     model = BCQQ.load(model_path, device="cpu") if model_path.exists() else train_agent(model_path)
+    from sb3_bcqq.common.spaces import env_spaces, spaces_match
+    from sb3_bcqq.quantum import VQC
+
+    if not any(isinstance(m, VQC) for m in model.policy.modules()):
+        raise SystemExit(f"{model_path} has no VQC (an MlpPolicy?): the validation estimates quantum networks")
+    if not spaces_match(model.observation_space, model.action_space, *env_spaces("CartPole-v1")):
+        raise SystemExit(f"{model_path} is a model of other spaces than CartPole-v1's, the env this validation plays")
     csv_path = args.out / "hardware.csv"
     done = {(r["estimator"], r["device"], int(r["shots"]), r["zne"]) for r in read_rows(csv_path)}
 

@@ -133,6 +133,12 @@ def test_hardware_validation_on_a_fake_device_and_resumed(tmp_path):
         "paper_hardware_validation.py", "--model", tmp_path / "missing.zip", "--out", tmp_path / "bad", ok=False
     )
     assert not (tmp_path / "missing.zip").exists() and not (tmp_path / "bad").exists()
+    for policy, buffer, message in (
+        ("MlpPolicy", noisy_expert_transitions(20, seed=0), "has no VQC (an MlpPolicy?)"),
+        ("VQCPolicy", collect_transitions("Acrobot-v1", 20, seed=0), "is a model of other spaces than CartPole-v1's"),
+    ):
+        BCQQ(policy, None, replay_buffer=buffer).save(tmp_path / "other.zip")
+        assert message in run("paper_hardware_validation.py", "--model", tmp_path / "other.zip", "--out", tmp_path, ok=False)
 
 
 @pytest.mark.slow
