@@ -21,9 +21,11 @@ def test_save_load_gives_identical_predictions(policy, cartpole_buffer, tmp_path
     obs = np.random.default_rng(1).normal(size=(64, 4)).astype(np.float32)
     actions, _ = model.predict(obs)
     model.save(tmp_path / "m.zip")
-    for env in (None, gym.make("CartPole-v1")):
+    for env in (None, gym.make("CartPole-v1"), "CartPole-v1"):  # an env id, as BCQQ(policy, env) takes one
         loaded = BCQQ.load(tmp_path / "m.zip", env=env)
         assert np.array_equal(loaded.predict(obs)[0], actions)
+        if env is not None:
+            assert type(loaded.get_env().envs[0].unwrapped).__name__ == "CartPoleEnv"
         features = th.as_tensor(obs)
         th.testing.assert_close(loaded.policy.q_net(features), model.policy.q_net(features), rtol=0, atol=0)
     if policy == "VQCPolicy":

@@ -607,7 +607,7 @@ class BCQQ(OffPolicyAlgorithm):
     def load(
         cls: type[SelfBCQQ],
         path: str | pathlib.Path | io.BufferedIOBase,
-        env: GymEnv | None = None,
+        env: GymEnv | str | None = None,
         device: th.device | str = "auto",
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
@@ -629,6 +629,8 @@ class BCQQ(OffPolicyAlgorithm):
             custom.update(cls._legacy_objects(path, module, custom))
         if replay_buffer is not None:
             check_replay_buffer(replay_buffer)
+        if isinstance(env, str):  # an id, as BCQQ(policy, "CartPole-v1") takes one
+            env = gym.make(env)
         model = super().load(
             path,
             env=env,
