@@ -26,6 +26,9 @@ def test_save_load_gives_identical_predictions(policy, cartpole_buffer, tmp_path
         assert np.array_equal(loaded.predict(obs)[0], actions)
         if env is not None:
             assert type(loaded.get_env().envs[0].unwrapped).__name__ == "CartPoleEnv"
+    loaded.set_env("CartPole-v1")
+    with pytest.raises(ValueError, match="Observation spaces do not match"):
+        loaded.set_env("Acrobot-v1")
         features = th.as_tensor(obs)
         th.testing.assert_close(loaded.policy.q_net(features), model.policy.q_net(features), rtol=0, atol=0)
     if policy == "VQCPolicy":

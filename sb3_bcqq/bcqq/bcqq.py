@@ -549,6 +549,11 @@ class BCQQ(OffPolicyAlgorithm):
         callback.on_training_end()
         return self
 
+    def set_env(self, env: GymEnv | str, force_reset: bool = True) -> None:
+        """SB3's ``set_env`` (the env of evaluation callbacks; training never steps it); an env id is made first, as
+        ``BCQQ(policy, env)`` does."""
+        super().set_env(gym.make(env) if isinstance(env, str) else env, force_reset=force_reset)
+
     # ------------------------------------------------------------------ save / load
     def _excluded_save_params(self) -> list[str]:
         return [
