@@ -256,6 +256,9 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
             dict(search=dict(grid={"policy_kwargs.net_arch": [[4], [0]]})),
             r"'agents.mlp \(search point net_arch=\[0\]\)' net_arch must be a list of hidden-layer sizes",
         ),
+        # a search over what every trial sets itself, or over a policy that does not exist
+        (dict(search=dict(grid=dict(seed=[1, 2]))), r"'search.grid.seed' is set by the runner, not the spec \(training"),
+        (dict(search=dict(grid=dict(policy=["MlpPolicy", "CnnPolicy"]))), "'search.grid.policy' must list MlpPolicy or"),
         # values only building the networks refuses: at load, not in every trial of the grid
         (
             dict(agents=dict(a=dict(policy="VQCPolicy", policy_kwargs=dict(vqc_kwargs=dict(n_layers=0))))),

@@ -58,6 +58,8 @@ import yaml
 from sb3_bcqq.common.yaml_files import load_yaml
 
 DATASET_KINDS = ("random", "noisy_expert", "minari", "file")
+_POLICIES = ("MlpPolicy", "VQCPolicy")
+_RUNNER_KEYS = ("device", "tensorboard_log", "verbose", "seed")  # BCQQ arguments every trial sets itself
 _FOLDER_NAME = re.compile(r"^(?!\.{1,2}$)[^/\\\0]+$")  # a spec's and its agents' names become folder names
 EARLY_STOPPING_RULES = ("paper", "authors")
 _KIND_KEYS = {  # dataset keys that some kinds read
@@ -424,7 +426,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
             raise _fail(source, f"agents.{name}", "must be a mapping with a 'policy' (MlpPolicy or VQCPolicy)")
         if not isinstance(settings.get("policy_kwargs", {}), dict):
             raise _fail(source, f"agents.{name}.policy_kwargs", f"must be a mapping, got {settings['policy_kwargs']!r}")
-        if settings["policy"] not in ("MlpPolicy", "VQCPolicy"):
+        if settings["policy"] not in _POLICIES:
             raise _fail(source, f"agents.{name}.policy", f"must be MlpPolicy or VQCPolicy, got {settings['policy']!r}")
         for key in settings:
             if key in policy_options and key not in bcqq_args:
@@ -438,7 +440,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
                 raise _fail(source, f"agents.{name}.dataset_seeds", f"must be among datasets.seeds {all_seeds}")
         if "steps" in settings:
             _positive_int(source, f"agents.{name}.steps", settings["steps"])
-        for key in ("device", "tensorboard_log", "verbose", "seed"):
+        for key in _RUNNER_KEYS:
             if key in settings:
                 raise _fail(source, f"agents.{name}.{key}", "is set by the runner, not the spec")
     seeds = _int_list(source, "seeds", raw["seeds"])
@@ -475,8 +477,12 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
                 raise _fail(source, f"search.grid.{dotted}", f"is a policy option: write policy_kwargs.{dotted}")
             if dotted.split(".")[0] not in bcqq_args:
                 raise _fail(source, f"search.grid.{dotted}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
+            if dotted in _RUNNER_KEYS:
+                raise _fail(source, f"search.grid.{dotted}", "is set by the runner, not the spec (training seeds: seeds)")
             for value in values:
                 check_number(f"search.grid.{dotted}", dotted, value)
+                if dotted == "policy" and value not in _POLICIES:
+                    raise _fail(source, "search.grid.policy", f"must list MlpPolicy or VQCPolicy, got {value!r}")
         names = search.get("agents", list(agents))
         if not isinstance(names, list) or set(names) - set(agents):
             raise _fail(source, "search.agents", f"must list agents of the spec ({sorted(agents)})")
