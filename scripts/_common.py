@@ -7,6 +7,7 @@ import argparse
 import csv
 import fcntl
 import os
+import sys
 from pathlib import Path
 
 
@@ -23,6 +24,8 @@ class _HelpFormatter(argparse.RawDescriptionHelpFormatter):
 def script_parser(doc: str) -> argparse.ArgumentParser:
     """A parser whose ``--help`` shows the script's docstring whole (its first paragraph as the description, the rest,
     with its usage lines, after the options) and each option's default."""
+    if os.getcwd() not in sys.path:  # env ids such as my_module:MyEnv-v0 find my_module here, as python -m does
+        sys.path.insert(1, os.getcwd())  # after the scripts' folder, which python puts first
     head, _, rest = doc.strip().partition("\n\n")
     return argparse.ArgumentParser(description=head, epilog=rest or None, formatter_class=_HelpFormatter)
 

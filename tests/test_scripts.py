@@ -15,9 +15,10 @@ from sb3_bcqq.experiments.trial import run_trial
 SCRIPTS = Path(__file__).parent.parent / "scripts"
 
 
-def run(script, *args, ok=True):
+def run(script, *args, ok=True, cwd=None):
     """stdout of a successful run, or (``ok=False``) stderr of a run that must fail."""
-    out = subprocess.run([sys.executable, str(SCRIPTS / script), *map(str, args)], capture_output=True, text=True, check=False)
+    command = [sys.executable, str(SCRIPTS / script), *map(str, args)]
+    out = subprocess.run(command, capture_output=True, text=True, check=False, cwd=cwd)
     assert (out.returncode == 0) is ok, out.stderr[-2000:]
     return out.stdout if ok else out.stderr
 
@@ -89,6 +90,52 @@ def test_globality_test_plays_each_trial_in_its_own_env(tmp_path):
     assert len(rows) == 2 and all(r["episode_return"] in ("0.0", "1.0") for r in rows)
     assert all(r["pole_fell"] == "True" or r["steps"] == "50" for r in rows)
     assert "--max-steps must be >= 1, got 0" in run("globality_test.py", "--experiment", tmp_path, "--max-steps", 0, ok=False)
+
+
+LINE_ENV = """
+import gymnasium as gym
+import numpy as np
+
+
+class Line(gym.Env):
+    observation_space = gym.spaces.Box(0, 4, (1,), np.float32)
+    action_space = gym.spaces.Discrete(2)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x = 0
+        return np.array([0.0], np.float32), {}
+
+    def step(self, action):
+        self.x = max(0, min(4, self.x + (1 if action == 1 else -1)))
+        return np.array([self.x], np.float32), float(self.x == 4), self.x == 4, False, {}
+
+
+gym.register("Line-v0", entry_point=Line, max_episode_steps=20, reward_threshold=1.0)
+"""
+
+
+def test_a_script_finds_a_users_env_module_in_the_working_directory(tmp_path, monkeypatch):
+    (tmp_path / "line_env.py").write_text(LINE_ENV)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = validate(
+        dict(
+            name="line",
+            env="line_env:Line-v0",
+            datasets=dict(kind="random", size=[30], seeds=[0]),
+            agents=dict(mlp=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4]))),
+            seeds=[0],
+            steps=10,
+            evaluation=dict(every=10, episodes=1),
+        )
+    )
+    (tmp_path / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()]))
+    run_trial(spec.trials()[0], tmp_path)
+    # run from the folder that holds the module, as python -m would find it (the script's own folder comes first)
+    run("globality_test.py", "--experiment", tmp_path, "--out", tmp_path / "out", "--max-steps", 30, cwd=tmp_path)
+    with open(tmp_path / "out" / "globality.csv", newline="") as fh:
+        (row,) = csv.DictReader(fh)
+    assert row["episode_return"] in ("0.0", "1.0") and (row["pole_fell"] == "True" or row["steps"] == "30")
 
 
 def test_diagnosis_of_trained_models(experiment, tmp_path):
