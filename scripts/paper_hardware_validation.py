@@ -26,6 +26,8 @@ import torch as th
 from _common import append_rows, pyplot, read_rows, script_parser
 
 from sb3_bcqq import BCQQ, evaluate_seeded, set_estimates
+from sb3_bcqq.common.spaces import env_spaces, spaces_match
+from sb3_bcqq.quantum import VQC
 
 PAPER = "paper (Fig. 7): noisy simulator peaks at 128 shots; hardware about 90 without mitigation, 495 with ZNE at 1024 shots"
 
@@ -83,9 +85,6 @@ def main() -> None:
 
     model_path = args.model or args.out / "expert_vqc_n100_s0.zip"
     model = BCQQ.load(model_path, device="cpu") if model_path.exists() else train_agent(model_path)
-    from sb3_bcqq.common.spaces import env_spaces, spaces_match
-    from sb3_bcqq.quantum import VQC
-
     if not any(isinstance(m, VQC) for m in model.policy.modules()):
         raise SystemExit(f"{model_path} has no VQC (an MlpPolicy?): the validation estimates quantum networks")
     if not spaces_match(model.observation_space, model.action_space, *env_spaces("CartPole-v1")):
