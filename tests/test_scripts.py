@@ -69,20 +69,25 @@ def test_globality_test_reads_the_runs_of_an_experiment(experiment, tmp_path):
     )
 
 
-def test_globality_test_plays_each_trial_in_its_own_env(tmp_path):
+def one_trial_run(out, env, size, steps):
+    """An experiment folder holding one complete trial of a small MLP in ``env``, run in this process."""
     spec = validate(
         dict(
-            name="lake",
-            env="FrozenLake-v1",
-            datasets=dict(kind="random", size=[40], seeds=[0]),
+            name="one",
+            env=env,
+            datasets=dict(kind="random", size=[size], seeds=[0]),
             agents=dict(mlp=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4]))),
             seeds=[0],
-            steps=20,
-            evaluation=dict(every=20, episodes=1),
+            steps=steps,
+            evaluation=dict(every=steps, episodes=1),
         )
     )
-    (tmp_path / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()]))
-    run_trial(spec.trials()[0], tmp_path)
+    (out / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()]))
+    run_trial(spec.trials()[0], out)
+
+
+def test_globality_test_plays_each_trial_in_its_own_env(tmp_path):
+    one_trial_run(tmp_path, "FrozenLake-v1", size=40, steps=20)
     run("globality_test.py", "--experiment", tmp_path, "--out", tmp_path / "out", "--max-steps", 50, "--episode-seeds", 0, 1)
     with open(tmp_path / "out" / "globality.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
@@ -118,19 +123,7 @@ gym.register("Line-v0", entry_point=Line, max_episode_steps=20, reward_threshold
 def test_a_script_finds_a_users_env_module_in_the_working_directory(tmp_path, monkeypatch):
     (tmp_path / "line_env.py").write_text(LINE_ENV)
     monkeypatch.syspath_prepend(str(tmp_path))
-    spec = validate(
-        dict(
-            name="line",
-            env="line_env:Line-v0",
-            datasets=dict(kind="random", size=[30], seeds=[0]),
-            agents=dict(mlp=dict(policy="MlpPolicy", policy_kwargs=dict(net_arch=[4]))),
-            seeds=[0],
-            steps=10,
-            evaluation=dict(every=10, episodes=1),
-        )
-    )
-    (tmp_path / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()]))
-    run_trial(spec.trials()[0], tmp_path)
+    one_trial_run(tmp_path, "line_env:Line-v0", size=30, steps=10)
     # run from the folder that holds the module, as python -m would find it (the script's own folder comes first)
     run("globality_test.py", "--experiment", tmp_path, "--out", tmp_path / "out", "--max-steps", 30, cwd=tmp_path)
     with open(tmp_path / "out" / "globality.csv", newline="") as fh:
