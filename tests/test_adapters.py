@@ -42,6 +42,72 @@ def test_arrays_in_sb3_column_layout_and_flat():
     assert model.action_space.n == 4
 
 
+def _vec_env_buffers(n_envs: int = 3, size: int = 25, steps: int = 47):
+    """SB3 buffers filled as DQN fills them from a ``VecEnv`` (the terminal observation as the next one), a regular and
+    a memory-optimised one, ``size`` rows of ``n_envs`` transitions each, with the log of each env's transitions."""
+    from stable_baselines3.common.buffers import ReplayBuffer
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    env = DummyVecEnv([lambda: gym.make("CartPole-v1", max_episode_steps=15)] * n_envs)
+    env.seed(0)
+    env.action_space.seed(0)
+    kept = ReplayBuffer(size * n_envs, env.observation_space, env.action_space, n_envs=n_envs)
+    compact = ReplayBuffer(
+        size * n_envs, env.observation_space, env.action_space, n_envs=n_envs, optimize_memory_usage=True,
+        handle_timeout_termination=False,
+    )  # fmt: skip
+    log: list[list[tuple]] = [[] for _ in range(n_envs)]
+    obs = env.reset()
+    for _ in range(steps):
+        actions = np.array([env.action_space.sample() for _ in range(n_envs)])
+        new_obs, rewards, dones, infos = env.step(actions)
+        next_obs = new_obs.copy()
+        for i in np.flatnonzero(dones):
+            next_obs[i] = infos[i]["terminal_observation"]
+        for buffer in (kept, compact):
+            buffer.add(obs, next_obs, actions, rewards, dones, infos)
+        for i in range(n_envs):
+            truncated = bool(infos[i].get("TimeLimit.truncated", False))
+            log[i].append((obs[i], actions[i], rewards[i], next_obs[i], bool(dones[i]) and not truncated, truncated))
+        obs = new_obs
+    return kept, compact, log
+
+
+def test_a_buffer_filled_from_a_vec_env_reads_env_by_env_oldest_first():
+    kept, compact, log = _vec_env_buffers()
+    assert kept.full and kept.pos == 22  # 47 steps in 25 rows: wrapped
+    expected = [row for rows in log for row in rows[-25:]]  # each env's last 25 transitions, in order
+    data = buffer_arrays(kept)
+    assert n_transitions(kept) == len(data["action"]) == 75
+    for column, key in enumerate(("obs", "action", "reward", "next_obs", "terminated", "truncated")):
+        np.testing.assert_array_equal(data[key], np.array([row[column] for row in expected], dtype=data[key].dtype))
+    assert data["truncated"].any() and data["terminated"].any()
+    # every episode a run of one env's rows: the env boundaries and each episode's end
+    ends = sum(int(row[4] or row[5]) for row in expected) + sum(not (rows[-1][4] or rows[-1][5]) for rows in log)
+    assert len(episode_bounds(data)) == ends
+    # memory-optimised: the row at pos is left out (its observation is the row before's next one), time limits read
+    # as terminal, and an episode's last next observation is the next episode's first
+    out = buffer_arrays(compact)
+    expected = [row for rows in log for row in rows[-24:]]
+    assert n_transitions(compact) == len(out["action"]) == 72
+    for column, key in enumerate(("obs", "action", "reward")):
+        np.testing.assert_array_equal(out[key], np.array([row[column] for row in expected], dtype=out[key].dtype))
+    done = np.array([row[4] or row[5] for row in expected])
+    np.testing.assert_array_equal(out["terminated"], done)
+    assert not out["truncated"].any()
+    following = np.array([row[3] for row in expected], dtype=np.float32)
+    np.testing.assert_array_equal(out["next_obs"][~done], following[~done])
+    starts = [k + 1 for k in np.flatnonzero(done) if k % 24 != 23]  # a done row followed by a row of its own env
+    np.testing.assert_array_equal(out["next_obs"][np.array(starts) - 1], out["obs"][starts])
+    model = BCQQ("MlpPolicy", None, replay_buffer=compact, policy_kwargs=dict(net_arch=[8]))
+    model.learn(3)
+    from stable_baselines3.common.buffers import DictReplayBuffer
+
+    nested = DictReplayBuffer(4, spaces.Dict(a=spaces.Box(-1, 1, (2,))), spaces.Discrete(2))
+    with pytest.raises(ValueError, match=r"DictReplayBuffer of dict observations .*FlattenObservation"):
+        buffer_arrays(nested)
+
+
 def test_next_observations_from_the_episode_order():
     data = buffer_arrays(collect_transitions(gym.make("CartPole-v1", max_episode_steps=8), 30, seed=1))
     assert data["truncated"].any() and data["terminated"].any() is not None

@@ -58,27 +58,51 @@ def check_replay_buffer(buffer: object) -> None:
         )
 
 
+def _time_order(buffer: ReplayBuffer) -> np.ndarray:
+    """The storage rows that hold transitions, oldest first (a full buffer has wrapped at ``pos``). A full
+    memory-optimised buffer leaves out the row at ``pos``: its observation is the next observation of the row before
+    it (SB3 samples it neither)."""
+    if not buffer.full:
+        return np.arange(buffer.pos)
+    order = np.roll(np.arange(buffer.buffer_size), -buffer.pos)
+    return order[1:] if buffer.optimize_memory_usage else order
+
+
 def n_transitions(buffer: ReplayBuffer) -> int:
     """Number of stored transitions (all environments together)."""
-    return (buffer.buffer_size if buffer.full else buffer.pos) * buffer.n_envs
+    return len(_time_order(buffer)) * buffer.n_envs
 
 
 def buffer_arrays(buffer: ReplayBuffer) -> dict[str, np.ndarray]:
-    """The stored transitions as flat arrays ``obs, action, reward, next_obs, terminated, truncated`` (a copy)."""
-    size = buffer.buffer_size if buffer.full else buffer.pos
+    """The stored transitions as flat arrays ``obs, action, reward, next_obs, terminated, truncated`` (a copy).
+
+    The rows come environment by environment, each environment's oldest first, so that every episode is a run of
+    consecutive rows (a buffer that SB3 filled from a ``VecEnv`` stores its environments' steps side by side, and a
+    full one has wrapped). A memory-optimised buffer (``optimize_memory_usage=True``) keeps each next observation as
+    the following row's observation; at the end of an episode SB3 has stored the next episode's first observation
+    there (not bootstrapped from: that transition is terminal, since such a buffer cannot tell time limits apart)."""
+    if isinstance(buffer.observations, dict):
+        raise ValueError(
+            f"A {type(buffer).__name__} of dict observations holds no flat transitions; collect the data in the env "
+            "wrapped in gymnasium.wrappers.FlattenObservation (one Box), as BCQQ trains on it"
+        )
+    rows = _time_order(buffer)
+    size = len(rows)
+
+    def flat(a: np.ndarray, at: np.ndarray = rows) -> np.ndarray:
+        return np.swapaxes(a[at], 0, 1).reshape(size * buffer.n_envs, *a.shape[2:])
+
     if buffer.optimize_memory_usage:
-        raise ValueError("Buffers with optimize_memory_usage=True are not supported: they do not keep next_observations")
-
-    def flat(a: np.ndarray) -> np.ndarray:
-        return a[:size].reshape(size * buffer.n_envs, *a.shape[2:])
-
+        next_obs = flat(buffer.observations, (rows + 1) % buffer.buffer_size)
+    else:
+        next_obs = flat(buffer.next_observations)
     dones = flat(buffer.dones).astype(bool)
     timeouts = flat(buffer.timeouts).astype(bool) if buffer.handle_timeout_termination else np.zeros_like(dones)
     return dict(
         obs=flat(buffer.observations).astype(np.float32),
         action=flat(buffer.actions).reshape(-1).astype(np.int64),
         reward=flat(buffer.rewards).astype(np.float32),
-        next_obs=flat(buffer.next_observations).astype(np.float32),
+        next_obs=next_obs.astype(np.float32),
         terminated=dones & ~timeouts,
         truncated=timeouts,
     )
