@@ -222,6 +222,22 @@ def _behaviour(name: str, algo: str | None, env_id: str):
     return load_model(name, algo=algo, device="cpu")
 
 
+def _vec_normalize_file(given: str | None, policy: str, env_id: str) -> pathlib.Path | None:
+    """The observation statistics of ``collect``'s policy: ``--vecnormalize FILE``, none for ``none``, and by default
+    rl-zoo's ``<the model's folder>/<env id>/vecnormalize.pkl`` where that file exists (as rl-zoo's enjoy loads it)."""
+    model = policy not in ("random", "expert")
+    if given is not None and given.lower() == "none":
+        return None
+    if given is not None:
+        if not model:
+            raise CliError(f"--vecnormalize normalises what a saved model sees; --policy {policy} sees none: leave it out")
+        if not pathlib.Path(given).is_file():
+            raise CliError(f"--vecnormalize: no file {given!r} (VecNormalize.save's file, e.g. rl-zoo's vecnormalize.pkl)")
+        return pathlib.Path(given)
+    zoo = pathlib.Path(policy).parent / env_id / "vecnormalize.pkl"
+    return zoo if model and zoo.is_file() else None
+
+
 def cmd_collect(args: argparse.Namespace) -> None:
     import gymnasium as gym
 
@@ -243,7 +259,10 @@ def cmd_collect(args: argparse.Namespace) -> None:
             f"the model acts on observations of {policy.observation_space}, {args.env} has {env.observation_space}: "
             "collect in the env it was trained on"
         )
-    buffer = collect_transitions(env, args.n, policy, args.epsilon, args.seed)
+    vec_normalize = _vec_normalize_file(args.vecnormalize, args.policy, args.env)
+    if vec_normalize is not None:
+        print(f"the policy sees observations normalised with {vec_normalize} (the data keeps the env's own)")
+    buffer = collect_transitions(env, args.n, policy, args.epsilon, args.seed, vec_normalize=vec_normalize)
     if out.startswith("minari:"):
         dataset = to_minari(buffer, out.removeprefix("minari:"), env=args.env, algorithm_name=args.policy)
         written = f"the local Minari dataset {dataset.spec.dataset_id!r}"
@@ -698,6 +717,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epsilon", type=float, default=0.0, help="probability of a uniformly random action")
     p.add_argument("--seed", type=int, default=0, help="fixes the dataset: resets, random actions, epsilon draws (default 0)")
     p.add_argument("--out", default="data.npz", help="FILE.npz, FILE.pkl (an SB3 ReplayBuffer) or minari:NAMESPACE/NAME-vN")
+    p.add_argument(
+        "--vecnormalize",
+        default=None,
+        help="observation statistics the --policy model was trained with (VecNormalize.save's file); default: "
+        "rl-zoo's MODEL_FOLDER/ENV_ID/vecnormalize.pkl where it exists; 'none': none",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file (refused without it)")
     p.set_defaults(func=cmd_collect)
 

@@ -6,13 +6,15 @@ import shutil
 import subprocess
 import sys
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
 from stable_baselines3 import DQN, PPO
 
-from sb3_bcqq import BCQQ, cli, evaluate_seeded
+from sb3_bcqq import BCQQ, cli, evaluate_seeded, load_npz
 from sb3_bcqq.cli import main, parse_hyperparams
+from sb3_bcqq.data import buffer_arrays
 
 
 def run_cli(*args, ok=True):
@@ -90,6 +92,31 @@ def test_collect_from_a_dqn_zip_train_with_hyperparams_and_evaluate_without_env(
     assert "saved 200 transitions of Acrobot-v1" in out and "Acrobot-v1, 2 episodes (seeds 1000..1001)" in out
 
 
+def test_collect_normalises_what_an_rl_zoo_model_sees_with_its_saved_statistics(tmp_path, capsys):
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    run = tmp_path / "logs" / "ppo" / "CartPole-v1_1"  # rl-zoo's layout
+    (run / "CartPole-v1").mkdir(parents=True)
+    PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=32, seed=0).save(run / "CartPole-v1.zip")
+    stats = VecNormalize(DummyVecEnv([lambda: gym.make("CartPole-v1")]))
+    stats.obs_rms.mean, stats.obs_rms.var = np.full(4, 3.0), np.full(4, 0.01)  # every observation seen far off
+    stats.save(run / "CartPole-v1" / "vecnormalize.pkl")
+    common = ["collect", "--policy", str(run / "CartPole-v1.zip"), "--n", "40"]
+    main([*common, "--out", str(tmp_path / "zoo.npz")])
+    assert f"normalised with {run / 'CartPole-v1' / 'vecnormalize.pkl'}" in capsys.readouterr().out
+    main([*common, "--vecnormalize", "none", "--out", str(tmp_path / "raw.npz")])
+    assert "normalised" not in capsys.readouterr().out
+    zoo, raw = buffer_arrays(load_npz(tmp_path / "zoo.npz")), buffer_arrays(load_npz(tmp_path / "raw.npz"))
+    assert np.abs(zoo["obs"]).max() < 3 and not np.array_equal(zoo["action"], raw["action"])  # the env's own data
+    for extra, message in [
+        (["--vecnormalize", str(tmp_path / "no.pkl")], "--vecnormalize: no file"),
+        (["--policy", "random", "--vecnormalize", str(run / "CartPole-v1" / "vecnormalize.pkl")], "sees none"),
+    ]:
+        with pytest.raises(SystemExit) as exit_info:
+            main([*common, *extra, "--out", str(tmp_path / "x.npz")])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
 def test_collect_with_any_sb3_algorithm_and_into_minari(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
     PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=32, seed=0).save(tmp_path / "ppo.zip")
@@ -119,7 +146,7 @@ def test_the_cli_defaults_are_the_apis(tmp_path):
     main(["collect", "--n", "40", "--out", str(tmp_path / "d.npz")])
     main(["train", "--data", str(tmp_path / "d.npz"), "--steps", "2", "--policy", "MlpPolicy", "--out", str(tmp_path / "m")])
     cli = BCQQ.load(tmp_path / "m.zip")
-    api = BCQQ("MlpPolicy", None, replay_buffer=cli.replay_buffer or __import__("sb3_bcqq").load_npz(tmp_path / "d.npz"))
+    api = BCQQ("MlpPolicy", None, replay_buffer=cli.replay_buffer or load_npz(tmp_path / "d.npz"))
     for key in ("learning_rate", "batch_size", "gamma", "threshold", "tau", "target_update_interval", "loss", "generator_l2"):
         assert getattr(cli, key) == getattr(api, key), key
 
@@ -272,7 +299,7 @@ def test_no_command_replaces_an_earlier_file_without_overwrite(tmp_path, capsys)
     main(["collect", "--n", "20", "--out", str(data), "--overwrite"])
     main(["train", "--data", str(data), "--steps", "3", "--policy", "MlpPolicy", "--out", str(model), "--overwrite"])
     assert BCQQ.load(model).num_timesteps == 3
-    assert __import__("sb3_bcqq").load_npz(data).size() == 20
+    assert load_npz(data).size() == 20
     assert f"saved the model to {model}" in capsys.readouterr().out
 
 

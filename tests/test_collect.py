@@ -1,5 +1,7 @@
 """Collecting datasets: exactly N seeded transitions, the CartPole expert, SB3 models as behaviour policies, evaluation."""
 
+import pickle
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -63,6 +65,36 @@ def test_sb3_model_as_behaviour_policy(cartpole_buffer):
     model = BCQQ("MlpPolicy", None, replay_buffer=cartpole_buffer, policy_kwargs=dict(net_arch=[8]))
     data = buffer_arrays(collect_transitions("CartPole-v1", 20, policy=model, seed=0))
     assert np.array_equal(data["action"], model.predict(data["obs"])[0])
+
+
+def test_a_policy_trained_on_normalised_observations_sees_them_and_the_data_keeps_the_envs(tmp_path):
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    stats = VecNormalize(DummyVecEnv([lambda: gym.make("CartPole-v1")]))
+    stats.obs_rms.mean, stats.obs_rms.var = np.array([0.1, 0.2, -0.1, 0.3]), np.array([4.0, 9.0, 0.25, 1.0])
+    stats.save(tmp_path / "vecnormalize.pkl")
+    seen = []
+
+    def policy(obs):
+        seen.append(np.array(obs))
+        return int(obs[2] > 0.2)
+
+    data = buffer_arrays(collect_transitions("CartPole-v1", 30, policy, seed=0, vec_normalize=tmp_path / "vecnormalize.pkl"))
+    expected = (data["obs"] - np.array([0.1, 0.2, -0.1, 0.3])) / np.sqrt(np.array([4.0, 9.0, 0.25, 1.0]) + 1e-8)
+    np.testing.assert_allclose(np.array(seen), expected, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(data["action"], (expected[:, 2] > 0.2).astype(int))
+    raw = buffer_arrays(collect_transitions("CartPole-v1", 30, policy, seed=0, vec_normalize=stats))  # the object
+    np.testing.assert_array_equal(raw["obs"], data["obs"])
+    acrobot = VecNormalize(DummyVecEnv([lambda: gym.make("Acrobot-v1")]))
+    with pytest.raises(ValueError, match=r"statistics are of observations of shape \(6,\), the env's are Box"):
+        collect_transitions("CartPole-v1", 5, policy, vec_normalize=acrobot)
+    with pytest.raises(ValueError, match="a random policy sees nothing: leave it out"):
+        collect_transitions("CartPole-v1", 5, vec_normalize=stats)
+    with pytest.raises(ValueError, match="no file"):
+        collect_transitions("CartPole-v1", 5, policy, vec_normalize=tmp_path / "missing.pkl")
+    (tmp_path / "other.pkl").write_bytes(pickle.dumps({"obs_rms": 1}))
+    with pytest.raises(ValueError, match="holds a dict, not an SB3 VecNormalize"):
+        collect_transitions("CartPole-v1", 5, policy, vec_normalize=tmp_path / "other.pkl")
 
 
 def test_collect_rejects_bad_input():

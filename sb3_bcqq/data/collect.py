@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import os
+import pathlib
+import pickle
+from collections.abc import Callable
 from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_bcqq.common.actions import action_function, check_action
 from sb3_bcqq.common.seeds import is_count, is_number, is_seed
@@ -22,6 +27,7 @@ def collect_transitions(
     epsilon: float = 0.0,
     seed: int | None = None,
     device: str = "cpu",
+    vec_normalize: VecNormalize | str | os.PathLike | None = None,
 ) -> ReplayBuffer:
     """Run a behaviour policy and store exactly ``n`` transitions in an SB3 ``ReplayBuffer``.
 
@@ -34,6 +40,9 @@ def collect_transitions(
     :param epsilon: probability of replacing the policy's action by a uniformly random one
     :param seed: fixes the dataset (environment resets, random actions, epsilon draws)
     :param device: device of the returned buffer
+    :param vec_normalize: the observation statistics a policy was trained with (an SB3 ``VecNormalize`` or the file
+        ``VecNormalize.save`` wrote, rl-zoo's ``<log folder>/<env id>/vecnormalize.pkl``): the policy sees the
+        normalised observations, the data keeps the env's own
     """
     if not is_count(n):
         raise ValueError(f"n must be an integer >= 1 (transitions), got {n!r}")
@@ -52,6 +61,9 @@ def collect_transitions(
             act = action_function(policy)
         else:
             raise ValueError(f"policy must be 'random', a callable obs -> action or an SB3 model, got {policy!r}")
+        normalize = observation_normalizer(vec_normalize, environment.observation_space)
+        if normalize is not None and act is None:
+            raise ValueError("vec_normalize normalises what a policy sees; a random policy sees nothing: leave it out")
         rng = np.random.default_rng(seed)
         observation_space = environment.observation_space
         action_space = cast(spaces.Discrete, environment.action_space)
@@ -70,7 +82,7 @@ def collect_transitions(
             if act is None or rng.random() < epsilon:
                 action = int(rng.integers(n_actions))
             else:
-                action = check_action(act(obs), action_space)
+                action = check_action(act(obs if normalize is None else normalize(obs)), action_space)
             next_obs, reward, terminated, truncated, _ = environment.step(action)
             data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i] = obs, next_obs, action, reward
             data["terminated"][i], data["truncated"][i] = terminated, truncated and not terminated
@@ -82,3 +94,37 @@ def collect_transitions(
     finally:
         if own_env:
             environment.close()
+
+
+def observation_normalizer(
+    vec_normalize: VecNormalize | str | os.PathLike | None, observation_space: spaces.Space
+) -> Callable[[np.ndarray], np.ndarray] | None:
+    """``VecNormalize.normalize_obs`` of the given statistics (an object or the file ``VecNormalize.save`` wrote),
+    checked against the env's observation space; ``None`` for none (or statistics that leave observations as they
+    are)."""
+    if vec_normalize is None:
+        return None
+    if not isinstance(vec_normalize, VecNormalize):
+        if not isinstance(vec_normalize, (str, os.PathLike)):
+            raise TypeError(f"vec_normalize must be an SB3 VecNormalize or its file, got {type(vec_normalize).__name__}")
+        path = pathlib.Path(vec_normalize)
+        if not path.is_file():
+            raise ValueError(f"vec_normalize: no file {path}")
+        with open(path, "rb") as fh:
+            try:
+                loaded = pickle.load(fh)
+            except Exception as error:
+                raise ValueError(f"{path} is not a pickled VecNormalize (VecNormalize.save's file): {error}") from error
+        if not isinstance(loaded, VecNormalize):
+            raise ValueError(f"{path} holds a {type(loaded).__name__}, not an SB3 VecNormalize (VecNormalize.save's file)")
+        vec_normalize = loaded
+    if not vec_normalize.norm_obs:
+        return None
+    rms = vec_normalize.obs_rms
+    shape = rms.mean.shape if hasattr(rms, "mean") else f"of the keys {sorted(rms)}"  # a dict space's, per key
+    if not isinstance(observation_space, spaces.Box) or shape != observation_space.shape:
+        raise ValueError(
+            f"The VecNormalize statistics are of observations of shape {shape}, the env's are {observation_space}; "
+            "use the statistics saved with the policy, in its env"
+        )
+    return cast(Callable[[np.ndarray], np.ndarray], vec_normalize.normalize_obs)  # a Box's statistics: arrays
