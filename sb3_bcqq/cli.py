@@ -177,7 +177,8 @@ def model_file(out: str, overwrite: bool) -> pathlib.Path:
 def load_data(source: str, n_actions: int | None = None):
     """A dataset: ``.npz`` (our format), ``.pkl`` (an SB3 ``ReplayBuffer``), ``.h5`` (a d3rlpy dump), ``minari:ID`` or
     a Minari dataset folder."""
-    from sb3_bcqq.data import from_d3rlpy, from_minari, load_npz
+    from sb3_bcqq.data import from_minari
+    from sb3_bcqq.data.adapters import DATA_FILES, load_file
 
     if source.startswith("minari:"):
         dataset_id = source.removeprefix("minari:")
@@ -191,19 +192,9 @@ def load_data(source: str, n_actions: int | None = None):
         raise CliError(f"no dataset at {p}; make one with `{PROG} collect --out {p}`")
     if p.is_dir():
         return from_minari(p)
-    if p.suffix == ".npz":
-        return load_npz(p, n_actions=n_actions)
-    if p.suffix in (".h5", ".hdf5"):
-        return from_d3rlpy(p, n_actions=n_actions)
-    if p.suffix == ".pkl":
-        from stable_baselines3.common.buffers import ReplayBuffer
-        from stable_baselines3.common.save_util import load_from_pkl
-
-        buffer = load_from_pkl(p)
-        if not isinstance(buffer, ReplayBuffer):
-            raise CliError(f"{p} holds a {type(buffer).__name__}, not an SB3 ReplayBuffer")
-        return buffer
-    raise CliError(f"{p}: unknown dataset format {p.suffix!r}; use .npz, .pkl, .h5 (d3rlpy) or minari:ID")
+    if p.suffix not in DATA_FILES:
+        raise CliError(f"{p}: unknown dataset format {p.suffix!r}; use .npz, .pkl, .h5 (d3rlpy) or minari:ID")
+    return load_file(p, n_actions=n_actions)
 
 
 def _behaviour(name: str, algo: str | None, env_id: str):

@@ -351,6 +351,38 @@ def test_a_stored_dataset_is_checked_against_the_env_when_the_spec_loads(tmp_pat
     assert len(first) == len(second) == 20 and not np.array_equal(first, second)
 
 
+@pytest.mark.filterwarnings("ignore:1 episode.s. end without termination")  # the d3rlpy dump's last, as d3rlpy reads it
+def test_an_sb3_replay_buffer_and_a_d3rlpy_dump_are_file_datasets_sampled_by_episodes(tmp_path):
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from sb3_bcqq.data.buffers import buffer_arrays, episode_bounds
+    from sb3_bcqq.experiments.datasets import build_dataset, read_file
+
+    # a DQN's buffer of two envs side by side (it acts at random before learning starts)
+    dqn = DQN("MlpPolicy", make_vec_env("CartPole-v1", n_envs=2, seed=0), buffer_size=2000, learning_starts=5000, seed=0)
+    dqn.learn(400)
+    dqn.save_replay_buffer(tmp_path / "dqn_buffer.pkl")
+    h5 = pathlib.Path(__file__).parent / "data" / "d3rlpy_cartpole.h5"
+    for path, size in ((tmp_path / "dqn_buffer.pkl", 60), (h5, 20)):
+        datasets = dict(kind="file", path=str(path), size=[size], seeds=[0, 1], sample="episodes")
+        spec = load_spec(write_spec(tmp_path / "spec.yml", datasets=datasets))
+        whole = buffer_arrays(read_file(path, spec.env))
+        episodes = {whole["obs"][start].tobytes(): whole["obs"][start:end] for start, end in episode_bounds(whole)}
+        assert 2 < len(episodes) < 30  # of the DQN's 800 rows each had been an episode of its own
+        drawn = []
+        for trial in spec.trials()[:2]:  # dataset seeds 0 and 1
+            data = buffer_arrays(build_dataset(trial.dataset, spec.env))
+            assert len(data["action"]) == size
+            for start, end in episode_bounds(data)[:-1]:  # whole episodes of the file, each one env's steps in order
+                np.testing.assert_array_equal(data["obs"][start:end], episodes[data["obs"][start].tobytes()])
+            drawn.append(data["obs"])
+        assert not np.array_equal(*drawn)
+    with pytest.raises(SpecError, match=r"'datasets.path' cannot be read: .*unknown dataset format '.csv'"):
+        (tmp_path / "d.csv").write_text("obs,action\n")
+        load_spec(write_spec(tmp_path / "spec.yml", datasets=dict(kind="file", path=str(tmp_path / "d.csv"))))
+
+
 def test_activation_and_optimizer_classes_are_named_in_a_spec(tmp_path):
     import torch as th
 

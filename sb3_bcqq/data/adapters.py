@@ -262,6 +262,46 @@ def load_npz(
 _DISCRETE_KINDS = ("Discrete", "MultiDiscrete", "MultiBinary")
 
 
+DATA_FILES = (".npz", ".pkl", ".h5", ".hdf5")
+
+
+def load_file(
+    path: str | pathlib.Path,
+    n_actions: int | None = None,
+    observation_space: spaces.Space | None = None,
+    device: str = "cpu",
+) -> ReplayBuffer:
+    """A dataset file by its suffix: ``.npz`` (ours: :func:`load_npz`), ``.pkl`` (an SB3 ``ReplayBuffer``, as
+    ``model.save_replay_buffer`` writes it) or ``.h5`` / ``.hdf5`` (a d3rlpy dump: :func:`from_d3rlpy`).
+
+    :param path: the file
+    :param n_actions: number of actions, for files that do not record it (a d3rlpy dump; a ``.npz`` without
+        ``n_actions``); refused where it disagrees with the file's own
+    :param observation_space: a d3rlpy dump's observation space (default: an unbounded ``Box``)
+    :param device: device of the buffer
+    """
+    p = pathlib.Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"No dataset file {p}")
+    if p.suffix == ".npz":
+        return load_npz(p, n_actions=n_actions, device=device)
+    if p.suffix in (".h5", ".hdf5"):
+        return from_d3rlpy(p, n_actions=n_actions, observation_space=observation_space, device=device)
+    if p.suffix == ".pkl":
+        from stable_baselines3.common.save_util import load_from_pkl
+
+        buffer = load_from_pkl(p)
+        if not isinstance(buffer, ReplayBuffer):
+            raise ValueError(f"{p} holds a {type(buffer).__name__}, not an SB3 ReplayBuffer")
+        known = int(getattr(buffer.action_space, "n", -1))
+        if n_actions is not None and int(n_actions) != known:
+            raise ValueError(f"{p} holds data of the action space {buffer.action_space}, got n_actions={n_actions}")
+        return buffer
+    raise ValueError(
+        f"{p}: unknown dataset format {p.suffix!r}; use {', '.join(DATA_FILES)} (ours, an SB3 ReplayBuffer, d3rlpy)"
+    )
+
+
 def _space_sizes(space: spaces.Space) -> np.ndarray:
     """``obs_nvec`` of a ``.npz`` file: ``n`` of a ``Discrete``, ``nvec`` of a ``MultiDiscrete``, ``n`` of a
     ``MultiBinary`` (an int, or its shape)."""

@@ -11,7 +11,7 @@ import numpy as np
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.spaces import env_spaces
-from sb3_bcqq.data.adapters import from_arrays, from_minari, load_npz, save_npz
+from sb3_bcqq.data.adapters import from_arrays, from_minari, load_file, load_npz, save_npz
 from sb3_bcqq.data.buffers import buffer_arrays, check_matching_spaces, record_env_id
 from sb3_bcqq.data.collect import collect_transitions
 from sb3_bcqq.data.experts import CartPoleExpert
@@ -42,6 +42,15 @@ def _first(buffer: ReplayBuffer, size: int | None) -> ReplayBuffer:
     return from_arrays(**part, action_space=buffer.action_space, observation_space=buffer.observation_space)
 
 
+def read_file(path: str | pathlib.Path, env_id: str) -> ReplayBuffer:
+    """A ``file`` dataset (:func:`~sb3_bcqq.data.adapters.load_file`); a d3rlpy dump, which records neither, gets the
+    env's spaces."""
+    observation_space, action_space = env_spaces(env_id)
+    if pathlib.Path(path).suffix in (".h5", ".hdf5"):
+        return load_file(path, n_actions=int(cast(Any, action_space).n), observation_space=observation_space)
+    return load_file(path)
+
+
 def build_dataset(dataset: dict, env_id: str) -> ReplayBuffer:
     """The transitions of a dataset entry: ``random`` and ``noisy_expert`` are collected in ``env_id`` with the
     dataset seed (the first ``size`` transitions of the behaviour policy: partial episodes as they come), ``minari``
@@ -53,7 +62,7 @@ def build_dataset(dataset: dict, env_id: str) -> ReplayBuffer:
     if kind == "noisy_expert":
         return collect_transitions(env_id, int(size), policy=CartPoleExpert(), epsilon=float(dataset["epsilon"]), seed=seed)
     if kind in ("minari", "file"):
-        buffer = from_minari(dataset["id"]) if kind == "minari" else load_npz(dataset["path"])
+        buffer = from_minari(dataset["id"]) if kind == "minari" else read_file(dataset["path"], env_id)
         check_matching_spaces(buffer, *env_spaces(env_id), owner=f"env {env_id}")
         if dataset.get("sample"):
             return sample_subset(buffer, int(size), seed, unit=dataset["sample"])

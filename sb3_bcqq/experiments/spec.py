@@ -17,14 +17,15 @@ required):
 
 * ``name`` *: the experiment's name (without ``/``: it names a folder, as the agents' names do); ``env`` *: the
   gymnasium id the agents are evaluated in;
-* ``datasets`` *: ``kind`` (``random``, ``noisy_expert``, ``minari``, ``file``), ``size`` (one or a list of
-  transition counts; for ``minari`` and ``file`` the first ``size`` transitions, default all), ``seeds`` (dataset
-  seeds: the collection seed of ``random`` and ``noisy_expert``; a list, or a mapping size -> list for a different
-  number of datasets per size), ``epsilon`` (``noisy_expert`` only), ``id`` (``minari`` only: a Minari id or
-  dataset folder), ``path`` (``file`` only: a ``.npz`` file, relative to the spec), ``sample`` (``minari`` and
-  ``file``: ``episodes`` or ``transitions``, each dataset seed drawing ``size`` of them from the stored dataset; needed
-  for more than one dataset seed, which would otherwise all read the same first transitions); a ``minari`` or
-  ``file`` dataset must be of the env's spaces; every list (sizes, seeds, a search's values) names each value once;
+* ``datasets`` *: ``kind`` (``random``, ``noisy_expert``, ``minari``, ``file``), ``size`` (one or a list of transition
+  counts; for ``minari`` and ``file`` the first ``size`` transitions, default all), ``seeds`` (dataset seeds: the
+  collection seed of ``random`` and ``noisy_expert``; a list, or a mapping size -> list for a different number of
+  datasets per size), ``epsilon`` (``noisy_expert`` only), ``id`` (``minari`` only: a Minari id or dataset folder),
+  ``path`` (``file`` only: a ``.npz``, an SB3 ``ReplayBuffer``'s ``.pkl`` or a d3rlpy ``.h5`` file, relative to the
+  spec), ``sample`` (``minari`` and ``file``: ``episodes`` or ``transitions``, each dataset seed drawing ``size`` of
+  them from the stored dataset; needed for more than one dataset seed, which would otherwise all read the same first
+  transitions); a ``minari`` or ``file`` dataset must be of the env's spaces; every list (sizes, seeds, a search's
+  values) names each value once;
 * ``agents`` *: name -> the keyword arguments of :class:`~sb3_bcqq.bcqq.bcqq.BCQQ` (``policy`` *, ``learning_rate``,
   ``policy_kwargs``, ...), plus optionally ``dataset_seeds`` (a subset of the datasets' seeds for this agent) and
   ``steps`` (its own budget); every configuration is checked on load (``BCQQ.check_arguments``,
@@ -284,13 +285,14 @@ def _check_stored_dataset(source: str, env_id: str, datasets: dict) -> None:
     than a size asked for, before any trial starts. A Minari dataset is opened, not read (its spaces and size are
     metadata)."""
     from sb3_bcqq.common.spaces import env_spaces, spaces_match
-    from sb3_bcqq.data.adapters import load_npz, open_minari
+    from sb3_bcqq.data.adapters import open_minari
     from sb3_bcqq.data.buffers import buffer_arrays, episode_bounds, n_transitions
+    from sb3_bcqq.experiments.datasets import read_file
 
     key = "datasets.id" if datasets["kind"] == "minari" else "datasets.path"
     try:
         if datasets["kind"] == "file":
-            buffer = load_npz(datasets["path"])
+            buffer = read_file(datasets["path"], env_id)
             spaces, rows = (buffer.observation_space, buffer.action_space), n_transitions(buffer)
             episodes = len(episode_bounds(buffer_arrays(buffer)))
         else:
@@ -385,7 +387,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         raise _fail(source, "datasets.id", "must name a Minari dataset (an id or a dataset folder)")
     if kind == "file":
         if not isinstance(datasets.get("path"), str):
-            raise _fail(source, "datasets.path", "must be the path of a .npz dataset")
+            raise _fail(source, "datasets.path", "must be the path of a dataset file (.npz, .pkl or .h5)")
         path = pathlib.Path(datasets["path"])
         if not path.is_absolute() and base is not None:
             path = base / path
