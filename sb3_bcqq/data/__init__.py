@@ -1,7 +1,16 @@
 """Datasets: SB3 replay buffers from arrays, ``.npz`` files, Minari and d3rlpy datasets; collection with behaviour
 policies; the CartPole expert; subsets drawn by a seed; validation and the packed tensors training samples from."""
 
-from sb3_bcqq.data.adapters import from_arrays, from_d3rlpy, from_minari, load_npz, npz_env_id, save_npz, to_minari
+from sb3_bcqq.data.adapters import (
+    from_arrays,
+    from_d3rlpy,
+    from_minari,
+    load_file,
+    load_npz,
+    npz_env_id,
+    save_npz,
+    to_minari,
+)
 from sb3_bcqq.data.buffers import (
     PackedTransitions,
     RowSampler,
@@ -28,6 +37,7 @@ __all__ = [
     "from_arrays",
     "from_d3rlpy",
     "from_minari",
+    "load_file",
     "load_npz",
     "n_transitions",
     "noisy_expert_transitions",
