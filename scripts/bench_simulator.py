@@ -21,14 +21,17 @@ arithmetic).
 
 from __future__ import annotations
 
+import argparse
 import platform
 import statistics
 import time
 
+import numpy as np
 import torch as th
 from _common import script_parser
 
 from sb3_bcqq.quantum import VQC
+from sb3_bcqq.quantum.budget import MAX_AMPLITUDES
 
 
 def timeit(fn, repeats: int, trials: int = 5, warmup: int | None = None) -> float:
@@ -142,7 +145,7 @@ def profile_call(step) -> str:
     return f"{calls:.0f} aten ops per call, {products / max(total, 1):.0%} of their time in matrix products"
 
 
-def main() -> None:
+def _arguments() -> argparse.Namespace:
     parser = script_parser(__doc__)
     parser.add_argument("--qubits", type=int, nargs="+", default=[4, 6, 8, 10, 12], help="circuit sizes")
     parser.add_argument("--batches", type=int, nargs="+", default=[32, 1024], help="inputs per call")
@@ -152,6 +155,17 @@ def main() -> None:
     parser.add_argument("--max-default-qubits", type=int, default=16, help="leave default.qubit out above this size")
     parser.add_argument("--profile", action="store_true", help="the torch ops of one call of ours per size")
     args = parser.parse_args()
+    limit = MAX_AMPLITUDES.bit_length() - 1
+    if not all(1 <= n <= limit for n in args.qubits):
+        parser.error(f"--qubits must lie in 1..{limit} (the simulator's budget), got {args.qubits}")
+    for name in ("batches", "repeats", "max_default_qubits"):
+        if min(np.atleast_1d(getattr(args, name))) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    return args
+
+
+def main() -> None:
+    args = _arguments()
     th.set_num_threads(1)
     print(f"{platform.processor() or platform.machine()}, torch {th.__version__}, 1 thread; forward + backward in ms")
     header = (
@@ -163,14 +177,11 @@ def main() -> None:
     mlp = th.nn.Sequential(th.nn.Linear(4, 256), th.nn.ReLU(), th.nn.Linear(256, 256), th.nn.ReLU(), th.nn.Linear(256, 2))
     for n in args.qubits:
         th.manual_seed(0)
-        vqc = VQC(n_qubits=n, n_layers=5, n_outputs=2, observables=[(0, 1), (2, 3)] if n >= 4 else None)
+        readout = [(0, 1), (2, 3)] if n >= 4 else None  # CartPole's Z0Z1, Z2Z3 where there are four qubits
+        vqc = VQC(n_qubits=n, n_layers=5, n_outputs=2, observables=readout)
         path = vqc.kernel.path_name
         other_path = "statevector" if path == "fused" else ("fused" if n <= 8 else None)
-        other = (
-            None
-            if other_path is None
-            else VQC(n_qubits=n, n_layers=5, n_outputs=2, path=other_path, observables=[(0, 1), (2, 3)])
-        )
+        other = None if other_path is None else VQC(n_qubits=n, n_layers=5, n_outputs=2, path=other_path, observables=readout)
         if other is not None:
             other.load_state_dict(vqc.state_dict())
         scale = max(1, 4 ** max(0, n - 6) // 4)

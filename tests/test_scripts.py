@@ -192,6 +192,14 @@ def test_engine_benchmark_runs_both_sides(tmp_path):
     assert all(len(list((tmp_path / side / "trials").iterdir())) == 1 for side in ("pool", "ray"))
 
 
+def test_simulator_benchmark_refuses_sizes_it_cannot_run():
+    assert "--qubits must lie in 1..20 (the simulator's budget), got [4, 25]" in run(
+        "bench_simulator.py", "--qubits", 4, 25, ok=False
+    )
+    assert "--batches must be >= 1, got [32, 0]" in run("bench_simulator.py", "--batches", 32, 0, ok=False)
+    assert "--repeats must be >= 1, got 0" in run("bench_simulator.py", "--repeats", 0, ok=False)
+
+
 def test_script_help_shows_the_whole_docstring_and_the_defaults():
     sys.path.insert(0, str(SCRIPTS))
     try:
