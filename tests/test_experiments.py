@@ -240,6 +240,19 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(agents=dict(a=dict(policy="MlpPolicy", policy_kwargs=[4]))), "'agents.a.policy_kwargs' must be a mapping"),
         (dict(evaluation=dict(seed=-1)), r"'evaluation.seed' must be an integer >= 0 \(a reset seed\), got -1"),
         (dict(early_stopping=dict(rule="paper", threshold="high")), "'early_stopping.threshold' must be a number"),
+        (  # it was taken and ignored: the paper's rule checks the evaluations
+            dict(early_stopping=dict(rule="paper", every=100)),
+            "'early_stopping.every' applies to the rule 'authors' only .* every evaluation.every steps",
+        ),
+        (  # a run on Acrobot (returns -500..0) stopped at 500, never
+            dict(
+                env="Acrobot-v1",
+                datasets=dict(kind="random", size=[20]),
+                early_stopping=dict(rule="paper"),
+                agents=dict(a=dict(policy="MlpPolicy")),
+            ),
+            "'early_stopping.threshold' is needed for env Acrobot-v1: the default, 500, is CartPole-v1's largest return",
+        ),
         (dict(summary=dict(bootstrap=0)), "'summary.bootstrap' must be a positive integer, got 0"),
         (dict(agents=dict(a=dict(policy="MlpPolicy", threshold=1.5))), r"'agents.a' threshold must lie in \[0, 1\], got 1.5"),
         (dict(search=dict(grid=dict(tau=[0.5, 0.0]))), r"'agents.mlp \(search point tau=0.0\)' tau must lie in \(0, 1\]"),

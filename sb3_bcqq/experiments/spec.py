@@ -36,7 +36,7 @@ required):
   ``i`` is reset with ``seed + i``);
 * ``early_stopping``: ``rule`` ``paper`` (stop when every episode of an evaluation reaches ``threshold``) or
   ``authors`` (one episode every ``every`` steps from fresh seeds, stop at the first that reaches ``threshold``),
-  ``threshold`` (500), ``every`` (``authors``: 50);
+  ``threshold`` (default 500, CartPole-v1's largest return: needed for other envs), ``every`` (``authors`` only: 50);
 * ``search``: a grid over agent keyword arguments, ``agents`` (names, default all) and ``grid`` (dotted key ->
   list of values, e.g. ``policy_kwargs.output_lr_scale: [1, 10]``); every point is a configuration of its own;
 * ``summary``: ``threshold`` (return counted as solved; default the env's registered ``reward_threshold``, 475 for
@@ -460,9 +460,22 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     if early is not None:
         if not isinstance(early, dict) or early.get("rule") not in EARLY_STOPPING_RULES:
             raise _fail(source, "early_stopping.rule", f"must be one of {EARLY_STOPPING_RULES}")
-        early = dict(dict(threshold=500.0, every=50), **early)
         if set(early) - {"rule", "threshold", "every"}:
             raise _fail(source, "early_stopping", "takes the keys rule, threshold, every")
+        if "every" in early and early["rule"] != "authors":
+            raise _fail(
+                source,
+                "early_stopping.every",
+                "applies to the rule 'authors' only (its own one-episode checks); the rule 'paper' stops at the "
+                "evaluations, every evaluation.every steps",
+            )
+        if "threshold" not in early and raw["env"] != "CartPole-v1":
+            raise _fail(
+                source,
+                "early_stopping.threshold",
+                f"is needed for env {raw['env']}: the default, 500, is CartPole-v1's largest return",
+            )
+        early = dict(dict(threshold=500.0, every=50), **early)
         _positive_int(source, "early_stopping.every", early["every"])
         _number(source, "early_stopping.threshold", early["threshold"])
     search = raw.get("search")
