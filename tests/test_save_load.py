@@ -76,6 +76,9 @@ RESUME_CASES = {
     "parameter-shift": ("VQCPolicy", dict(vqc_kwargs=dict(n_layers=2, gradient_method="parameter-shift"))),
     "spsa": ("VQCPolicy", dict(vqc_kwargs=dict(n_layers=2, gradient_method="spsa")), dict(amsgrad=True)),
     "spsa-fixed": ("VQCPolicy", dict(vqc_kwargs=dict(n_layers=2, gradient_method="spsa")), {}, True),
+    # shot noise is drawn from torch's random stream: the zip keeps its state, as the uninterrupted run goes on with it
+    "spsa-shots": ("VQCPolicy", dict(vqc_kwargs=dict(n_layers=2, gradient_method="spsa", shots=64))),
+    "parameter-shift-shots": ("VQCPolicy", dict(vqc_kwargs=dict(n_layers=1, gradient_method="parameter-shift", shots=32))),
 }
 
 

@@ -38,6 +38,7 @@ from sb3_bcqq.data.buffers import (
     env_id_of,
     validate_buffer,
 )
+from sb3_bcqq.quantum.vqc import VQC
 
 SelfBCQQ = TypeVar("SelfBCQQ", bound="BCQQ")
 
@@ -227,6 +228,7 @@ class BCQQ(OffPolicyAlgorithm):
         self.flush_denormal = bool(flush_denormal)
         self._spsa_generator: th.Generator | None = None
         self._spsa_generator_state: np.ndarray | None = None  # written by save, read back by _setup_model
+        self._torch_rng_state: np.ndarray | None = None  # written by save where VQCs sample shots, restored by load
         self._frozen_directions: dict = {}
         self._last_step: StepResult | None = None  # the last step's values, for the logs
         self._fused_step: FusedAdamStep | None = None
@@ -579,14 +581,17 @@ class BCQQ(OffPolicyAlgorithm):
         exclude: Any = None,
         include: Any = None,
     ) -> None:
-        """Save the model (SB3's ``.zip``), with the SPSA generator's state so that a loaded model continues the same
-        random stream. The dataset is not saved (``save_replay_buffer`` does that)."""
+        """Save the model (SB3's ``.zip``), with the SPSA generator's state and, where VQCs sample shots, the state of
+        torch's random stream they draw from (:meth:`load` restores it), so that a loaded model continues the same
+        random streams. The dataset is not saved (``save_replay_buffer`` does that)."""
         self._sync_sampling()
         unsaved = self.policy.unsaved_estimates()
         if unsaved:
             warnings.warn(unsaved[0].upper() + unsaved[1:], stacklevel=2)
         if self._spsa_generator is not None:
             self._spsa_generator_state = self._spsa_generator.get_state().numpy()
+        shots = any(isinstance(m, VQC) and m.shots is not None for m in self.policy.modules())
+        self._torch_rng_state = th.random.get_rng_state().numpy() if shots else None  # the stream shots are drawn from
         super().save(path, exclude=exclude, include=include)
 
     @staticmethod
@@ -645,6 +650,8 @@ class BCQQ(OffPolicyAlgorithm):
             force_reset=force_reset,
             **kwargs,
         )
+        if model._torch_rng_state is not None:  # where the saved run's shots left torch's stream (SB3 reseeds it)
+            th.random.set_rng_state(th.as_tensor(model._torch_rng_state, dtype=th.uint8))
         if replay_buffer is not None:
             check_matching_spaces(replay_buffer, model.observation_space, model.action_space)
             model.replay_buffer = replay_buffer
