@@ -744,7 +744,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log-interval", type=int, default=1000, help="dump the logs every this many steps")
     p.add_argument("--save-freq", type=int, default=0, help="save a checkpoint every this many steps")
     p.add_argument("--device", default="auto", help="torch device (default auto: CUDA where there is one)")
-    p.add_argument("--seed", type=int, default=None, help="fixes the networks, the mini-batches and SPSA's directions")
+    p.add_argument("--seed", type=int, default=None, help="fixes the networks, the mini-batches, SPSA's directions and shots")
     p.add_argument(
         "-v", "--verbose", type=int, default=0, nargs="?", const=1, help="0 quiet (default), 1 SB3's logs (-v), 2 debug"
     )
