@@ -313,6 +313,10 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         run_experiment(write_spec(tmp_path / "spec.yml"), tmp_path / "mine")
     assert (tmp_path / "mine" / "summary.md").read_text() == "a file of the user's"
     assert [p.name for p in (tmp_path / "mine").iterdir()] == ["summary.md"]
+    cpus = len(os.sched_getaffinity(0))  # --workers 1000 started 1000 trial processes on this machine's few CPUs
+    with pytest.raises(ExperimentError, match=f"workers={cpus + 1} is more than the {cpus} CPUs of this machine"):
+        run_experiment(write_spec(tmp_path / "spec.yml"), tmp_path / "many", workers=cpus + 1)
+    assert not (tmp_path / "many").exists()
     # a dataset cache filled in advance is the run's own (the engine benchmark fills one for both of its sides)
     from sb3_bcqq.experiments.runner import prepare_folder
 

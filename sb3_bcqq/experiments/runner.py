@@ -205,7 +205,7 @@ def run_experiment(
 
     :param spec_path: a spec file or the name of a shipped spec
     :param out: the experiment's folder
-    :param workers: trials at a time on a local Ray (default: the CPU count); one torch thread each
+    :param workers: trials at a time on a local Ray, at most the CPU count (its default); one torch thread each
     :param address: join this Ray cluster instead of starting a local Ray (``"auto"``, ``"HOST:PORT"``)
     :param resume: continue the run that ``out`` holds (finished trials are kept, interrupted ones continue from
         their checkpoints), with its spec or one that adds trials to it (:func:`prepare_folder`)
@@ -224,6 +224,13 @@ def run_experiment(
                 f"{spec.source} has no agent {', '.join(unknown) or '(none given)'}; its agents: {', '.join(spec.agents)}"
             )
     started = not ray.is_initialized()
+    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    if started and address is None and workers is not None and workers > cpus:
+        raise ExperimentError(
+            f"workers={workers} is more than the {cpus} CPUs of this machine: each trial is a busy process of its own "
+            f"(with torch and its data), so more at a time only slow each other down and fill the memory; give at most "
+            f"{cpus}, or join a cluster (address=, --address)"
+        )
     # a cluster is joined first: a wrong address ends here, before anything is written
     with _joined(ray, address) if started and address is not None else contextlib.nullcontext():
         added = prepare_folder(spec, out, resume)
@@ -247,7 +254,7 @@ def run_experiment(
                 with _environment(**_env_module_path(spec.env)):  # Ray's workers inherit it from its daemons
                     ray.init(
                         address="local",
-                        num_cpus=workers or os.cpu_count() or 1,
+                        num_cpus=workers or cpus,
                         include_dashboard=False,
                         log_to_driver=False,
                     )
