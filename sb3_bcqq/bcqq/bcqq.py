@@ -38,7 +38,6 @@ from sb3_bcqq.data.buffers import (
     env_id_of,
     validate_buffer,
 )
-from sb3_bcqq.quantum.vqc import VQC
 
 SelfBCQQ = TypeVar("SelfBCQQ", bound="BCQQ")
 
@@ -590,8 +589,7 @@ class BCQQ(OffPolicyAlgorithm):
             warnings.warn(unsaved[0].upper() + unsaved[1:], stacklevel=2)
         if self._spsa_generator is not None:
             self._spsa_generator_state = self._spsa_generator.get_state().numpy()
-        shots = any(isinstance(m, VQC) and m.shots is not None for m in self.policy.modules())
-        self._torch_rng_state = th.random.get_rng_state().numpy() if shots else None  # the stream shots are drawn from
+        self._torch_rng_state = th.random.get_rng_state().numpy() if self.policy.samples_shots else None
         super().save(path, exclude=exclude, include=include)
 
     @staticmethod

@@ -348,6 +348,11 @@ class BCQQPolicy(BasePolicy):
                     )
         return None
 
+    @property
+    def samples_shots(self) -> bool:
+        """Some VQC estimates from shots (drawn from torch's random stream)."""
+        return any(isinstance(net, VQCNetwork) and net.vqc.shots is not None for net in self.modules())
+
     def angles(self, obs: np.ndarray | th.Tensor, network: str = "q_net") -> np.ndarray:
         """The rotation angles ``(B, n_features)`` (radians) that a VQC network uploads for a batch of observations
         (``(B, n_qubits)`` after a linear input map).
