@@ -18,6 +18,7 @@ import torch as th
 from gymnasium import error as gym_error
 
 from sb3_bcqq.common.classes import ACTIVATIONS, OPTIMIZERS, class_named, with_classes
+from sb3_bcqq.common.schedules import with_schedules
 
 PROG = "sb3-bcqq"
 
@@ -282,7 +283,10 @@ def training_settings(args: argparse.Namespace, env_id: str | None) -> tuple[str
         if key in settings:
             raise CliError(f"{key} is a command-line option of train (--{key.replace('_', '-')}), not a hyperparameter")
     _check_bcqq_keys(settings)
-    return policy, settings
+    try:
+        return policy, with_schedules(settings)  # rl-zoo's lin_X
+    except ValueError as err:
+        raise CliError(str(err)) from err
 
 
 # settings of online algorithms' data collection and of rl-zoo's env set-up, which an offline algorithm does not have
@@ -730,7 +734,9 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="KEY:VALUE",
         help="BCQQ and policy options, e.g. batch_size:64 gamma:0.95 policy_kwargs.net_arch:[64,64]",
     )
-    p.add_argument("--conf-file", default=None, help="a YAML file of the same options (rl-zoo's layout works too)")
+    p.add_argument(
+        "--conf-file", default=None, help="a YAML file of the same options (rl-zoo's layout works too, and its lin_X rates)"
+    )
     p.add_argument("--env", default=None, help="the env id to record with the model (default: the data's)")
     p.add_argument("--n-actions", type=int, default=None, help="number of actions, for data that does not record it")
     p.add_argument("--eval-env", default=None, help="evaluate during training in this env (default: the data's env)")

@@ -199,6 +199,18 @@ def test_train_options_eval_stop_checkpoints_tensorboard_and_conf_file(tmp_path,
     assert "trained 20 gradient steps" in capsys.readouterr().out
 
 
+def test_rl_zoo_linear_schedules_are_read_as_sb3_schedules(tmp_path):
+    main(["collect", "--n", "50", "--out", str(tmp_path / "d.npz")])
+    (tmp_path / "zoo.yml").write_text("CartPole-v1:\n  learning_rate: lin_7.3e-4\n  policy: MlpPolicy\n")  # rl-zoo's form
+    train = ["train", "--data", str(tmp_path / "d.npz"), "--steps", "40", "--policy", "MlpPolicy", "--out"]
+    main([*train, str(tmp_path / "conf.zip"), "--conf-file", str(tmp_path / "zoo.yml")])
+    main([*train, str(tmp_path / "options.zip"), "--hyperparams", "learning_rate:lin_7.3e-4"])
+    for name in ("conf.zip", "options.zip"):
+        model = BCQQ.load(tmp_path / name)
+        assert model.learning_rate(1.0) == 7.3e-4 and model.learning_rate(0.5) == pytest.approx(3.65e-4)
+        assert model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(7.3e-4 / 40)  # the last of 40 steps
+
+
 def test_any_evaluation_option_turns_evaluations_on(tmp_path, capsys):
     """--eval-episodes or --eval-seed alone run evaluations (every 1000 steps); a schedule beyond --steps is said."""
     run_cli("collect", "--n", "30", "--out", tmp_path / "d.npz")
@@ -238,6 +250,7 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
     cases = [
         (["train", "--data", tmp_path / "d.npz", "--hyperparams", "threshold:1.5"], "threshold must lie in [0, 1], got 1.5"),
         (["train", "--data", tmp_path / "d.npz", "--hyperparams", "learning_rate:0"], "learning_rate must be > 0"),
+        (["train", "--data", tmp_path / "d.npz", "--hyperparams", "learning_rate:lin_x"], "written lin_X, X its initial"),
         (["train", "--data", tmp_path / "nothing.npz"], "no dataset at"),
         (["train", "--data", tmp_path / "d.npz", "--hyperparams", "nonsense"], "KEY:VALUE pairs"),
         (

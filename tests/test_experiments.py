@@ -400,20 +400,28 @@ def test_an_sb3_replay_buffer_and_a_d3rlpy_dump_are_file_datasets_sampled_by_epi
         load_spec(write_spec(tmp_path / "spec.yml", datasets=dict(kind="file", path=str(tmp_path / "d.csv"))))
 
 
-def test_activation_and_optimizer_classes_are_named_in_a_spec(tmp_path):
+def test_activation_and_optimizer_classes_and_schedules_are_named_in_a_spec(tmp_path):
     import torch as th
 
     from sb3_bcqq import BCQQ
     from sb3_bcqq.experiments.trial import run_trial
 
     named = dict(net_arch=[4], activation_fn="Tanh", optimizer_class="torch.optim.RMSprop", optimizer_kwargs=dict(alpha=0.9))
-    spec = load_spec(write_spec(tmp_path / "spec.yml", agents=dict(m=dict(policy="MlpPolicy", policy_kwargs=named)), steps=10))
+    agent = dict(policy="MlpPolicy", learning_rate="lin_1e-3", policy_kwargs=named)  # rl-zoo's linear schedule
+    spec = load_spec(write_spec(tmp_path / "spec.yml", agents=dict(m=agent), steps=10))
     assert spec.trials()[0].kwargs["policy_kwargs"]["activation_fn"] == "Tanh"  # trial.json keeps the names
+    assert spec.trials()[0].kwargs["learning_rate"] == "lin_1e-3"
+    for rate, message in (("lin_0", "'agents.m' learning_rate 'lin_0': a linear schedule is written"), ("1e-3x", "string")):
+        with pytest.raises(SpecError, match=message):
+            load_spec(write_spec(tmp_path / "bad.yml", agents=dict(m=dict(agent, learning_rate=rate)), steps=10))
     (tmp_path / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()]))
     run_trial(spec.trials()[0], tmp_path)
     model = BCQQ.load(tmp_path / "trials" / spec.trials()[0].key / "checkpoint" / "model.zip")
     assert [type(m) for m in model.q_net.modules() if not isinstance(m, (th.nn.Linear, th.nn.Sequential))][-1:] == [th.nn.Tanh]
     assert isinstance(model.policy.optimizer, th.optim.RMSprop) and model.policy.optimizer.defaults["alpha"] == 0.9
+    assert model.learning_rate(0.5) == pytest.approx(5e-4) and model.policy.optimizer.param_groups[0]["lr"] == pytest.approx(
+        1e-4
+    )
 
 
 def test_exponent_floats_in_a_spec_are_numbers(tmp_path):

@@ -30,7 +30,8 @@ required):
   ``policy_kwargs``, ...), plus optionally ``dataset_seeds`` (a subset of the datasets' seeds for this agent) and
   ``steps`` (its own budget); every configuration is checked on load (``BCQQ.check_arguments``,
   ``BCQQPolicy.check_options``, options its networks would ignore, and its policy built once on the env's spaces);
-  ``activation_fn`` and ``optimizer_class`` are given by name (``Tanh``, ``RMSprop``: :mod:`sb3_bcqq.common.classes`);
+  ``activation_fn`` and ``optimizer_class`` are given by name (``Tanh``, ``RMSprop``: :mod:`sb3_bcqq.common.classes`),
+  a ``learning_rate`` may be rl-zoo's linear schedule ``lin_X`` (:mod:`sb3_bcqq.common.schedules`);
 * ``seeds`` *: training seeds; ``steps`` *: gradient steps per trial;
 * ``evaluation``: ``every`` (steps between evaluations, default 1000), ``episodes`` (10), ``seed`` (1000: episode
   ``i`` is reset with ``seed + i``);
@@ -411,6 +412,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
 
     from sb3_bcqq.bcqq.bcqq import BCQQ  # the keyword arguments the agents may set
     from sb3_bcqq.bcqq.policies import BCQQPolicy
+    from sb3_bcqq.common.schedules import SCHEDULED, is_schedule_text, with_schedules
 
     parameters = inspect.signature(BCQQ.__init__).parameters
     bcqq_args = set(parameters) - {"self", "env", "replay_buffer", "_init_setup_model"}
@@ -418,6 +420,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     numeric = {k for k, p in parameters.items() if isinstance(p.default, (int, float)) and not isinstance(p.default, bool)}
 
     def check_number(key: str, argument: str, value: Any) -> None:
+        if argument in SCHEDULED and is_schedule_text(value):  # rl-zoo's lin_X, read by with_schedules
+            return
         if argument in numeric and isinstance(value, str):  # e.g. a quoted "0.001", which BCQQ would get as text
             raise _fail(source, key, f"must be a number, got the string {value!r}")
 
@@ -543,7 +547,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
             arguments = {k: v for k, v in trial.kwargs.items() if k not in ("policy", "policy_kwargs")}
             where = f"agents.{trial.agent}" + ("" if trial.config == "default" else f" (search point {trial.config})")
             try:
-                BCQQ.check_arguments(**arguments)
+                BCQQ.check_arguments(**with_schedules(arguments))
                 policy = cast(type[BCQQPolicy], BCQQ.policy_aliases[trial.kwargs["policy"]])
                 options = with_classes(trial.kwargs.get("policy_kwargs", {}))
                 policy.check_options(**options)

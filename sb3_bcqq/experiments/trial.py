@@ -30,6 +30,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_bcqq.bcqq.bcqq import BCQQ
 from sb3_bcqq.common.classes import with_classes
+from sb3_bcqq.common.schedules import with_schedules
 from sb3_bcqq.evaluation import evaluate_seeded
 from sb3_bcqq.experiments.datasets import load_dataset
 from sb3_bcqq.experiments.spec import Trial
@@ -174,6 +175,7 @@ class TrialRunner:
         policy = kwargs.pop("policy")
         if "policy_kwargs" in kwargs:
             kwargs["policy_kwargs"] = with_classes(kwargs["policy_kwargs"])  # names in the spec: Tanh, RMSprop
+        kwargs = with_schedules(kwargs)  # rl-zoo's lin_X
         return BCQQ(policy, None, replay_buffer=buffer, seed=self.trial.seed, device="cpu", verbose=0, **kwargs)
 
     def run(self) -> dict:
