@@ -31,7 +31,7 @@ import torch as th
 from _common import script_parser
 
 from sb3_bcqq.quantum import VQC
-from sb3_bcqq.quantum.budget import MAX_AMPLITUDES
+from sb3_bcqq.quantum.budget import max_qubits
 
 
 def timeit(fn, repeats: int, trials: int = 5, warmup: int | None = None) -> float:
@@ -155,7 +155,7 @@ def _arguments() -> argparse.Namespace:
     parser.add_argument("--max-default-qubits", type=int, default=16, help="leave default.qubit out above this size")
     parser.add_argument("--profile", action="store_true", help="the torch ops of one call of ours per size")
     args = parser.parse_args()
-    limit = MAX_AMPLITUDES.bit_length() - 1
+    limit = max_qubits()
     if not all(1 <= n <= limit for n in args.qubits):
         parser.error(f"--qubits must lie in 1..{limit} (the simulator's budget), got {args.qubits}")
     for name in ("batches", "repeats", "max_default_qubits"):

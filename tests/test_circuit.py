@@ -9,7 +9,7 @@ from gymnasium import spaces
 
 from sb3_bcqq import BCQQ, from_arrays
 from sb3_bcqq.quantum import VQC, build_circuit
-from sb3_bcqq.quantum.budget import MAX_AMPLITUDES, check_qubit_budget
+from sb3_bcqq.quantum.budget import MAX_AMPLITUDES, check_qubit_budget, max_qubits
 from sb3_bcqq.quantum.circuit import default_observables, parse_observables
 
 
@@ -87,7 +87,7 @@ def test_distinct_observables_give_distinct_outputs():
 def test_the_qubit_budget_refuses_quickly_and_says_what_to_do():
     check_qubit_budget(20)
     check_qubit_budget(10, density_matrix=True)
-    assert MAX_AMPLITUDES == 2**20
+    assert MAX_AMPLITUDES == 2**20 and (max_qubits(), max_qubits(density_matrix=True)) == (20, 10)
     with pytest.raises(ValueError, match=r"A VQC on 21 qubits needs 32 MiB for the state vector") as err:
         check_qubit_budget(21)
     for hint in ("n_qubits=8", "input_map='linear'", "FlattenObservation", "MlpPolicy", "limit of 20 qubits"):

@@ -18,6 +18,11 @@ def _bytes(amplitudes_log2: int) -> str:
     return f"{size} bytes"
 
 
+def max_qubits(density_matrix: bool = False) -> int:
+    """The most qubits within :data:`MAX_AMPLITUDES`: 20 for a state vector, 10 for a density matrix."""
+    return (MAX_AMPLITUDES.bit_length() - 1) // (2 if density_matrix else 1)
+
+
 def check_qubit_budget(n_qubits: int, density_matrix: bool = False, n_features: int | None = None) -> None:
     """Raise ``ValueError`` if one input's state vector (or density matrix) of ``n_qubits`` qubits would exceed
     :data:`MAX_AMPLITUDES` complex amplitudes. The message names the qubit count, the memory one input would need and
@@ -30,7 +35,7 @@ def check_qubit_budget(n_qubits: int, density_matrix: bool = False, n_features: 
     log2 = n_qubits * (2 if density_matrix else 1)
     if 2 ** min(log2, 64) <= MAX_AMPLITUDES:
         return
-    limit = (MAX_AMPLITUDES.bit_length() - 1) // (2 if density_matrix else 1)
+    limit = max_qubits(density_matrix)
     kind = "density matrix (noise simulation)" if density_matrix else "state vector"
     source = f" (one per observation feature: {n_features} features)" if n_features is not None else ""
     raise ValueError(
