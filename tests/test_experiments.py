@@ -240,11 +240,11 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(agents=dict(a=dict(policy="MlpPolicy", policy_kwargs=[4]))), "'agents.a.policy_kwargs' must be a mapping"),
         (dict(evaluation=dict(seed=-1)), r"'evaluation.seed' must be an integer >= 0 \(a reset seed\), got -1"),
         (dict(early_stopping=dict(rule="paper", threshold="high")), "'early_stopping.threshold' must be a number"),
-        (  # it was taken and ignored: the paper's rule checks the evaluations
+        (  # the paper's rule checks at the evaluations: an every of its own would be ignored
             dict(early_stopping=dict(rule="paper", every=100)),
             "'early_stopping.every' applies to the rule 'authors' only .* every evaluation.every steps",
         ),
-        (  # a run on Acrobot (returns -500..0) stopped at 500, never
+        (  # Acrobot's returns lie in -500..0: the default 500 would never stop a run
             dict(
                 env="Acrobot-v1",
                 datasets=dict(kind="random", size=[20]),
@@ -313,7 +313,7 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         run_experiment(write_spec(tmp_path / "spec.yml"), tmp_path / "mine")
     assert (tmp_path / "mine" / "summary.md").read_text() == "a file of the user's"
     assert [p.name for p in (tmp_path / "mine").iterdir()] == ["summary.md"]
-    cpus = len(os.sched_getaffinity(0))  # --workers 1000 started 1000 trial processes on this machine's few CPUs
+    cpus = len(os.sched_getaffinity(0))  # one busy process per trial: more than the CPUs only competes for them
     with pytest.raises(ExperimentError, match=f"workers={cpus + 1} is more than the {cpus} CPUs of this machine"):
         run_experiment(write_spec(tmp_path / "spec.yml"), tmp_path / "many", workers=cpus + 1)
     assert not (tmp_path / "many").exists()
@@ -386,7 +386,7 @@ def test_an_sb3_replay_buffer_and_a_d3rlpy_dump_are_file_datasets_sampled_by_epi
         spec = load_spec(write_spec(tmp_path / "spec.yml", datasets=datasets))
         whole = buffer_arrays(read_file(path, spec.env))
         episodes = {whole["obs"][start].tobytes(): whole["obs"][start:end] for start, end in episode_bounds(whole)}
-        assert 2 < len(episodes) < 30  # of the DQN's 800 rows each had been an episode of its own
+        assert 2 < len(episodes) < 30  # whole episodes of 400 rows of two envs, not one-row pieces
         drawn = []
         for trial in spec.trials()[:2]:  # dataset seeds 0 and 1
             data = buffer_arrays(build_dataset(trial.dataset, spec.env))
