@@ -73,7 +73,7 @@ def _vec_env_buffers(n_envs: int = 3, size: int = 25, steps: int = 47):
     return kept, compact, log
 
 
-def test_a_buffer_filled_from_a_vec_env_reads_env_by_env_oldest_first():
+def test_a_buffer_filled_from_a_vec_env_reads_env_by_env_oldest_first(minari_store):
     kept, compact, log = _vec_env_buffers()
     assert kept.full and kept.pos == 22  # 47 steps in 25 rows: wrapped
     expected = [row for rows in log for row in rows[-25:]]  # each env's last 25 transitions, in order
@@ -101,6 +101,10 @@ def test_a_buffer_filled_from_a_vec_env_reads_env_by_env_oldest_first():
     np.testing.assert_array_equal(out["next_obs"][np.array(starts) - 1], out["obs"][starts])
     model = BCQQ("MlpPolicy", None, replay_buffer=compact, policy_kwargs=dict(net_arch=[8]))
     model.learn(3)
+    exported = to_minari(kept, "cartpole/vec-v0", env="CartPole-v1")  # its episodes, as they were played
+    assert exported.total_episodes == len(episode_bounds(data)) and exported.total_steps == 75
+    with pytest.warns(UserWarning, match="memory-optimised SB3 buffer keeps no episode's last observation"):
+        to_minari(compact, "cartpole/compact-v0", env="CartPole-v1")
     from stable_baselines3.common.buffers import DictReplayBuffer
 
     nested = DictReplayBuffer(4, spaces.Dict(a=spaces.Box(-1, 1, (2,))), spaces.Discrete(2))

@@ -445,6 +445,13 @@ def to_minari(
     """
     minari = require("minari", _MINARI_EXTRA)
     check_new_minari_id(dataset_id)
+    if buffer.optimize_memory_usage:
+        warnings.warn(
+            "A memory-optimised SB3 buffer keeps no episode's last observation (SB3 stores the next episode's first "
+            "there) and no time limits: in the Minari dataset a finished episode ends on the next one's first "
+            "observation, terminated; collect with optimize_memory_usage=False to keep both",
+            stacklevel=2,
+        )
     if env is not None:  # the dataset records this env: its data must be of its spaces
         made = env if isinstance(env, gym.Env) else None
         observation_space, action_space = (made.observation_space, made.action_space) if made else env_spaces(env)
