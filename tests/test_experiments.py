@@ -49,16 +49,20 @@ def rows_of(out):
         return list(csv.DictReader(fh))
 
 
+def session_processes(sid):
+    """The processes left in a session (a driver's Ray head and workers share it), but this one."""
+    listing = subprocess.run(["ps", "-eo", "pid=,sid="], capture_output=True, text=True).stdout.split("\n")
+    pairs = [line.split() for line in listing if len(line.split()) == 2]
+    return [int(pid) for pid, s in pairs if int(s) == sid and int(pid) != os.getpid()]
+
+
 def kill_session(sid):
     """Kill every process of a session (a killed driver's Ray head and workers, which share it)."""
-    listing = subprocess.run(["ps", "-eo", "pid=,sid="], capture_output=True, text=True).stdout.split("\n")
-    for line in listing:
-        parts = line.split()
-        if len(parts) == 2 and int(parts[1]) == sid and int(parts[0]) != os.getpid():
-            try:
-                os.kill(int(parts[0]), signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+    for pid in session_processes(sid):
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
 
 
 def test_a_grid_gives_exactly_the_expected_rows_and_a_summary(tmp_path):
@@ -140,6 +144,33 @@ def test_a_run_killed_mid_trial_and_resumed_gives_the_uninterrupted_table(tmp_pa
     assert not resumed.failed
     assert rows_of(out) == rows_of(tmp_path / "straight")  # no row lost, none twice, the same values
     assert (out / "summary.md").read_text() == (tmp_path / "straight" / "summary.md").read_text()
+    # SIGTERM (a batch system's time limit) stops the run as Ctrl-C does: Tune ends its trials, the summary says what
+    # is left, Ray's processes end with the run, and --resume goes on from the checkpoints
+    out = tmp_path / "stopped"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "sb3_bcqq", "experiment", "run", str(spec), "--out", str(out), "--workers", "1", "-v", "0"],
+        start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+    )
+    first = out / "trials" / "vqc__default__n25__d0__s0" / "checkpoint" / "state.json"
+    try:
+        deadline = time.time() + 300
+        while not first.exists() and time.time() < deadline:
+            time.sleep(0.05)
+        process.send_signal(signal.SIGTERM)
+        text = process.communicate(timeout=120)[0]
+        deadline = time.time() + 10
+        while session_processes(process.pid) and time.time() < deadline:
+            time.sleep(0.1)
+        left = session_processes(process.pid)
+    finally:
+        kill_session(process.pid)
+    assert process.returncode == 1 and "1 stopped before their end (--resume continues them)" in text, text
+    assert not left
+    run_experiment(spec, out, workers=1, verbose=0, resume=True)
+    assert rows_of(out) == rows_of(tmp_path / "straight")
 
 
 FAULTY_ENV = """

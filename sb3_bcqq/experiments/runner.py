@@ -20,6 +20,8 @@ import json
 import logging
 import os
 import pathlib
+import signal
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -66,6 +68,22 @@ def _environment(**values: str) -> Iterator[None]:
                 os.environ.pop(key, None)
             else:
                 os.environ[key] = value
+
+
+@contextmanager
+def _terminate_as_interrupt() -> Iterator[None]:
+    """SIGTERM (a batch system's time limit, ``kill PID``) taken as Ctrl-C while the block runs in the main thread:
+    Tune stops its trials (each keeps its last checkpoint) and the run ends with its summary and report, which
+    ``--resume`` continues; Ray's own handler would end the process at once. The handler before is put back after."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.getsignal(signal.SIGTERM)
+    signal.signal(signal.SIGTERM, lambda signum, frame: signal.raise_signal(signal.SIGINT))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, signal.SIG_DFL if previous is None else previous)
 
 
 def _env_module_path(env_id: str) -> dict[str, str]:
@@ -277,7 +295,7 @@ def run_experiment(
                         verbose=verbose,
                     ),
                 )
-                with _without_tune_loggers():
+                with _without_tune_loggers(), _terminate_as_interrupt():
                     tuner.fit()
             finally:
                 if local:  # before the report: Ray's daemons stop now, not after it
