@@ -540,29 +540,65 @@ def cmd_train(args: argparse.Namespace) -> None:
 
 def cmd_evaluate(args: argparse.Namespace) -> None:
     from sb3_bcqq.bcqq.bcqq import BCQQ
+    from sb3_bcqq.common.models import algorithm_of
     from sb3_bcqq.evaluation import evaluate_seeded
 
     path = pathlib.Path(args.model)
     if not path.exists() and not path.with_suffix(".zip").exists():
         raise CliError(f"no model at {path}")
-    model = BCQQ.load(path, device="cpu")
-    recorded = getattr(model, "env_id", None)
-    env_id = args.env or recorded
-    if env_id is None:
-        raise CliError(f"{path} records no environment (it was trained without one): pass --env ID")
-    if args.env and recorded and args.env != recorded:
-        raise CliError(
-            f"{path} was trained on data of {recorded}, not {args.env}; evaluate it on {recorded} (leave out --env)"
-        )
     if args.episodes < 1:
         raise CliError(f"--episodes must be >= 1, got {args.episodes}")
     if args.seed < 0:
         raise CliError(f"--seed must be >= 0 (episode i is reset with seed + i), got {args.seed}")
-    returns = evaluate_seeded(model, env_id, args.episodes, args.seed)
+    try:
+        found = algorithm_of(path if path.exists() else path.with_suffix(".zip"))
+    except ValueError:  # the zip does not tell: --algo says it
+        if args.algo is None:
+            raise
+        found = args.algo.lower()
+    if found == "bcqq":
+        if args.vecnormalize not in (None, "none"):
+            raise CliError("--vecnormalize is for SB3 models; a BCQQ model learnt on its data's own observations")
+        model = BCQQ.load(path, device="cpu")
+        recorded = getattr(model, "env_id", None)
+        env_id = args.env or recorded
+        if env_id is None:
+            raise CliError(f"{path} records no environment (it was trained without one): pass --env ID")
+        if args.env and recorded and args.env != recorded:
+            raise CliError(
+                f"{path} was trained on data of {recorded}, not {args.env}; evaluate it on {recorded} (leave out --env)"
+            )
+        actor = model
+    else:  # an online algorithm's model, e.g. the behaviour policy of a dataset, on the same seeded episodes
+        if args.env is None:
+            raise CliError(f"{path} is not a BCQQ model and records no environment: pass --env ID")
+        env_id = args.env
+        actor = _behaviour(str(path), args.algo, env_id)
+        vec_normalize = _vec_normalize_file(args.vecnormalize, str(path), env_id)
+        if vec_normalize is not None:
+            print(f"the model sees observations normalised with {vec_normalize}")
+            actor = _normalised(actor, vec_normalize, env_id)
+    returns = evaluate_seeded(actor, env_id, args.episodes, args.seed)
     print(
         f"{env_id}, {args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1}): mean "
         f"{returns.mean():.1f} +- {returns.std():.1f}, min {returns.min():.0f}, max {returns.max():.0f}"
     )
+
+
+def _normalised(model: Any, vec_normalize: pathlib.Path, env_id: str) -> Any:
+    """``obs -> action`` of an SB3 model that sees its observations normalised with the given statistics; the model's
+    spaces are checked against the env's first."""
+    from sb3_bcqq.common.spaces import env_spaces, spaces_match
+    from sb3_bcqq.data.collect import observation_normalizer
+
+    observation_space, action_space = env_spaces(env_id)
+    if not spaces_match(model.observation_space, model.action_space, observation_space, action_space):
+        raise CliError(
+            f"the model acts on {model.observation_space}, {model.action_space}; {env_id} has {observation_space}, "
+            f"{action_space}: evaluate it in the env it was trained on"
+        )
+    normalize = observation_normalizer(vec_normalize, observation_space)
+    return lambda obs: model.predict(obs if normalize is None else normalize(obs), deterministic=True)[0]
 
 
 # ------------------------------------------------------------------------------------------------ demo
@@ -770,10 +806,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("evaluate", help="evaluate a saved model on seeded episodes")
-    p.add_argument("--model", required=True, help="a saved BCQQ model (.zip)")
-    p.add_argument("--env", default=None, help="default: the env the model's data came from")
+    p.add_argument(
+        "--model",
+        required=True,
+        help="a saved BCQQ model (.zip), or an SB3 / sb3-contrib one (e.g. the data's behaviour policy)",
+    )
+    p.add_argument("--algo", default=None, help="the algorithm of an SB3 --model (default: read from the zip)")
+    p.add_argument("--env", default=None, help="default: the env a BCQQ model's data came from (needed for other models)")
     p.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
     p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i")
+    p.add_argument(
+        "--vecnormalize",
+        default=None,
+        help="observation statistics an SB3 --model was trained with; default: rl-zoo's MODEL_FOLDER/ENV_ID/vecnormalize.pkl "
+        "where it exists; 'none': none",
+    )
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser(

@@ -108,6 +108,20 @@ def test_collect_normalises_what_an_rl_zoo_model_sees_with_its_saved_statistics(
     assert "normalised" not in capsys.readouterr().out
     zoo, raw = buffer_arrays(load_npz(tmp_path / "zoo.npz")), buffer_arrays(load_npz(tmp_path / "raw.npz"))
     assert np.abs(zoo["obs"]).max() < 3 and not np.array_equal(zoo["action"], raw["action"])  # the env's own data
+    # the behaviour policy evaluated on the episodes a BCQQ model is evaluated on, seeing what it saw in training
+    main(["evaluate", "--model", str(run / "CartPole-v1.zip"), "--env", "CartPole-v1", "--episodes", "3"])
+    printed = capsys.readouterr().out
+    ppo = PPO.load(run / "CartPole-v1.zip")
+    expected = evaluate_seeded(
+        lambda obs: ppo.predict(stats.normalize_obs(obs), deterministic=True)[0], "CartPole-v1", 3, 1000
+    )
+    assert "normalised with" in printed and f"mean {expected.mean():.1f} +- {expected.std():.1f}" in printed
+    assert f"mean {evaluate_seeded(ppo, 'CartPole-v1', 3, 1000).mean():.1f} " not in printed  # raw: another policy
+    with pytest.raises(SystemExit) as exit_info:
+        main(["evaluate", "--model", str(run / "CartPole-v1.zip"), "--episodes", "3"])
+    assert (
+        exit_info.value.code == 2 and "is not a BCQQ model and records no environment: pass --env" in capsys.readouterr().err
+    )
     for extra, message in [
         (["--vecnormalize", str(tmp_path / "no.pkl")], "--vecnormalize: no file"),
         (["--policy", "random", "--vecnormalize", str(run / "CartPole-v1" / "vecnormalize.pkl")], "sees none"),
