@@ -119,13 +119,16 @@ def test_a_run_killed_mid_trial_and_resumed_gives_the_uninterrupted_table(tmp_pa
         datasets=dict(kind="noisy_expert", size=[25], epsilon=0.1, seeds=[0]),
     )
     run_experiment(spec, tmp_path / "straight", workers=1, verbose=0)
+
+    def start(out, stdout=subprocess.DEVNULL):
+        """The run on the command line, in a session of its own (its Ray head and workers join it)."""
+        command = [sys.executable, "-m", "sb3_bcqq", "experiment", "run", str(spec), "--out", str(out), "--workers", "1"]
+        return subprocess.Popen(
+            [*command, "-v", "0"], start_new_session=True, stdout=stdout, stderr=subprocess.DEVNULL, text=True
+        )
+
     out = tmp_path / "killed"
-    process = subprocess.Popen(
-        [sys.executable, "-m", "sb3_bcqq", "experiment", "run", str(spec), "--out", str(out), "--workers", "1", "-v", "0"],
-        start_new_session=True,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-    )
+    process = start(out)
     first = out / "trials" / "vqc__default__n25__d0__s0" / "checkpoint" / "state.json"
     try:
         deadline = time.time() + 300
@@ -147,13 +150,7 @@ def test_a_run_killed_mid_trial_and_resumed_gives_the_uninterrupted_table(tmp_pa
     # SIGTERM (a batch system's time limit) stops the run as Ctrl-C does: Tune ends its trials, the summary says what
     # is left, Ray's processes end with the run, and --resume goes on from the checkpoints
     out = tmp_path / "stopped"
-    process = subprocess.Popen(
-        [sys.executable, "-m", "sb3_bcqq", "experiment", "run", str(spec), "--out", str(out), "--workers", "1", "-v", "0"],
-        start_new_session=True,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.DEVNULL,
-        text=True,
-    )
+    process = start(out, stdout=subprocess.PIPE)
     first = out / "trials" / "vqc__default__n25__d0__s0" / "checkpoint" / "state.json"
     try:
         deadline = time.time() + 300
