@@ -589,7 +589,7 @@ def _normalised(model: Any, vec_normalize: pathlib.Path, env_id: str) -> Any:
     """``obs -> action`` of an SB3 model that sees its observations normalised with the given statistics; the model's
     spaces are checked against the env's first."""
     from sb3_bcqq.common.spaces import env_spaces, spaces_match
-    from sb3_bcqq.data.collect import observation_normalizer
+    from sb3_bcqq.data.collect import normalised_actor
 
     observation_space, action_space = env_spaces(env_id)
     if not spaces_match(model.observation_space, model.action_space, observation_space, action_space):
@@ -597,8 +597,7 @@ def _normalised(model: Any, vec_normalize: pathlib.Path, env_id: str) -> Any:
             f"the model acts on {model.observation_space}, {model.action_space}; {env_id} has {observation_space}, "
             f"{action_space}: evaluate it in the env it was trained on"
         )
-    normalize = observation_normalizer(vec_normalize, observation_space)
-    return lambda obs: model.predict(obs if normalize is None else normalize(obs), deterministic=True)[0]
+    return normalised_actor(model, vec_normalize, observation_space)
 
 
 # ------------------------------------------------------------------------------------------------ demo

@@ -55,15 +55,15 @@ def collect_transitions(
     environment: gym.Env = gym.make(env) if isinstance(env, str) else env
     try:
         check_spaces(environment.observation_space, environment.action_space)
+        act: Callable[[np.ndarray], int] | None
         if policy is None or (isinstance(policy, str) and policy == "random"):
+            if vec_normalize is not None:
+                raise ValueError("vec_normalize normalises what a policy sees; a random policy sees nothing: leave it out")
             act = None
         elif callable(policy) or hasattr(policy, "predict"):
-            act = action_function(policy)
+            act = normalised_actor(policy, vec_normalize, environment.observation_space)
         else:
             raise ValueError(f"policy must be 'random', a callable obs -> action or an SB3 model, got {policy!r}")
-        normalize = observation_normalizer(vec_normalize, environment.observation_space)
-        if normalize is not None and act is None:
-            raise ValueError("vec_normalize normalises what a policy sees; a random policy sees nothing: leave it out")
         rng = np.random.default_rng(seed)
         observation_space = environment.observation_space
         action_space = cast(spaces.Discrete, environment.action_space)
@@ -82,7 +82,7 @@ def collect_transitions(
             if act is None or rng.random() < epsilon:
                 action = int(rng.integers(n_actions))
             else:
-                action = check_action(act(obs if normalize is None else normalize(obs)), action_space)
+                action = check_action(act(obs), action_space)
             next_obs, reward, terminated, truncated, _ = environment.step(action)
             data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i] = obs, next_obs, action, reward
             data["terminated"][i], data["truncated"][i] = terminated, truncated and not terminated
@@ -94,6 +94,16 @@ def collect_transitions(
     finally:
         if own_env:
             environment.close()
+
+
+def normalised_actor(
+    actor: Any, vec_normalize: VecNormalize | str | os.PathLike | None, observation_space: spaces.Space
+) -> Callable[[np.ndarray], int]:
+    """``obs -> action`` of ``actor`` (what :func:`~sb3_bcqq.common.actions.action_function` takes) that sees each
+    observation normalised with the given statistics (:func:`observation_normalizer`; ``None``: as it is)."""
+    act = action_function(actor)
+    normalize = observation_normalizer(vec_normalize, observation_space)
+    return act if normalize is None else (lambda obs: act(normalize(obs)))
 
 
 def observation_normalizer(
