@@ -126,6 +126,28 @@ def parse_hyperparams(items: list[str]) -> dict:
     return _named_classes(settings)
 
 
+def parse_env_kwargs(items: list[str] | None) -> dict | None:
+    """``KEY:VALUE`` pairs (rl-zoo's ``--env-kwargs``) -> the env's keyword arguments, each value a Python literal or
+    else the text itself; ``None`` where the option is not given."""
+    if items is None:
+        return None
+    kwargs: dict = {}
+    for item in items:
+        key, sep, value = item.partition(":")
+        if not sep or not key.strip().isidentifier():
+            raise CliError(f"--env-kwargs takes KEY:VALUE pairs such as sutton_barto_reward:True, got {item!r}")
+        try:
+            kwargs[key.strip()] = _read_expression(value)
+        except (ValueError, SyntaxError, TypeError):
+            kwargs[key.strip()] = value.strip()
+    return kwargs
+
+
+def _with_kwargs(env_id: str, env_kwargs: dict) -> str:
+    """``env_id`` with its keyword arguments, for messages."""
+    return env_id + (f" {env_kwargs}" if env_kwargs else "")
+
+
 def load_conf_file(path: str, env_id: str | None) -> dict:
     """A YAML file of settings: a mapping of BCQQ arguments, or rl-zoo's layout (env id -> settings)."""
     from sb3_bcqq.common.imports import require
@@ -231,8 +253,7 @@ def _vec_normalize_file(given: str | None, policy: str, env_id: str) -> pathlib.
 
 
 def cmd_collect(args: argparse.Namespace) -> None:
-    import gymnasium as gym
-
+    from sb3_bcqq.common.envs import make_env
     from sb3_bcqq.common.spaces import observations_match
     from sb3_bcqq.data import collect_transitions, save_npz, to_minari
     from sb3_bcqq.data.adapters import check_new_minari_id, npz_path
@@ -244,7 +265,8 @@ def cmd_collect(args: argparse.Namespace) -> None:
         check_new_minari_id(out.removeprefix("minari:"))
     else:
         output_file(pathlib.Path(out) if out.endswith(".pkl") else npz_path(out), args.overwrite)
-    env = gym.make(args.env)
+    env_kwargs = parse_env_kwargs(args.env_kwargs) or {}
+    env = make_env(args.env, env_kwargs)
     policy = _behaviour(args.policy, args.algo, args.env)
     if hasattr(policy, "observation_space") and not observations_match(policy.observation_space, env.observation_space):
         raise CliError(
@@ -256,7 +278,7 @@ def cmd_collect(args: argparse.Namespace) -> None:
         print(f"the policy sees observations normalised with {vec_normalize} (the data keeps the env's own)")
     buffer = collect_transitions(env, args.n, policy, args.epsilon, args.seed, vec_normalize=vec_normalize)
     if out.startswith("minari:"):
-        dataset = to_minari(buffer, out.removeprefix("minari:"), env=args.env, algorithm_name=args.policy)
+        dataset = to_minari(buffer, out.removeprefix("minari:"), env=env, algorithm_name=args.policy)
         written = f"the local Minari dataset {dataset.spec.dataset_id!r}"
     elif out.endswith(".pkl"):
         from stable_baselines3.common.save_util import save_to_pkl
@@ -265,7 +287,11 @@ def cmd_collect(args: argparse.Namespace) -> None:
         written = out
     else:
         written = str(save_npz(buffer, out, env_id=args.env))
-    print(f"saved {args.n} transitions of {args.env} ({args.policy}, epsilon={args.epsilon}, seed={args.seed}) to {written}")
+    env.close()
+    print(
+        f"saved {args.n} transitions of {_with_kwargs(args.env, env_kwargs)} ({args.policy}, epsilon={args.epsilon}, "
+        f"seed={args.seed}) to {written}"
+    )
 
 
 def training_settings(args: argparse.Namespace, env_id: str | None) -> tuple[str, dict]:
@@ -378,6 +404,7 @@ def _train_callbacks(
     args: argparse.Namespace,
     buffer: Any,
     eval_id: str | None,
+    eval_kwargs: dict,
     eval_dir: pathlib.Path,
     checkpoint_dir: pathlib.Path,
     resumed_at: int,
@@ -390,10 +417,11 @@ def _train_callbacks(
 
     callbacks: list[BaseCallback] = []
     if eval_id is not None:
-        import gymnasium as gym
+        from sb3_bcqq.common.envs import make_env
 
-        eval_env = gym.make(eval_id)
-        check_matching_spaces(buffer, eval_env.observation_space, eval_env.action_space, owner=f"eval env {eval_id}")
+        eval_env = make_env(eval_id, eval_kwargs)
+        owner = f"eval env {_with_kwargs(eval_id, eval_kwargs)}"
+        check_matching_spaces(buffer, eval_env.observation_space, eval_env.action_space, owner=owner)
         stop = None if args.stop_at is None else StopTrainingOnRewardThreshold(args.stop_at, verbose=args.verbose)
         evaluation = SeededEvalCallback(
             eval_env,
@@ -438,13 +466,31 @@ def _train_outputs(args: argparse.Namespace, evaluating: bool) -> tuple[pathlib.
     return out, eval_dir, checkpoint_dir
 
 
+def _training_env(args: argparse.Namespace, buffer: Any) -> tuple[str | None, dict]:
+    """The env id and keyword arguments ``train`` records with the model: --env and --env-kwargs, by default the
+    data's (its keyword arguments where --env is its env); a given env must be one the data fits."""
+    from sb3_bcqq.common.spaces import env_spaces
+    from sb3_bcqq.data import check_matching_spaces
+    from sb3_bcqq.data.buffers import env_id_of, env_kwargs_of
+
+    data_env = env_id_of(buffer)
+    env_id = args.env or data_env
+    given = parse_env_kwargs(args.env_kwargs)
+    if given is not None and env_id is None:
+        raise CliError("--env-kwargs are the arguments of an env: pass --env ID too (the data records none)")
+    env_kwargs = given if given is not None else (env_kwargs_of(buffer) if env_id == data_env else {})
+    if args.env is not None or given is not None:  # recorded with the model for evaluate: an env the data fits
+        assert env_id is not None
+        owner = f"--env {_with_kwargs(env_id, env_kwargs)}"
+        check_matching_spaces(buffer, *env_spaces(env_id, env_kwargs), owner=owner)
+    return env_id, env_kwargs
+
+
 def cmd_train(args: argparse.Namespace) -> None:
     import json
 
     from sb3_bcqq.bcqq.bcqq import BCQQ
-    from sb3_bcqq.common.spaces import env_spaces
-    from sb3_bcqq.data import check_matching_spaces, npz_env_id
-    from sb3_bcqq.data.buffers import buffer_fingerprint, env_id_of
+    from sb3_bcqq.data.buffers import buffer_fingerprint
 
     # any evaluation option turns evaluations on (every 1000 steps unless --eval-freq says otherwise)
     evaluating = bool(args.eval_freq) or any(
@@ -459,11 +505,7 @@ def cmd_train(args: argparse.Namespace) -> None:
             raise CliError(f"--{option.replace('_', '-')} must be >= {least}, got {getattr(args, option)}")
     out, eval_dir, checkpoint_dir = _train_outputs(args, evaluating)
     buffer = load_data(args.data, args.n_actions)
-    if args.env is not None:  # recorded with the model for evaluate: it must be an env the data fits
-        check_matching_spaces(buffer, *env_spaces(args.env), owner=f"--env {args.env}")
-    env_id = args.env or env_id_of(buffer)
-    if env_id is None and str(args.data).endswith(".npz"):
-        env_id = npz_env_id(args.data)
+    env_id, env_kwargs = _training_env(args, buffer)
     policy, settings = training_settings(args, env_id)
     steps = args.steps if args.steps is not None else 10_000
     if steps < 1:
@@ -480,6 +522,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     record = dict(
         data=buffer_fingerprint(buffer),
         env=env_id,
+        **(dict(env_kwargs=env_kwargs) if env_kwargs else {}),
         policy=policy,
         settings=json.loads(json.dumps(settings, sort_keys=True, default=repr)),
         seed=args.seed,
@@ -503,13 +546,15 @@ def cmd_train(args: argparse.Namespace) -> None:
             None,
             replay_buffer=buffer,
             env_id=env_id,
+            env_kwargs=env_kwargs,
             tensorboard_log=args.tensorboard_log,
             verbose=args.verbose,
             seed=args.seed,
             device=args.device,
             **settings,
         )
-    callbacks = _train_callbacks(args, buffer, eval_id, eval_dir, checkpoint_dir, resumed_at)
+    eval_kwargs = env_kwargs if eval_id == env_id else {}  # another --eval-env is made with its own defaults
+    callbacks = _train_callbacks(args, buffer, eval_id, eval_kwargs, eval_dir, checkpoint_dir, resumed_at)
     if args.save_freq and not args.resume:
         checkpoint_dir.mkdir(parents=True, exist_ok=True)
         (checkpoint_dir / RUN_RECORD).write_text(json.dumps(record, indent=1) + "\n")
@@ -550,6 +595,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         raise CliError(f"--episodes must be >= 1, got {args.episodes}")
     if args.seed < 0:
         raise CliError(f"--seed must be >= 0 (episode i is reset with seed + i), got {args.seed}")
+    given = parse_env_kwargs(args.env_kwargs)
     try:
         found = algorithm_of(path if path.exists() else path.with_suffix(".zip"))
     except ValueError:  # the zip does not tell: --algo says it
@@ -568,30 +614,40 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             raise CliError(
                 f"{path} was trained on data of {recorded}, not {args.env}; evaluate it on {recorded} (leave out --env)"
             )
+        env_kwargs = _evaluation_kwargs(given, getattr(model, "env_kwargs", None) or {})
         actor = model
     else:  # an online algorithm's model, e.g. the behaviour policy of a dataset, on the same seeded episodes
         if args.env is None:
             raise CliError(f"{path} is not a BCQQ model and records no environment: pass --env ID")
-        env_id = args.env
+        env_id, env_kwargs = args.env, given or {}
         actor = _behaviour(str(path), args.algo, env_id)
         vec_normalize = _vec_normalize_file(args.vecnormalize, str(path), env_id)
         if vec_normalize is not None:
             print(f"the model sees observations normalised with {vec_normalize}")
-            actor = _normalised(actor, vec_normalize, env_id)
-    returns = evaluate_seeded(actor, env_id, args.episodes, args.seed)
+            actor = _normalised(actor, vec_normalize, env_id, env_kwargs)
+    returns = evaluate_seeded(actor, env_id, args.episodes, args.seed, env_kwargs=env_kwargs)
     print(
-        f"{env_id}, {args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1}): mean "
-        f"{returns.mean():.1f} +- {returns.std():.1f}, min {returns.min():.0f}, max {returns.max():.0f}"
+        f"{_with_kwargs(env_id, env_kwargs)}, {args.episodes} episodes (seeds {args.seed}..{args.seed + args.episodes - 1}): "
+        f"mean {returns.mean():.1f} +- {returns.std():.1f}, min {returns.min():.0f}, max {returns.max():.0f}"
     )
 
 
-def _normalised(model: Any, vec_normalize: pathlib.Path, env_id: str) -> Any:
+def _evaluation_kwargs(given: dict | None, recorded: dict) -> dict:
+    """The keyword arguments ``evaluate`` makes a BCQQ model's env with: those its data's env was made with, or
+    --env-kwargs (said when they differ: the model is then evaluated in an env other than its data's)."""
+    if given is None or given == recorded:
+        return recorded
+    print(f"note: the model's data came from its env with {recorded or 'the registered arguments'}; evaluating with {given}")
+    return given
+
+
+def _normalised(model: Any, vec_normalize: pathlib.Path, env_id: str, env_kwargs: dict) -> Any:
     """``obs -> action`` of an SB3 model that sees its observations normalised with the given statistics; the model's
     spaces are checked against the env's first."""
     from sb3_bcqq.common.spaces import env_spaces, spaces_match
     from sb3_bcqq.data.collect import normalised_actor
 
-    observation_space, action_space = env_spaces(env_id)
+    observation_space, action_space = env_spaces(env_id, env_kwargs)
     if not spaces_match(model.observation_space, model.action_space, observation_space, action_space):
         raise CliError(
             f"the model acts on {model.observation_space}, {model.action_space}; {env_id} has {observation_space}, "
@@ -732,6 +788,10 @@ def cmd_experiment(args: argparse.Namespace) -> None:
 
 
 # ------------------------------------------------------------------------------------------------ parser
+def _env_kwargs_option(parser: argparse.ArgumentParser, help_text: str) -> None:
+    parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE", help=help_text)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog=PROG, description="Offline discrete BCQ with variational quantum circuits (BCQQ)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1: these networks are small)")
@@ -754,6 +814,7 @@ def build_parser() -> argparse.ArgumentParser:
         "rl-zoo's MODEL_FOLDER/ENV_ID/vecnormalize.pkl where it exists; 'none': none",
     )
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out file (refused without it)")
+    _env_kwargs_option(p, "the env's keyword arguments, e.g. sutton_barto_reward:True (recorded with the data)")
     p.set_defaults(func=cmd_collect)
 
     p = sub.add_parser("train", help="train BCQQ on a dataset")
@@ -773,6 +834,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--conf-file", default=None, help="a YAML file of the same options (rl-zoo's layout works too, and its lin_X rates)"
     )
     p.add_argument("--env", default=None, help="the env id to record with the model (default: the data's)")
+    _env_kwargs_option(
+        p, "the env's keyword arguments to record with the model (default: the data's); an --eval-env of the same id gets them"
+    )
     p.add_argument("--n-actions", type=int, default=None, help="number of actions, for data that does not record it")
     p.add_argument("--eval-env", default=None, help="evaluate during training in this env (default: the data's env)")
     p.add_argument("--eval-freq", type=int, default=0, help="evaluate every this many steps (SeededEvalCallback)")
@@ -812,6 +876,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--algo", default=None, help="the algorithm of an SB3 --model (default: read from the zip)")
     p.add_argument("--env", default=None, help="default: the env a BCQQ model's data came from (needed for other models)")
+    _env_kwargs_option(p, "the env's keyword arguments (default: those a BCQQ model's data came with)")
     p.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
     p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i")
     p.add_argument(

@@ -13,6 +13,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_bcqq.common.actions import action_function, check_action
+from sb3_bcqq.common.envs import check_env_kwargs, make_env
 from sb3_bcqq.common.seeds import is_count, is_seed
 from sb3_bcqq.common.spaces import check_actions_from_zero, check_one_env, spaces_match
 
@@ -32,6 +33,15 @@ def _check_fits(model: Any, env: gym.Env | VecEnv, name: str) -> None:
         )
 
 
+def _own_env(env: str | gym.Env, env_kwargs: dict[str, Any] | None, name: str) -> dict[str, Any]:
+    """The checked ``env_kwargs`` (``{}`` for ``None``); ``ValueError`` where they come with an env instance, which
+    was made with arguments of its own."""
+    kwargs = check_env_kwargs(env_kwargs)
+    if kwargs and not isinstance(env, str):
+        raise ValueError(f"env_kwargs make an env from its id; {name} is an env already made: pass its id instead")
+    return kwargs
+
+
 def _check_seed(seed: Any) -> int:
     """The seed as gymnasium's ``reset`` takes it (a Python int, also for a numpy integer); ``ValueError`` unless it
     is a non-negative integer."""
@@ -46,6 +56,7 @@ def evaluate_seeded(
     n_episodes: int = 10,
     seed: int = 0,
     max_episode_steps: int | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> np.ndarray:
     """Returns of ``n_episodes`` episodes, episode ``i`` reset with seed ``seed + i``.
 
@@ -61,8 +72,11 @@ def evaluate_seeded(
     :param seed: seed of the first episode
     :param max_episode_steps: time limit of every episode: an id is made with it, a given env is truncated after that
         many steps as well as by its own limit (``None``: the registered limit, or the env's own)
+    :param env_kwargs: the keyword arguments an id is made with (:func:`~sb3_bcqq.common.envs.make_env`), e.g. those
+        the model's data was collected with (``model.env_kwargs``)
     """
     check_one_env(env, "env", "for a VecEnv use SB3's evaluate_policy, or pass the env id")
+    kwargs = _own_env(env, env_kwargs, "env")
     if not is_count(n_episodes):
         raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
     seed = _check_seed(seed)
@@ -72,8 +86,8 @@ def evaluate_seeded(
         raise ValueError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}")
     act = action_function(model, batched=True)
     if isinstance(env, str):
-        kwargs: dict[str, Any] = dict(max_episode_steps=int(max_episode_steps)) if max_episode_steps is not None else {}
-        envs = [gym.make(env, **kwargs) for _ in range(n_episodes)]
+        limit: dict[str, Any] = dict(max_episode_steps=int(max_episode_steps)) if max_episode_steps is not None else {}
+        envs = [make_env(env, kwargs, **limit) for _ in range(n_episodes)]
         try:
             _check_fits(model, envs[0], env)
             return _run_side_by_side(envs, act, seed)
@@ -110,6 +124,7 @@ def run_until_failure(
     seed: int = 0,
     max_return: float = 100_000.0,
     max_steps: int | None = 1_000_000,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> tuple[float, int, bool]:
     """The paper's globality test: one episode with the time limit lifted, until the episode terminates (the pole
     falls), the return reaches ``max_return`` or ``max_steps`` steps are taken. Returns ``(return, steps,
@@ -122,14 +137,16 @@ def run_until_failure(
     :param max_return: cap of the return
     :param max_steps: cap of the episode's length, for envs whose return need not grow (a reward of 0 or less per
         step); ``None``: none (an episode that never terminates then never ends)
+    :param env_kwargs: the keyword arguments an id is made with (:func:`~sb3_bcqq.common.envs.make_env`)
     """
     check_one_env(env, "env", "pass the env id, or one env without its time limit")
+    kwargs = _own_env(env, env_kwargs, "env")
     seed = _check_seed(seed)
     if max_steps is not None and not is_count(max_steps):
         raise ValueError(f"max_steps must be an integer >= 1 (or None), got {max_steps!r}")
     own = isinstance(env, str)
     # an id is made without its TimeLimit: a 500-step truncation would end the test early
-    environment: gym.Env = gym.make(env).unwrapped if isinstance(env, str) else env
+    environment: gym.Env = make_env(env, kwargs).unwrapped if isinstance(env, str) else env
     act = action_function(model)
     total, steps, terminated = 0.0, 0, False
     try:
@@ -172,14 +189,18 @@ class SeededEvalCallback(EvalCallback):
 
     :param eval_env: the evaluation env or its id (one env: it is monitored and wrapped in a ``DummyVecEnv``)
     :param seed: reset seed of every evaluation's first episode
+    :param env_kwargs: the keyword arguments an id is made with (:func:`~sb3_bcqq.common.envs.make_env`)
     :param kwargs: :class:`~stable_baselines3.common.callbacks.EvalCallback`'s other arguments (``n_eval_episodes``,
         ``eval_freq``, ``log_path``, ``best_model_save_path``, ``callback_on_new_best``, ``deterministic``, ...)
     """
 
-    def __init__(self, eval_env: str | gym.Env, seed: int = 0, **kwargs: Any) -> None:
+    def __init__(
+        self, eval_env: str | gym.Env, seed: int = 0, env_kwargs: dict[str, Any] | None = None, **kwargs: Any
+    ) -> None:
         check_one_env(eval_env, "eval_env", "for a VecEnv use SB3's EvalCallback")
         seed = _check_seed(seed)
-        env = gym.make(eval_env) if isinstance(eval_env, str) else eval_env
+        env_kwargs = _own_env(eval_env, env_kwargs, "eval_env")
+        env = make_env(eval_env, env_kwargs) if isinstance(eval_env, str) else eval_env
         super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)
         if not is_count(self.n_eval_episodes):  # EvalCallback's default or the one given
             raise ValueError(f"n_eval_episodes must be an integer >= 1, got {self.n_eval_episodes!r}")

@@ -279,7 +279,8 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
                 early_stopping=dict(rule="paper"),
                 agents=dict(a=dict(policy="MlpPolicy")),
             ),
-            "'early_stopping.threshold' is needed for env Acrobot-v1: the default, 500, is CartPole-v1's largest return",
+            "'early_stopping.threshold' is needed for env Acrobot-v1: the default, 500, is the registered CartPole-v1's "
+            "largest return",
         ),
         (dict(summary=dict(bootstrap=0)), "'summary.bootstrap' must be a positive integer, got 0"),
         (dict(agents=dict(a=dict(policy="MlpPolicy", threshold=1.5))), r"'agents.a' threshold must lie in \[0, 1\], got 1.5"),

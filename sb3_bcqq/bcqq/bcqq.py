@@ -25,6 +25,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from sb3_bcqq.bcqq.losses import Q_LOSSES, bcq_target, generator_loss, q_loss
 from sb3_bcqq.bcqq.policies import BCQQPolicy, BCQValues, MlpPolicy, VQCPolicy
 from sb3_bcqq.bcqq.steps import GradientStep, StepResult, make_gradient_step
+from sb3_bcqq.common.envs import check_env_kwargs, made_with, make_env
 from sb3_bcqq.common.models import LEGACY_POLICY_MODULES, algorithm_of, policy_module, saved_data
 from sb3_bcqq.common.optim import FusedAdamStep
 from sb3_bcqq.common.seeds import is_count, is_number, is_seed
@@ -36,6 +37,7 @@ from sb3_bcqq.data.buffers import (
     check_matching_spaces,
     check_replay_buffer,
     env_id_of,
+    env_kwargs_of,
     validate_buffer,
 )
 
@@ -67,6 +69,14 @@ def _env_id(env: Any) -> str | None:
     else:
         spec = getattr(env, "spec", None)
     return getattr(spec, "id", None)
+
+
+def _env_kwargs(env: Any, replay_buffer: ReplayBuffer | None) -> dict[str, Any]:
+    """The keyword arguments an env (the first of a vec env) was made with, else those the buffer records."""
+    if isinstance(env, VecEnv):
+        specs = env.get_attr("spec")
+        env = specs[0] if specs else None
+    return made_with(env) if env is not None else env_kwargs_of(replay_buffer)
 
 
 def _pickled_class_name(serialized: str) -> str | None:
@@ -145,6 +155,9 @@ class BCQQ(OffPolicyAlgorithm):
         subnormal numbers, which are slow on most CPUs
     :param env_id: the gymnasium id of the environment the data comes from, recorded with the model (default: the id
         of ``env``, else the ``env_id`` that :mod:`sb3_bcqq.data` attaches to the buffers it makes)
+    :param env_kwargs: the keyword arguments of that environment (rl-zoo's ``env_kwargs``, e.g.
+        ``{"sutton_barto_reward": True}``), recorded with the model as ``model.env_kwargs`` and used where ``env`` is
+        an id (default: those ``env`` was made with, else those the buffer records; ``{}``: the registered ones)
     :param tensorboard_log: the log location for tensorboard (if None, no logging)
     :param policy_kwargs: additional arguments to be passed to the policy on creation
     :param verbose: verbosity level: 0 no output, 1 info messages, 2 debug messages
@@ -174,6 +187,7 @@ class BCQQ(OffPolicyAlgorithm):
         fast_paths: bool = True,
         flush_denormal: bool = True,
         env_id: str | None = None,
+        env_kwargs: dict[str, Any] | None = None,
         tensorboard_log: str | None = None,
         policy_kwargs: dict[str, Any] | None = None,
         verbose: int = 0,
@@ -190,13 +204,17 @@ class BCQQ(OffPolicyAlgorithm):
                 f"threshold is an argument of BCQQ: BCQQ(..., threshold={policy_kwargs['threshold']!r}), not "
                 "policy_kwargs (the policy takes it from there)"
             )
+        given_kwargs = None if env_kwargs is None else check_env_kwargs(env_kwargs)
         if isinstance(env, str):
-            env = gym.make(env)
+            env = make_env(env, given_kwargs)
+        elif given_kwargs and env is not None:
+            raise ValueError("env_kwargs make an env from its id; env is an env already made: pass its id instead")
         if env is not None:
             check_spaces(env.observation_space, env.action_space)
             if replay_buffer is not None:
                 check_matching_spaces(replay_buffer, env.observation_space, env.action_space, owner="env")
         self.env_id = env_id or _env_id(env) or env_id_of(replay_buffer)
+        self.env_kwargs = given_kwargs if given_kwargs is not None else _env_kwargs(env, replay_buffer)
         super().__init__(
             policy,
             env,  # type: ignore[arg-type]  # None: offline, the spaces come from the buffer
@@ -552,8 +570,10 @@ class BCQQ(OffPolicyAlgorithm):
 
     def set_env(self, env: GymEnv | str, force_reset: bool = True) -> None:
         """SB3's ``set_env`` (the env of evaluation callbacks; training never steps it); an env id is made first, as
-        ``BCQQ(policy, env)`` does."""
-        super().set_env(gym.make(env) if isinstance(env, str) else env, force_reset=force_reset)
+        ``BCQQ(policy, env)`` does (with the model's ``env_kwargs`` where it is the model's ``env_id``)."""
+        if isinstance(env, str):
+            env = make_env(env, self.env_kwargs if env == self.env_id else None)
+        super().set_env(env, force_reset=force_reset)
 
     # ------------------------------------------------------------------ save / load
     def _excluded_save_params(self) -> list[str]:
@@ -637,8 +657,9 @@ class BCQQ(OffPolicyAlgorithm):
             custom.update(cls._legacy_objects(path, module, custom))
         if replay_buffer is not None:
             check_replay_buffer(replay_buffer)
-        if isinstance(env, str):  # an id, as BCQQ(policy, "CartPole-v1") takes one
-            env = gym.make(env)
+        if isinstance(env, str):  # an id, as BCQQ(policy, "CartPole-v1") takes one, with the model's env_kwargs
+            saved = saved_data(path)
+            env = make_env(env, saved.get("env_kwargs") if env == saved.get("env_id") else None)
         model = super().load(
             path,
             env=env,

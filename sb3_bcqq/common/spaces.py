@@ -104,11 +104,12 @@ def check_one_env(env: Any, name: str, instead: str) -> None:
         )
 
 
-def env_spaces(env_id: str) -> tuple[spaces.Space, spaces.Space]:
-    """The observation and action spaces of a gymnasium id (the env is made for them and closed)."""
-    import gymnasium as gym
+def env_spaces(env_id: str, env_kwargs: dict[str, Any] | None = None) -> tuple[spaces.Space, spaces.Space]:
+    """The observation and action spaces of a gymnasium id made with ``env_kwargs`` (the env is made for them and
+    closed)."""
+    from sb3_bcqq.common.envs import make_env
 
-    env = gym.make(env_id)
+    env = make_env(env_id, env_kwargs)
     try:
         return env.observation_space, env.action_space
     finally:

@@ -10,11 +10,13 @@ the last action would give a model with too few): it comes from the dataset's ow
 ``action``, ``reward``, ``next_obs``, ``terminated``, ``truncated``) plus ``n_actions`` (int64 scalar) and optionally
 ``obs_low``, ``obs_high`` (the bounds of a ``Box`` observation space), ``obs_space`` (a string: ``Discrete``,
 ``MultiDiscrete`` or ``MultiBinary`` for data of such a space, absent for a ``Box``) with ``obs_nvec`` (int64: ``n``
-of a ``Discrete``, ``nvec`` of a ``MultiDiscrete``, the shape of a ``MultiBinary``) and ``env_id`` (a string).
+of a ``Discrete``, ``nvec`` of a ``MultiDiscrete``, the shape of a ``MultiBinary``), ``env_id`` (a string) and
+``env_kwargs`` (a JSON string: the keyword arguments the env was made with beyond the id's registered ones).
 """
 
 from __future__ import annotations
 
+import json
 import pathlib
 import re
 import warnings
@@ -26,6 +28,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
+from sb3_bcqq.common.envs import check_env_kwargs, made_with, make_env
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.common.seeds import is_count
 from sb3_bcqq.common.spaces import check_spaces, env_spaces, invalid_observation_rows, spaces_match, stored_shape
@@ -33,6 +36,7 @@ from sb3_bcqq.data.buffers import (
     arrays_to_buffer,
     buffer_arrays,
     env_id_of,
+    env_kwargs_of,
     episode_bounds,
     n_transitions,
     record_env_id,
@@ -184,10 +188,13 @@ def npz_path(path: str | pathlib.Path) -> pathlib.Path:
     return path if path.suffix == ".npz" else path.with_suffix(path.suffix + ".npz")
 
 
-def save_npz(buffer: ReplayBuffer, path: str | pathlib.Path, env_id: str | None = None) -> pathlib.Path:
+def save_npz(
+    buffer: ReplayBuffer, path: str | pathlib.Path, env_id: str | None = None, env_kwargs: dict | None = None
+) -> pathlib.Path:
     """Write the buffer's transitions to a ``.npz`` file (format in the module docstring); returns the path written
-    (``.npz`` is appended when missing). ``env_id`` (default: the buffer's ``env_id``, which the collectors and
-    adapters set) is recorded."""
+    (``.npz`` is appended when missing). ``env_id`` and ``env_kwargs`` (default: the buffer's, which the collectors
+    and adapters record) are recorded."""
+    kwargs = check_env_kwargs(env_kwargs if env_kwargs is not None else env_kwargs_of(buffer))
     path = npz_path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     obs_space = buffer.observation_space
@@ -202,6 +209,8 @@ def save_npz(buffer: ReplayBuffer, path: str | pathlib.Path, env_id: str | None 
     env_id = env_id if env_id is not None else env_id_of(buffer)
     if env_id is not None:
         arrays["env_id"] = np.array(env_id)
+    if kwargs:
+        arrays["env_kwargs"] = np.array(json.dumps(kwargs, sort_keys=True))
     np.savez(path, **arrays)
     return path
 
@@ -226,6 +235,7 @@ def load_npz(
             raise ValueError(f"{path} is not a BCQQ dataset: missing arrays {sorted(missing)}")
         data = {k: f[k] for k in f.files}
     env_id = str(data["env_id"]) if "env_id" in data else None
+    env_kwargs = json.loads(str(data["env_kwargs"])) if "env_kwargs" in data else {}
     if "n_actions" in data:
         stored = int(data["n_actions"])
         if n_actions is not None and int(n_actions) != stored:
@@ -256,7 +266,7 @@ def load_npz(
         observation_space=observation_space,
         device=device,
     )
-    return record_env_id(buffer, env_id)
+    return record_env_id(buffer, env_id, env_kwargs)
 
 
 _DISCRETE_KINDS = ("Discrete", "MultiDiscrete", "MultiBinary")
@@ -381,7 +391,7 @@ def from_minari(dataset: Any, device: str = "cpu", download: bool = False) -> Re
         device=device,
     )
     env_spec = getattr(dataset.spec, "env_spec", None)
-    return record_env_id(buffer, getattr(env_spec, "id", None))
+    return record_env_id(buffer, getattr(env_spec, "id", None), made_with(env_spec) if env_spec is not None else None)
 
 
 def buffer_episodes(buffer: ReplayBuffer) -> list[dict[str, np.ndarray]]:
@@ -437,8 +447,9 @@ def to_minari(
 
     :param buffer: the data
     :param dataset_id: Minari id, e.g. ``"cartpole/noisy-expert-v0"`` (namespace/name-version)
-    :param env: the gymnasium env, its id or its ``EnvSpec`` (recorded as the dataset's env spec); ``None`` records
-        only the spaces
+    :param env: the gymnasium env, its id or its ``EnvSpec`` (recorded as the dataset's env spec, with its keyword
+        arguments; an id that the buffer records is made with the ``env_kwargs`` it records); ``None`` records only
+        the spaces
     :param algorithm_name: the behaviour policy's name, recorded in the metadata
     :param author: recorded in the metadata
     :param description: recorded in the metadata
@@ -452,6 +463,26 @@ def to_minari(
             "observation, terminated; collect with optimize_memory_usage=False to keep both",
             stacklevel=2,
         )
+    own = isinstance(env, str)
+    if isinstance(env, str):  # recorded with the arguments the data's env was made with
+        env = make_env(env, env_kwargs_of(buffer) if env == env_id_of(buffer) else None)
+    try:
+        return _write_minari(minari, buffer, dataset_id, env, algorithm_name, author, description)
+    finally:
+        if own:
+            env.close()
+
+
+def _write_minari(
+    minari: Any,
+    buffer: ReplayBuffer,
+    dataset_id: str,
+    env: Any,
+    algorithm_name: str | None,
+    author: str | None,
+    description: str | None,
+) -> Any:
+    """:func:`to_minari` once its env is made."""
     if env is not None:  # the dataset records this env: its data must be of its spaces
         made = env if isinstance(env, gym.Env) else None
         observation_space, action_space = (made.observation_space, made.action_space) if made else env_spaces(env)

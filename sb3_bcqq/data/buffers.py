@@ -36,9 +36,17 @@ def env_id_of(buffer: object) -> str | None:
     return getattr(buffer, "env_id", None)
 
 
-def record_env_id(buffer: ReplayBuffer, env_id: str | None) -> ReplayBuffer:
-    """Record the id of the environment the data comes from on the buffer (kept when SB3 pickles it)."""
+def env_kwargs_of(buffer: object) -> dict:
+    """The keyword arguments of the environment that :mod:`sb3_bcqq.data` recorded on a buffer it made (``{}``: the
+    id's registered ones)."""
+    return dict(getattr(buffer, "env_kwargs", None) or {})
+
+
+def record_env_id(buffer: ReplayBuffer, env_id: str | None, env_kwargs: dict | None = None) -> ReplayBuffer:
+    """Record the id of the environment the data comes from, and the keyword arguments it was made with beyond the
+    id's registered ones, on the buffer (kept when SB3 pickles it)."""
     buffer.env_id = env_id  # type: ignore[attr-defined]
+    buffer.env_kwargs = dict(env_kwargs or {})  # type: ignore[attr-defined]
     return buffer
 
 

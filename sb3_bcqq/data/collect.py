@@ -15,6 +15,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_bcqq.common.actions import action_function, check_action
+from sb3_bcqq.common.envs import check_env_kwargs, made_with, make_env
 from sb3_bcqq.common.seeds import is_count, is_number, is_seed
 from sb3_bcqq.common.spaces import check_one_env, check_spaces, stored_shape
 from sb3_bcqq.data.buffers import arrays_to_buffer, record_env_id
@@ -28,6 +29,7 @@ def collect_transitions(
     seed: int | None = None,
     device: str = "cpu",
     vec_normalize: VecNormalize | str | os.PathLike | None = None,
+    env_kwargs: dict[str, Any] | None = None,
 ) -> ReplayBuffer:
     """Run a behaviour policy and store exactly ``n`` transitions in an SB3 ``ReplayBuffer``.
 
@@ -43,6 +45,8 @@ def collect_transitions(
     :param vec_normalize: the observation statistics a policy was trained with (an SB3 ``VecNormalize`` or the file
         ``VecNormalize.save`` wrote, rl-zoo's ``<log folder>/<env id>/vecnormalize.pkl``): the policy sees the
         normalised observations, the data keeps the env's own
+    :param env_kwargs: the keyword arguments an id is made with (:func:`~sb3_bcqq.common.envs.make_env`); the buffer
+        records them (``env_kwargs``) with the id, as it records those of a given env
     """
     if not is_count(n):
         raise ValueError(f"n must be an integer >= 1 (transitions), got {n!r}")
@@ -52,7 +56,10 @@ def collect_transitions(
     if seed is not None and not is_seed(seed):
         raise ValueError(f"seed must be a non-negative integer (or None), got {seed!r}")
     own_env = isinstance(env, str)
-    environment: gym.Env = gym.make(env) if isinstance(env, str) else env
+    kwargs = check_env_kwargs(env_kwargs)
+    if kwargs and not own_env:
+        raise ValueError("env_kwargs make an env from its id; env is an env already made: pass its id instead")
+    environment: gym.Env = make_env(env, kwargs) if isinstance(env, str) else env
     try:
         check_spaces(environment.observation_space, environment.action_space)
         act: Callable[[np.ndarray], int] | None
@@ -90,7 +97,7 @@ def collect_transitions(
             if terminated or truncated:
                 obs, _ = environment.reset()
         buffer = arrays_to_buffer(data, observation_space, action_space, device=device)
-        return record_env_id(buffer, getattr(environment.spec, "id", None))
+        return record_env_id(buffer, getattr(environment.spec, "id", None), made_with(environment))
     finally:
         if own_env:
             environment.close()

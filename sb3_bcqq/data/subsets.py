@@ -11,7 +11,14 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 from sb3_bcqq.common.seeds import is_count, is_seed
-from sb3_bcqq.data.buffers import arrays_to_buffer, buffer_arrays, env_id_of, episode_bounds, record_env_id
+from sb3_bcqq.data.buffers import (
+    arrays_to_buffer,
+    buffer_arrays,
+    env_id_of,
+    env_kwargs_of,
+    episode_bounds,
+    record_env_id,
+)
 
 SAMPLE_UNITS = ("episodes", "transitions")
 
@@ -53,4 +60,4 @@ def sample_subset(buffer: ReplayBuffer, n: int, seed: int, unit: str = "episodes
     part: dict[str, Any] = {key: values[rows] for key, values in data.items()}
     action_space = cast(spaces.Discrete, buffer.action_space)
     subset = arrays_to_buffer(part, buffer.observation_space, action_space, device=str(buffer.device))
-    return record_env_id(subset, env_id_of(buffer))
+    return record_env_id(subset, env_id_of(buffer), env_kwargs_of(buffer))

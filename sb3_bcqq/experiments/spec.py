@@ -16,7 +16,10 @@ Numbers are read as YAML 1.2 and JSON read them (``1e-3`` is a float; PyYAML alo
 required):
 
 * ``name`` *: the experiment's name (without ``/``: it names a folder, as the agents' names do); ``env`` *: the
-  gymnasium id the agents are evaluated in;
+  gymnasium id the agents are evaluated in; ``env_kwargs``: its keyword arguments (rl-zoo's ``env_kwargs``, e.g.
+  ``{sutton_barto_reward: true}``), for the datasets collected in it and every evaluation (``summary.threshold``,
+  and ``early_stopping.threshold`` where it is used, are then needed: registered thresholds are for the registered
+  env);
 * ``datasets`` *: ``kind`` (``random``, ``noisy_expert``, ``minari``, ``file``), ``size`` (one or a list of transition
   counts; for ``minari`` and ``file`` the first ``size`` transitions, default all), ``seeds`` (dataset seeds: the
   collection seed of ``random`` and ``noisy_expert``; a list, or a mapping size -> list for a different number of
@@ -73,6 +76,7 @@ _KIND_KEYS = {  # dataset keys that some kinds read
 TOP_KEYS = {
     "name",
     "env",
+    "env_kwargs",
     "datasets",
     "agents",
     "seeds",
@@ -110,9 +114,15 @@ class Trial:
     evaluation: dict
     early_stopping: dict | None
     checkpoint_every: int
+    env_kwargs: dict = field(default_factory=dict)  # the env's keyword arguments
 
     def as_dict(self) -> dict:
-        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+        """The trial's fields (``env_kwargs`` only where there are some: a trial of a spec without them is the same
+        mapping whether or not a run knows the key)."""
+        out = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        if not out["env_kwargs"]:
+            del out["env_kwargs"]
+        return out
 
     @classmethod
     def from_dict(cls, data: dict) -> Trial:
@@ -134,6 +144,7 @@ class ExperimentSpec:
     search: dict | None = None
     summary: dict = field(default_factory=dict)
     checkpoint_every: int = 1
+    env_kwargs: dict = field(default_factory=dict)
     description: str = ""
     source: str = ""
     raw: dict = field(default_factory=dict, repr=False)
@@ -185,6 +196,7 @@ class ExperimentSpec:
                                     evaluation=dict(self.evaluation),
                                     early_stopping=None if self.early_stopping is None else dict(self.early_stopping),
                                     checkpoint_every=self.checkpoint_every,
+                                    env_kwargs=dict(self.env_kwargs),
                                 )
                             )
         keys = [t.key for t in out]
@@ -281,7 +293,21 @@ def _check_registered(source: str, env_id: str) -> None:
         raise _fail(source, "env", f"is not a registered gymnasium id ({reason}); give an id from gymnasium.registry") from err
 
 
-def _check_stored_dataset(source: str, env_id: str, datasets: dict) -> None:
+def _checked_env_kwargs(source: str, env_id: str, env_kwargs: Any) -> dict:
+    """The spec's ``env_kwargs``, checked by making the env with them (an argument it does not take is named)."""
+    from sb3_bcqq.common.envs import check_env_kwargs
+    from sb3_bcqq.common.spaces import env_spaces
+
+    try:
+        kwargs = check_env_kwargs(env_kwargs)
+        if kwargs:
+            env_spaces(env_id, kwargs)
+    except ValueError as err:
+        raise _fail(source, "env_kwargs", str(err).removeprefix("env_kwargs").strip()) from err
+    return kwargs
+
+
+def _check_stored_dataset(source: str, env_id: str, env_kwargs: dict, datasets: dict) -> None:
     """Refuse a ``minari`` or ``file`` dataset that is not there, whose spaces are not the env's, or that is smaller
     than a size asked for, before any trial starts. A Minari dataset is opened, not read (its spaces and size are
     metadata)."""
@@ -293,7 +319,7 @@ def _check_stored_dataset(source: str, env_id: str, datasets: dict) -> None:
     key = "datasets.id" if datasets["kind"] == "minari" else "datasets.path"
     try:
         if datasets["kind"] == "file":
-            buffer = read_file(datasets["path"], env_id)
+            buffer = read_file(datasets["path"], env_id, env_kwargs)
             spaces, rows = (buffer.observation_space, buffer.action_space), n_transitions(buffer)
             episodes = len(episode_bounds(buffer_arrays(buffer)))
         else:
@@ -302,7 +328,7 @@ def _check_stored_dataset(source: str, env_id: str, datasets: dict) -> None:
             episodes = int(dataset.total_episodes)
     except (ValueError, FileNotFoundError, ImportError, OSError) as err:
         raise _fail(source, key, f"cannot be read: {str(err).strip().splitlines()[0]}") from err
-    env = env_spaces(env_id)
+    env = env_spaces(env_id, env_kwargs)
     if not spaces_match(*spaces, *env):
         raise _fail(
             source,
@@ -342,6 +368,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     if not isinstance(raw["env"], str):
         raise _fail(source, "env", f"must be a gymnasium id, got {raw['env']!r}")
     _check_registered(source, raw["env"])
+    env_kwargs = _checked_env_kwargs(source, raw["env"], raw.get("env_kwargs"))
     datasets = raw["datasets"]
     if not isinstance(datasets, dict):
         raise _fail(source, "datasets", "must be a mapping with a 'kind'")
@@ -404,7 +431,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
                 "first transitions; set sample: episodes or sample: transitions (each dataset seed draws its own), or "
                 "give one seed",
             )
-        _check_stored_dataset(source, raw["env"], datasets)
+        _check_stored_dataset(source, raw["env"], env_kwargs, datasets)
     agents = raw["agents"]
     if not isinstance(agents, dict) or not agents:
         raise _fail(source, "agents", "must map agent names to BCQQ settings")
@@ -473,11 +500,12 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
                 "applies to the rule 'authors' only (its own one-episode checks); the rule 'paper' stops at the "
                 "evaluations, every evaluation.every steps",
             )
-        if "threshold" not in early and raw["env"] != "CartPole-v1":
+        if "threshold" not in early and (raw["env"] != "CartPole-v1" or env_kwargs):
+            made = f"env {raw['env']}" + (f" with env_kwargs {env_kwargs}" if env_kwargs else "")
             raise _fail(
                 source,
                 "early_stopping.threshold",
-                f"is needed for env {raw['env']}: the default, 500, is CartPole-v1's largest return",
+                f"is needed for {made}: the default, 500, is the registered CartPole-v1's largest return",
             )
         early = dict(dict(threshold=500.0, every=50), **early)
         _positive_int(source, "early_stopping.every", early["every"])
@@ -510,6 +538,13 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     if not isinstance(given, dict) or set(given) - set(summary):
         raise _fail(source, "summary", f"takes the keys {sorted(summary)}")
     summary.update(given)
+    if env_kwargs and "threshold" not in given:
+        raise _fail(
+            source,
+            "summary.threshold",
+            f"is needed with env_kwargs {env_kwargs}: the env's registered reward_threshold is for the env as registered; "
+            "give the return its runs are counted solved at, e.g. summary: {threshold: 1.0}",
+        )
     if summary["threshold"] is None:
         raise _fail(
             source,
@@ -532,6 +567,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         search=search,
         summary=summary,
         checkpoint_every=every,
+        env_kwargs=env_kwargs,
         description=str(raw.get("description", "")),
         source=source,
         raw=json.loads(json.dumps(raw)),
@@ -540,7 +576,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     from sb3_bcqq.common.spaces import env_spaces
 
     checked = set()
-    observation_space, action_space = env_spaces(spec.env)
+    observation_space, action_space = env_spaces(spec.env, spec.env_kwargs)
     for trial in spec.trials():  # names unique; every configuration's BCQQ arguments and policy built once
         if (trial.agent, trial.config) not in checked:
             checked.add((trial.agent, trial.config))

@@ -121,7 +121,9 @@ class TrialRunner:
 
     def _evaluate(self, step: int) -> np.ndarray:
         ev = self.trial.evaluation
-        returns = evaluate_seeded(self.model, self.trial.env, ev["episodes"], seed=ev["seed"])
+        returns = evaluate_seeded(
+            self.model, self.trial.env, ev["episodes"], seed=ev["seed"], env_kwargs=self.trial.env_kwargs
+        )
         self.rows.append(self._row(step, returns))
         self.state["evaluations"] += 1
         if self.report is not None:
@@ -134,7 +136,9 @@ class TrialRunner:
         stop = False
         if early is not None and early["rule"] == "authors" and step % early["every"] == 0:
             index = self.state["authors_checks"]
-            episode = evaluate_seeded(self.model, self.trial.env, 1, seed=AUTHORS_SEED + index)
+            episode = evaluate_seeded(
+                self.model, self.trial.env, 1, seed=AUTHORS_SEED + index, env_kwargs=self.trial.env_kwargs
+            )
             self.state["authors_checks"] = index + 1
             stop = bool(episode[0] >= early["threshold"])
         if step % self.trial.evaluation["every"] == 0 or last or stop:
@@ -187,7 +191,7 @@ class TrialRunner:
         (self.dir / "trial.json").write_text(json.dumps(self.trial.as_dict(), indent=1, sort_keys=True))
         start = time.perf_counter()
         try:
-            buffer = load_dataset(self.trial.dataset, self.trial.env, self.out / DATASET_CACHE)
+            buffer = load_dataset(self.trial.dataset, self.trial.env, self.out / DATASET_CACHE, self.trial.env_kwargs)
             self.model = self._model(buffer)
             done = self.model.num_timesteps
             if self.state["stopped_at"] is None and done < self.trial.steps:
