@@ -305,9 +305,10 @@ def training_settings(args: argparse.Namespace, env_id: str | None) -> tuple[str
     steps = settings.pop("n_timesteps", None)
     if steps is not None and args.steps is None:
         args.steps = int(steps)
-    for key in ("env", "replay_buffer", "seed", "device", "tensorboard_log", "verbose"):
+    for key in ("env", "env_id", "replay_buffer", "seed", "device", "tensorboard_log", "verbose"):
         if key in settings:
-            raise CliError(f"{key} is a command-line option of train (--{key.replace('_', '-')}), not a hyperparameter")
+            option = "--env" if key == "env_id" else f"--{key.replace('_', '-')}"
+            raise CliError(f"{key} is a command-line option of train ({option}), not a hyperparameter")
     _check_bcqq_keys(settings)
     try:
         return policy, with_schedules(settings)  # rl-zoo's lin_X
@@ -319,7 +320,7 @@ def training_settings(args: argparse.Namespace, env_id: str | None) -> tuple[str
 _ONLINE_SETTINGS = {
     "buffer_size", "learning_starts", "train_freq", "gradient_steps", "exploration_fraction", "exploration_initial_eps",
     "exploration_final_eps", "optimize_memory_usage", "replay_buffer_class", "replay_buffer_kwargs", "n_steps", "n_envs",
-    "normalize", "env_wrapper", "frame_stack", "vec_env_wrapper", "callback", "env_kwargs", "max_grad_norm",
+    "normalize", "env_wrapper", "frame_stack", "vec_env_wrapper", "callback", "max_grad_norm",
 }  # fmt: skip
 
 
@@ -466,31 +467,33 @@ def _train_outputs(args: argparse.Namespace, evaluating: bool) -> tuple[pathlib.
     return out, eval_dir, checkpoint_dir
 
 
-def _training_env(args: argparse.Namespace, buffer: Any) -> tuple[str | None, dict]:
-    """The env id and keyword arguments ``train`` records with the model: --env and --env-kwargs, by default the
-    data's (its keyword arguments where --env is its env); a given env must be one the data fits."""
+def _training_env_kwargs(args: argparse.Namespace, buffer: Any, env_id: str | None, configured: Any) -> dict:
+    """The env keyword arguments ``train`` records with the model: --env-kwargs, else the settings' ``env_kwargs``,
+    else the data's (where --env is its env); the env they make must be one the data fits."""
+    from sb3_bcqq.common.envs import check_env_kwargs
     from sb3_bcqq.common.spaces import env_spaces
     from sb3_bcqq.data import check_matching_spaces
     from sb3_bcqq.data.buffers import env_id_of, env_kwargs_of
 
     data_env = env_id_of(buffer)
-    env_id = args.env or data_env
     given = parse_env_kwargs(args.env_kwargs)
+    if given is None and configured is not None:
+        given = check_env_kwargs(configured, "the settings' env_kwargs")
     if given is not None and env_id is None:
-        raise CliError("--env-kwargs are the arguments of an env: pass --env ID too (the data records none)")
+        raise CliError("env kwargs are the arguments of an env: pass --env ID too (the data records none)")
     env_kwargs = given if given is not None else (env_kwargs_of(buffer) if env_id == data_env else {})
     if args.env is not None or given is not None:  # recorded with the model for evaluate: an env the data fits
         assert env_id is not None
         owner = f"--env {_with_kwargs(env_id, env_kwargs)}"
         check_matching_spaces(buffer, *env_spaces(env_id, env_kwargs), owner=owner)
-    return env_id, env_kwargs
+    return env_kwargs
 
 
 def cmd_train(args: argparse.Namespace) -> None:
     import json
 
     from sb3_bcqq.bcqq.bcqq import BCQQ
-    from sb3_bcqq.data.buffers import buffer_fingerprint
+    from sb3_bcqq.data.buffers import buffer_fingerprint, env_id_of
 
     # any evaluation option turns evaluations on (every 1000 steps unless --eval-freq says otherwise)
     evaluating = bool(args.eval_freq) or any(
@@ -505,8 +508,9 @@ def cmd_train(args: argparse.Namespace) -> None:
             raise CliError(f"--{option.replace('_', '-')} must be >= {least}, got {getattr(args, option)}")
     out, eval_dir, checkpoint_dir = _train_outputs(args, evaluating)
     buffer = load_data(args.data, args.n_actions)
-    env_id, env_kwargs = _training_env(args, buffer)
+    env_id = args.env or env_id_of(buffer)
     policy, settings = training_settings(args, env_id)
+    env_kwargs = _training_env_kwargs(args, buffer, env_id, settings.pop("env_kwargs", None))
     steps = args.steps if args.steps is not None else 10_000
     if steps < 1:
         raise CliError(f"--steps must be >= 1, got {steps}")

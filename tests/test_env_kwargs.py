@@ -114,7 +114,18 @@ def test_the_command_line_collects_trains_and_evaluates_in_the_env_with_its_argu
     printed = capsys.readouterr().out
     assert "note: the model's data came from its env with {'sutton_barto_reward': True}; evaluating with" in printed
     assert "CartPole-v1 {'sutton_barto_reward': False}, 3 episodes" in printed
+    conf = tmp_path / "conf.yml"  # a conf file's env_kwargs are the env's, as --env-kwargs are
+    conf.write_text(yaml.safe_dump(dict(batch_size=16, env_kwargs=dict(max_episode_steps=60))))
+    other = tmp_path / "conf_model.zip"
+    main(
+        ["train", "--data", str(data), "--policy", "MlpPolicy", "--steps", "5", "--conf-file", str(conf), "--out", str(other)]
+    )
+    assert BCQQ.load(other).env_kwargs == {"max_episode_steps": 60}
     for args, message in [
+        (
+            ["train", "--data", str(data), "--hyperparams", "env_id:'Acrobot-v1'", "--out", str(tmp_path / "y.zip")],
+            "env_id is a command-line option of train (--env)",
+        ),
         (["collect", "--env-kwargs", "gravity:-5", "--out", str(tmp_path / "x.npz")], "takes no argument 'gravity'"),
         (["collect", "--env-kwargs", "sutton_barto_reward", "--out", str(tmp_path / "x.npz")], "takes KEY:VALUE pairs"),
         (["evaluate", "--model", str(model), "--env-kwargs", "gravity:-5"], "takes no argument 'gravity'"),
@@ -167,6 +178,11 @@ def test_a_spec_collects_and_evaluates_in_the_env_with_its_arguments(tmp_path):
         (dict(env_kwargs=[1]), "'env_kwargs' must be a mapping"),
         (dict(summary=None), r"'summary.threshold' is needed with env_kwargs \{'sutton_barto_reward': True\}"),
         (dict(early_stopping=dict(rule="paper")), "'early_stopping.threshold' is needed for env CartPole-v1 with env_kwargs"),
+        (dict(agents=dict(a=dict(policy="MlpPolicy", env_kwargs={}))), "'agents.a.env_kwargs' is the spec's, for every agent"),
+        (
+            dict(search=dict(grid={"env_kwargs.sutton_barto_reward": [True, False]})),
+            "'search.grid.env_kwargs.sutton_barto_reward' is the spec's env, the same for every trial",
+        ),
     ],
 )
 def test_spec_env_arguments_are_checked_when_it_loads(tmp_path, changes, message):

@@ -462,6 +462,10 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         if settings["policy"] not in _POLICIES:
             raise _fail(source, f"agents.{name}.policy", f"must be MlpPolicy or VQCPolicy, got {settings['policy']!r}")
         for key in settings:
+            if key in ("env_id", "env_kwargs"):
+                raise _fail(
+                    source, f"agents.{name}.{key}", "is the spec's, for every agent: set env (and env_kwargs) at the top"
+                )
             if key in policy_options and key not in bcqq_args:
                 raise _fail(source, f"agents.{name}.{key}", "is a policy option: put it under policy_kwargs")
             if key not in bcqq_args | {"dataset_seeds", "steps"}:
@@ -524,6 +528,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
                 raise _fail(source, f"search.grid.{dotted}", f"is a policy option: write policy_kwargs.{dotted}")
             if dotted.split(".")[0] not in bcqq_args:
                 raise _fail(source, f"search.grid.{dotted}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
+            if dotted.split(".")[0] in ("env_id", "env_kwargs"):
+                raise _fail(source, f"search.grid.{dotted}", "is the spec's env, the same for every trial: one env per spec")
             if dotted in _RUNNER_KEYS:
                 raise _fail(source, f"search.grid.{dotted}", "is set by the runner, not the spec (training seeds: seeds)")
             for value in values:
