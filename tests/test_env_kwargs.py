@@ -16,6 +16,7 @@ from sb3_bcqq.common.envs import check_env_kwargs, made_with, make_env
 from sb3_bcqq.data import buffer_arrays, sample_subset
 from sb3_bcqq.evaluation import SeededEvalCallback, run_until_failure
 from sb3_bcqq.experiments import SpecError, load_spec
+from sb3_bcqq.experiments.results import write_report
 from sb3_bcqq.experiments.trial import run_trial
 
 SUTTON = {"sutton_barto_reward": True}
@@ -163,6 +164,10 @@ def test_a_spec_collects_and_evaluates_in_the_env_with_its_arguments(tmp_path):
     (rows,) = [list(csv.DictReader(path.open())) for path in (tmp_path / "out").rglob("evaluations.csv")]
     returns = [float(r) for row in rows for r in row["returns"].split()]
     assert len(returns) == 6 and set(returns) <= {0.0, -1.0}  # evaluated in the env the spec names
+    (tmp_path / "out" / "spec.json").write_text(json.dumps(spec.raw))  # as the runner records the run
+    (tmp_path / "out" / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()]))
+    summary = write_report(tmp_path / "out", plots=False)
+    assert "Env CartPole-v1 (sutton_barto_reward=True); 1 of 1 trials complete" in summary
     cached = next((tmp_path / "out").rglob("random_n200_d0.npz"))
     data = load_npz(cached)
     assert data.env_kwargs == SUTTON and set(np.unique(buffer_arrays(data)["reward"])) <= {0.0, -1.0}

@@ -295,7 +295,9 @@ def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
     reps = int(summary.get("bootstrap", 2000))
     complete = sum(is_complete(out, t) for t in trials)
     counts = f"{complete} of {len(trials)} trials complete; {len(rows)} evaluation row{'s' * (len(rows) != 1)}"
-    header = f"# {spec['name']}\n\n{counts}.\n\n"
+    made = ", ".join(f"{k}={v!r}" for k, v in (spec.get("env_kwargs") or {}).items())
+    env = f"{spec['env']}" + (f" ({made})" if made else "")
+    header = f"# {spec['name']}\n\nEnv {env}; {counts}.\n\n"
     # from the folder, not from failures.csv: a trial completed on a later --resume is not listed
     unfinished = [f"* {t.key}: {why_incomplete(out, t)}\n" for t in trials if not is_complete(out, t)]
     failed = "\nTrials not complete:\n\n" + "".join(unfinished) if unfinished else ""
