@@ -193,3 +193,20 @@ def test_a_spec_collects_and_evaluates_in_the_env_with_its_arguments(tmp_path):
 def test_spec_env_arguments_are_checked_when_it_loads(tmp_path, changes, message):
     with pytest.raises(SpecError, match=message):
         load_spec(_spec(tmp_path, **changes))
+
+
+def test_an_env_of_ones_own_module_names_the_arguments_it_takes(tmp_path, monkeypatch):
+    (tmp_path / "walk_module.py").write_text(
+        "import gymnasium as gym\n"
+        "from gymnasium.envs.classic_control import CartPoleEnv\n"
+        "class Walk(CartPoleEnv):\n"
+        "    def __init__(self, length: float = 0.5, render_mode=None):\n"
+        "        super().__init__(render_mode=render_mode)\n"
+        "        self.length = length\n"
+        "gym.register('Walk-v0', entry_point=Walk, max_episode_steps=100)\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(ValueError, match=r"walk_module:Walk-v0 takes no argument 'lenght'; it takes length, render_mode"):
+        make_env("walk_module:Walk-v0", {"lenght": 1.0})
+    buffer = collect_transitions("walk_module:Walk-v0", 30, seed=0, env_kwargs={"length": 1.0})
+    assert (buffer.env_id, buffer.env_kwargs) == ("walk_module:Walk-v0", {"length": 1.0})  # a later process finds it

@@ -38,7 +38,7 @@ def check_env_kwargs(env_kwargs: Any, name: str = "env_kwargs") -> dict[str, Any
 def _arguments(env_id: str) -> list[str]:
     """The keyword arguments the env of ``env_id`` takes (its entry point's), for an error message."""
     try:
-        entry_point = gym.spec(env_id).entry_point
+        entry_point = gym.spec(env_id.rpartition(":")[2]).entry_point  # a module:Id's module is imported by now
         creator: Any = gym.envs.registration.load_env_creator(entry_point) if isinstance(entry_point, str) else entry_point
         target = creator.__init__ if inspect.isclass(creator) else creator
         parameters = inspect.signature(target).parameters.values()

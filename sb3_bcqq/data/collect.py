@@ -97,7 +97,9 @@ def collect_transitions(
             if terminated or truncated:
                 obs, _ = environment.reset()
         buffer = arrays_to_buffer(data, observation_space, action_space, device=device)
-        return record_env_id(buffer, getattr(environment.spec, "id", None), made_with(environment))
+        # an id as given (a module:Id names the module that registers it, for a later process)
+        env_id = env if isinstance(env, str) else getattr(environment.spec, "id", None)
+        return record_env_id(buffer, env_id, made_with(environment))
     finally:
         if own_env:
             environment.close()
