@@ -220,7 +220,7 @@ def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path, monkeypatch
     # with no trial complete the summary still lists why
     shutil.rmtree(tmp_path / "out" / "trials" / "good__default__n25__d0__s0")
     text = write_report(tmp_path / "out", plots=False)
-    assert "Env CartPole-v1; 0 of 2 trials complete" in text and "No trial is complete yet." in text
+    assert "Env faulty_env:FaultyCartPole-v1; 0 of 2 trials complete" in text and "No trial is complete yet." in text
     assert "bad__default__n25__d7__s0: " in text.split("Trials not complete:")[1] and "cannot start from seed" in text
 
 
