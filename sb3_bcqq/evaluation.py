@@ -13,7 +13,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_bcqq.common.actions import action_function, check_action
-from sb3_bcqq.common.envs import check_env_kwargs, make_env
+from sb3_bcqq.common.envs import env_kwargs_for, make_env
 from sb3_bcqq.common.seeds import is_count, is_seed
 from sb3_bcqq.common.spaces import check_actions_from_zero, check_one_env, spaces_match
 
@@ -31,15 +31,6 @@ def _check_fits(model: Any, env: gym.Env | VecEnv, name: str) -> None:
             f"The model's spaces ({observation_space}, {action_space}) do not match the env {name}'s "
             f"({env.observation_space}, {env.action_space}); evaluate it in the env its data came from"
         )
-
-
-def _own_env(env: str | gym.Env, env_kwargs: dict[str, Any] | None, name: str) -> dict[str, Any]:
-    """The checked ``env_kwargs`` (``{}`` for ``None``); ``ValueError`` where they come with an env instance, which
-    was made with arguments of its own."""
-    kwargs = check_env_kwargs(env_kwargs)
-    if kwargs and not isinstance(env, str):
-        raise ValueError(f"env_kwargs make an env from its id; {name} is an env already made: pass its id instead")
-    return kwargs
 
 
 def _check_seed(seed: Any) -> int:
@@ -76,7 +67,7 @@ def evaluate_seeded(
         the model's data was collected with (``model.env_kwargs``)
     """
     check_one_env(env, "env", "for a VecEnv use SB3's evaluate_policy, or pass the env id")
-    kwargs = _own_env(env, env_kwargs, "env")
+    kwargs = env_kwargs_for(env, env_kwargs)
     if not is_count(n_episodes):
         raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
     seed = _check_seed(seed)
@@ -140,7 +131,7 @@ def run_until_failure(
     :param env_kwargs: the keyword arguments an id is made with (:func:`~sb3_bcqq.common.envs.make_env`)
     """
     check_one_env(env, "env", "pass the env id, or one env without its time limit")
-    kwargs = _own_env(env, env_kwargs, "env")
+    kwargs = env_kwargs_for(env, env_kwargs)
     seed = _check_seed(seed)
     if max_steps is not None and not is_count(max_steps):
         raise ValueError(f"max_steps must be an integer >= 1 (or None), got {max_steps!r}")
@@ -199,7 +190,7 @@ class SeededEvalCallback(EvalCallback):
     ) -> None:
         check_one_env(eval_env, "eval_env", "for a VecEnv use SB3's EvalCallback")
         seed = _check_seed(seed)
-        env_kwargs = _own_env(eval_env, env_kwargs, "eval_env")
+        env_kwargs = env_kwargs_for(eval_env, env_kwargs, "eval_env")
         env = make_env(eval_env, env_kwargs) if isinstance(eval_env, str) else eval_env
         super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)
         if not is_count(self.n_eval_episodes):  # EvalCallback's default or the one given

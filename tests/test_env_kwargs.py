@@ -82,6 +82,8 @@ def test_evaluations_make_the_env_with_its_arguments():
     assert callback.eval_env.envs[0].unwrapped._sutton_barto_reward is True
     with pytest.raises(ValueError, match="env is an env already made: pass its id instead"):
         evaluate_seeded(act, gym.make("CartPole-v1"), 1, env_kwargs=SUTTON)
+    limited = evaluate_seeded(act, "CartPole-v1", 3, seed=7, max_episode_steps=20, env_kwargs={"max_episode_steps": 400})
+    np.testing.assert_array_equal(limited, [20.0, 20.0, 20.0])  # the call's own limit wins over the env's arguments
 
 
 def test_a_model_records_its_datas_env_arguments_and_keeps_them_in_its_zip(tmp_path):
@@ -94,6 +96,8 @@ def test_a_model_records_its_datas_env_arguments_and_keeps_them_in_its_zip(tmp_p
     assert loaded.env_kwargs == SUTTON and loaded.get_env().envs[0].unwrapped._sutton_barto_reward is True
     other = BCQQ("MlpPolicy", "CartPole-v1", replay_buffer=buffer, env_kwargs={"max_episode_steps": 50}, seed=0)
     assert other.env_kwargs == {"max_episode_steps": 50} and other.get_env().envs[0].spec.max_episode_steps == 50
+    with pytest.raises(ValueError, match="env is an env already made: pass its id instead"):
+        BCQQ("MlpPolicy", gym.make("CartPole-v1"), replay_buffer=buffer, env_kwargs=SUTTON)
     del model.env_kwargs  # a zip written before models recorded them
     model.save(tmp_path / "old.zip")
     assert BCQQ.load(tmp_path / "old.zip").env_kwargs == {}

@@ -25,7 +25,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from sb3_bcqq.bcqq.losses import Q_LOSSES, bcq_target, generator_loss, q_loss
 from sb3_bcqq.bcqq.policies import BCQQPolicy, BCQValues, MlpPolicy, VQCPolicy
 from sb3_bcqq.bcqq.steps import GradientStep, StepResult, make_gradient_step
-from sb3_bcqq.common.envs import check_env_kwargs, made_with, make_env
+from sb3_bcqq.common.envs import env_kwargs_for, made_with, make_env
 from sb3_bcqq.common.models import LEGACY_POLICY_MODULES, algorithm_of, policy_module, saved_data
 from sb3_bcqq.common.optim import FusedAdamStep
 from sb3_bcqq.common.seeds import is_count, is_number, is_seed
@@ -204,11 +204,9 @@ class BCQQ(OffPolicyAlgorithm):
                 f"threshold is an argument of BCQQ: BCQQ(..., threshold={policy_kwargs['threshold']!r}), not "
                 "policy_kwargs (the policy takes it from there)"
             )
-        given_kwargs = None if env_kwargs is None else check_env_kwargs(env_kwargs)
+        given_kwargs = None if env_kwargs is None else env_kwargs_for(env, env_kwargs)
         if isinstance(env, str):
             env = make_env(env, given_kwargs)
-        elif given_kwargs and env is not None:
-            raise ValueError("env_kwargs make an env from its id; env is an env already made: pass its id instead")
         if env is not None:
             check_spaces(env.observation_space, env.action_space)
             if replay_buffer is not None:

@@ -35,6 +35,15 @@ def check_env_kwargs(env_kwargs: Any, name: str = "env_kwargs") -> dict[str, Any
     return dict(env_kwargs)
 
 
+def env_kwargs_for(env: Any, env_kwargs: Any, name: str = "env") -> dict[str, Any]:
+    """The checked ``env_kwargs`` (:func:`check_env_kwargs`) for ``env``; ``ValueError`` where they come with an env
+    already made, which has arguments of its own (``name``: what the caller calls it)."""
+    kwargs = check_env_kwargs(env_kwargs)
+    if kwargs and env is not None and not isinstance(env, str):
+        raise ValueError(f"env_kwargs make an env from its id; {name} is an env already made: pass its id instead")
+    return kwargs
+
+
 def _arguments(env_id: str) -> list[str]:
     """The keyword arguments the env of ``env_id`` takes (its entry point's), for an error message."""
     try:
@@ -48,16 +57,17 @@ def _arguments(env_id: str) -> list[str]:
 
 
 def make_env(env_id: str, env_kwargs: Mapping[str, Any] | None = None, **options: Any) -> gym.Env:
-    """``gymnasium.make(env_id, **options, **env_kwargs)``; an argument the env does not take is named, with the
+    """``gymnasium.make(env_id, **env_kwargs, **options)``; an argument the env does not take is named, with the
     ones it takes.
 
     :param env_id: a registered gymnasium id (``module:Id`` imports ``module`` first)
     :param env_kwargs: the env's keyword arguments (:func:`check_env_kwargs`)
-    :param options: ``gymnasium.make``'s own (``max_episode_steps``, ``render_mode``, ...)
+    :param options: ``gymnasium.make``'s own (``max_episode_steps``, ``render_mode``, ...), which the caller sets:
+        they win over the same keys in ``env_kwargs``
     """
     kwargs = check_env_kwargs(env_kwargs)
     try:
-        return gym.make(env_id, **{**options, **kwargs})
+        return gym.make(env_id, **{**kwargs, **options})
     except TypeError as err:
         if "unexpected keyword argument" not in str(err):
             raise

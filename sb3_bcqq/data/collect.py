@@ -15,7 +15,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_bcqq.common.actions import action_function, check_action
-from sb3_bcqq.common.envs import check_env_kwargs, made_with, make_env
+from sb3_bcqq.common.envs import env_kwargs_for, made_with, make_env
 from sb3_bcqq.common.seeds import is_count, is_number, is_seed
 from sb3_bcqq.common.spaces import check_one_env, check_spaces, stored_shape
 from sb3_bcqq.data.buffers import arrays_to_buffer, record_env_id
@@ -56,9 +56,7 @@ def collect_transitions(
     if seed is not None and not is_seed(seed):
         raise ValueError(f"seed must be a non-negative integer (or None), got {seed!r}")
     own_env = isinstance(env, str)
-    kwargs = check_env_kwargs(env_kwargs)
-    if kwargs and not own_env:
-        raise ValueError("env_kwargs make an env from its id; env is an env already made: pass its id instead")
+    kwargs = env_kwargs_for(env, env_kwargs)
     environment: gym.Env = make_env(env, kwargs) if isinstance(env, str) else env
     try:
         check_spaces(environment.observation_space, environment.action_space)

@@ -67,6 +67,7 @@ _POLICIES = ("MlpPolicy", "VQCPolicy")
 _RUNNER_KEYS = ("device", "tensorboard_log", "verbose", "seed")  # BCQQ arguments every trial sets itself
 _FOLDER_NAME = re.compile(r"^(?!\.{1,2}$)[^/\\\0]+$")  # a spec's and its agents' names become folder names
 EARLY_STOPPING_RULES = ("paper", "authors")
+_ENV_ARGUMENTS = ("env_id", "env_kwargs")  # BCQQ arguments that the spec's env sets, the same for every trial
 _KIND_KEYS = {  # dataset keys that some kinds read
     "epsilon": ("noisy_expert",),
     "id": ("minari",),
@@ -462,7 +463,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         if settings["policy"] not in _POLICIES:
             raise _fail(source, f"agents.{name}.policy", f"must be MlpPolicy or VQCPolicy, got {settings['policy']!r}")
         for key in settings:
-            if key in ("env_id", "env_kwargs"):
+            if key in _ENV_ARGUMENTS:
                 raise _fail(
                     source, f"agents.{name}.{key}", "is the spec's, for every agent: set env (and env_kwargs) at the top"
                 )
@@ -528,7 +529,7 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
                 raise _fail(source, f"search.grid.{dotted}", f"is a policy option: write policy_kwargs.{dotted}")
             if dotted.split(".")[0] not in bcqq_args:
                 raise _fail(source, f"search.grid.{dotted}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
-            if dotted.split(".")[0] in ("env_id", "env_kwargs"):
+            if dotted.split(".")[0] in _ENV_ARGUMENTS:
                 raise _fail(source, f"search.grid.{dotted}", "is the spec's env, the same for every trial: one env per spec")
             if dotted in _RUNNER_KEYS:
                 raise _fail(source, f"search.grid.{dotted}", "is set by the runner, not the spec (training seeds: seeds)")
