@@ -1,5 +1,6 @@
-"""Small helpers shared by the rest of the package: space checks, the seed, count and number checks, the fused Adam step,
-optional imports and the one "model or callable -> action function" adapter."""
+"""Small helpers shared by the rest of the package: space checks, the seed, count and number checks, envs made with
+their keyword arguments, the fused Adam step, optional imports and the one "model or callable -> action function"
+adapter."""
 
 from sb3_bcqq.common.actions import action_function
 from sb3_bcqq.common.imports import require
