@@ -44,7 +44,8 @@ def play(job: tuple[dict, Path, int, float, int]) -> dict:
     th.set_num_threads(1)
     model = BCQQ.load(path, device="cpu")
     start = time.perf_counter()
-    total, steps, fell = run_until_failure(model, trial["env"], seed=seed, max_return=cap, max_steps=max_steps)
+    env, env_kwargs = trial["env"], trial.get("env_kwargs")  # the spec's env, with its arguments
+    total, steps, fell = run_until_failure(model, env, seed=seed, max_return=cap, max_steps=max_steps, env_kwargs=env_kwargs)
     return dict(
         trial=trial["key"],
         agent=trial["agent"],
@@ -136,7 +137,7 @@ def main() -> None:
     ax.axhline(args.cap, ls="--", color="k", lw=0.8)
     envs = {trial["env"] for trial, _ in models}
     limit = ""
-    if envs == {"CartPole-v1"}:
+    if envs == {"CartPole-v1"} and not any(trial.get("env_kwargs") for trial, _ in models):  # as registered
         ax.axhline(500, ls=":", color="k", lw=0.8)
         limit = "; dotted: 500, the time limit"
     ax.set_ylabel("return until the episode terminates")

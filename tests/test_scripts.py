@@ -69,7 +69,7 @@ def test_globality_test_reads_the_runs_of_an_experiment(experiment, tmp_path):
     )
 
 
-def one_trial_run(out, env, size, steps):
+def one_trial_run(out, env, size, steps, **spec_keys):
     """An experiment folder holding one complete trial of a small MLP in ``env``, run in this process."""
     spec = validate(
         dict(
@@ -80,6 +80,7 @@ def one_trial_run(out, env, size, steps):
             seeds=[0],
             steps=steps,
             evaluation=dict(every=steps, episodes=1),
+            **spec_keys,
         )
     )
     (out / "trials.json").write_text(json.dumps([t.as_dict() for t in spec.trials()]))
@@ -95,6 +96,17 @@ def test_globality_test_plays_each_trial_in_its_own_env(tmp_path):
     assert len(rows) == 2 and all(r["episode_return"] in ("0.0", "1.0") for r in rows)
     assert all(r["pole_fell"] == "True" or r["steps"] == "50" for r in rows)
     assert "--max-steps must be >= 1, got 0" in run("globality_test.py", "--experiment", tmp_path, "--max-steps", 0, ok=False)
+
+
+def test_globality_test_plays_in_the_env_with_the_specs_arguments(tmp_path):
+    # CartPole with sutton_barto_reward pays 0 a step and -1 when the pole falls: the registered env pays 1 a step
+    one_trial_run(
+        tmp_path, "CartPole-v1", size=40, steps=20, env_kwargs=dict(sutton_barto_reward=True), summary=dict(threshold=0)
+    )
+    run("globality_test.py", "--experiment", tmp_path, "--out", tmp_path / "out", "--max-steps", 50, "--episode-seeds", 0, 1)
+    with open(tmp_path / "out" / "globality.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 2 and all(r["episode_return"] == ("-1.0" if r["pole_fell"] == "True" else "0.0") for r in rows)
 
 
 LINE_ENV = """
