@@ -4,7 +4,7 @@ training (:class:`SeededEvalCallback`)."""
 from __future__ import annotations
 
 import pathlib
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -31,6 +31,14 @@ def _check_fits(model: Any, env: gym.Env | VecEnv, name: str) -> None:
             f"The model's spaces ({observation_space}, {action_space}) do not match the env {name}'s "
             f"({env.observation_space}, {env.action_space}); evaluate it in the env its data came from"
         )
+
+
+def _evaluation_kwargs(model: Any, env: Any, env_kwargs: dict[str, Any] | None, name: str = "env") -> dict[str, Any]:
+    """The keyword arguments an evaluation makes ``env`` with: ``env_kwargs`` where given, else, for the id of the
+    env a model's data came from (``model.env_id``), the model's own (``model.env_kwargs``), else none."""
+    if env_kwargs is None and isinstance(env, str) and env == getattr(model, "env_id", None):
+        return dict(getattr(model, "env_kwargs", None) or {})
+    return env_kwargs_for(env, env_kwargs, name)
 
 
 def _check_seed(seed: Any) -> int:
@@ -63,11 +71,12 @@ def evaluate_seeded(
     :param seed: seed of the first episode
     :param max_episode_steps: time limit of every episode: an id is made with it, a given env is truncated after that
         many steps as well as by its own limit (``None``: the registered limit, or the env's own)
-    :param env_kwargs: the keyword arguments an id is made with (:func:`~sb3_bcqq.common.envs.make_env`), e.g. those
-        the model's data was collected with (``model.env_kwargs``)
+    :param env_kwargs: the keyword arguments an id is made with (:func:`~sb3_bcqq.common.envs.make_env`); ``None``:
+        for the id of the env a BCQQ model's data came from, the arguments that env was made with
+        (``model.env_kwargs``), else none; ``{}``: the registered env
     """
     check_one_env(env, "env", "for a VecEnv use SB3's evaluate_policy, or pass the env id")
-    kwargs = env_kwargs_for(env, env_kwargs)
+    kwargs = _evaluation_kwargs(model, env, env_kwargs)
     if not is_count(n_episodes):
         raise ValueError(f"n_episodes must be an integer >= 1, got {n_episodes!r}")
     seed = _check_seed(seed)
@@ -128,10 +137,11 @@ def run_until_failure(
     :param max_return: cap of the return
     :param max_steps: cap of the episode's length, for envs whose return need not grow (a reward of 0 or less per
         step); ``None``: none (an episode that never terminates then never ends)
-    :param env_kwargs: the keyword arguments an id is made with (:func:`~sb3_bcqq.common.envs.make_env`)
+    :param env_kwargs: the keyword arguments an id is made with, as in :func:`evaluate_seeded` (``None``: a BCQQ
+        model's own for its data's env id)
     """
     check_one_env(env, "env", "pass the env id, or one env without its time limit")
-    kwargs = env_kwargs_for(env, env_kwargs)
+    kwargs = _evaluation_kwargs(model, env, env_kwargs)
     seed = _check_seed(seed)
     if max_steps is not None and not is_count(max_steps):
         raise ValueError(f"max_steps must be an integer >= 1 (or None), got {max_steps!r}")
@@ -180,7 +190,9 @@ class SeededEvalCallback(EvalCallback):
 
     :param eval_env: the evaluation env or its id (one env: it is monitored and wrapped in a ``DummyVecEnv``)
     :param seed: reset seed of every evaluation's first episode
-    :param env_kwargs: the keyword arguments an id is made with (:func:`~sb3_bcqq.common.envs.make_env`)
+    :param env_kwargs: the keyword arguments an id is made with (:func:`~sb3_bcqq.common.envs.make_env`); ``None``:
+        for the id of the env the model's data came from, the model's own (``model.env_kwargs``, known once training
+        starts), else none; ``{}``: the registered env
     :param kwargs: :class:`~stable_baselines3.common.callbacks.EvalCallback`'s other arguments (``n_eval_episodes``,
         ``eval_freq``, ``log_path``, ``best_model_save_path``, ``callback_on_new_best``, ``deterministic``, ...)
     """
@@ -190,6 +202,7 @@ class SeededEvalCallback(EvalCallback):
     ) -> None:
         check_one_env(eval_env, "eval_env", "for a VecEnv use SB3's EvalCallback")
         seed = _check_seed(seed)
+        self._model_env_id = eval_env if isinstance(eval_env, str) and env_kwargs is None else None
         env_kwargs = env_kwargs_for(eval_env, env_kwargs, "eval_env")
         env = make_env(eval_env, env_kwargs) if isinstance(eval_env, str) else eval_env
         super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)
@@ -199,6 +212,11 @@ class SeededEvalCallback(EvalCallback):
         self._env_name = getattr(env.spec, "id", None) or str(env)
 
     def _init_callback(self) -> None:
+        own = _evaluation_kwargs(self.model, self._model_env_id, None) if self._model_env_id is not None else {}
+        if own:  # the id of the model's data's env, given without arguments: made with the model's
+            env = make_env(cast(str, self._model_env_id), own)
+            self.eval_env.close()
+            self.eval_env = DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))])
         _check_fits(self.model, self.eval_env, self._env_name)  # before training, not at the first evaluation
         super()._init_callback()
 

@@ -98,6 +98,13 @@ def test_a_model_records_its_datas_env_arguments_and_keeps_them_in_its_zip(tmp_p
     assert other.env_kwargs == {"max_episode_steps": 50} and other.get_env().envs[0].spec.max_episode_steps == 50
     with pytest.raises(ValueError, match="env is an env already made: pass its id instead"):
         BCQQ("MlpPolicy", gym.make("CartPole-v1"), replay_buffer=buffer, env_kwargs=SUTTON)
+    # evaluations of the model in its data's env id make it with the model's arguments; {} asks for the registered env
+    assert evaluate_seeded(model, "CartPole-v1", 3, seed=0).max() <= 0
+    assert evaluate_seeded(model, "CartPole-v1", 3, seed=0, env_kwargs={}).min() > 0
+    assert run_until_failure(model, "CartPole-v1", max_steps=50)[0] in (-1.0, 0.0)
+    callback = SeededEvalCallback("CartPole-v1", n_eval_episodes=2, eval_freq=5)
+    model.learn(5, callback=callback, reset_num_timesteps=False)
+    assert callback.eval_env.envs[0].unwrapped._sutton_barto_reward is True and callback.last_mean_reward <= 0
     del model.env_kwargs  # a zip written before models recorded them
     model.save(tmp_path / "old.zip")
     assert BCQQ.load(tmp_path / "old.zip").env_kwargs == {}
