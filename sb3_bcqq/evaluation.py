@@ -181,6 +181,11 @@ class _ConsecutiveSeeds(gym.Wrapper):
         return self.env.reset(seed=seed, options=options)
 
 
+def _seeded_vec_env(env: gym.Env) -> DummyVecEnv:
+    """``env`` monitored, resetting with consecutive seeds, in a one-env ``DummyVecEnv`` (what EvalCallback steps)."""
+    return DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))])
+
+
 class SeededEvalCallback(EvalCallback):
     """SB3's :class:`~stable_baselines3.common.callbacks.EvalCallback` with seeded episodes: every evaluation resets
     its env with the seeds ``seed, seed + 1, ...`` (episode ``i`` with ``seed + i``, the episodes of
@@ -205,7 +210,7 @@ class SeededEvalCallback(EvalCallback):
         self._model_env_id = eval_env if isinstance(eval_env, str) and env_kwargs is None else None
         env_kwargs = env_kwargs_for(eval_env, env_kwargs, "eval_env")
         env = make_env(eval_env, env_kwargs) if isinstance(eval_env, str) else eval_env
-        super().__init__(DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))]), **kwargs)
+        super().__init__(_seeded_vec_env(env), **kwargs)
         if not is_count(self.n_eval_episodes):  # EvalCallback's default or the one given
             raise ValueError(f"n_eval_episodes must be an integer >= 1, got {self.n_eval_episodes!r}")
         self.reset_seed = seed
@@ -216,7 +221,7 @@ class SeededEvalCallback(EvalCallback):
         if own:  # the id of the model's data's env, given without arguments: made with the model's
             env = make_env(cast(str, self._model_env_id), own)
             self.eval_env.close()
-            self.eval_env = DummyVecEnv([lambda: Monitor(_ConsecutiveSeeds(env))])
+            self.eval_env = _seeded_vec_env(env)
         _check_fits(self.model, self.eval_env, self._env_name)  # before training, not at the first evaluation
         super()._init_callback()
 
