@@ -115,8 +115,11 @@ def test_the_command_line_collects_trains_and_evaluates_in_the_env_with_its_argu
     main(["collect", "--n", "300", "--env-kwargs", "sutton_barto_reward:True", "--out", str(data)])
     assert "transitions of CartPole-v1 {'sutton_barto_reward': True}" in capsys.readouterr().out
     assert load_npz(data).env_kwargs == SUTTON
-    main(["train", "--data", str(data), "--policy", "MlpPolicy", "--steps", "20", "--seed", "0", "--out", str(model)])
+    training = ["--policy", "MlpPolicy", "--steps", "20", "--seed", "0", "--eval-freq", "10", "--eval-episodes", "2"]
+    main(["train", "--data", str(data), *training, "--out", str(model)])
     assert BCQQ.load(model).env_kwargs == SUTTON
+    with np.load(tmp_path / "m_eval" / "evaluations.npz") as evaluations:  # evaluated during training in the data's env
+        assert evaluations["results"].shape == (2, 2) and evaluations["results"].max() <= 0
     main(["evaluate", "--model", str(model), "--episodes", "3"])
     printed = capsys.readouterr().out
     assert "CartPole-v1 {'sutton_barto_reward': True}, 3 episodes" in printed
