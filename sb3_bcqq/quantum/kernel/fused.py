@@ -280,9 +280,12 @@ class FusedPath:
 
         * ``feat_map`` ``(n_weights, G, nb, 2**m)``, ``feat_offset``: the weights to every group's feature arguments
           (the weights' order and sharing folded in);
-        * ``value`` ``(G, [nb,] 2**m, 2 d**2)``: ``V^T`` in the matrix layout (``d = 2**g``), whose Kronecker product
-          over the groups is ``U^T``; with few qubits ``value_wide`` ``(G, [nb,] 2**m, 2 D**2)``: each group's
-          entries spread over ``U^T`` (its product over the groups, elementwise, is ``U^T``);
+        * ``value`` ``(G, [nb,] 2**m, 2 d D)``: ``V^T`` (``d = 2**g``) spread over the columns of ``U^T``, entry
+          ``[r, c]`` = ``V^T[r, c_i]`` (``c_i``: the group's bits of ``c``), whose Kronecker product over the groups'
+          rows with the columns shared, ``U^T[(r_0, r_1, ...), c] = prod_i value_i[r_i, c]``, is one elementwise
+          product along rows of ``D`` (a Kronecker product of the ``d x d`` factors multiplies along rows of ``d``,
+          far more, shorter loops); with few qubits ``value_wide`` ``(G, [nb,] 2**m, 2 D**2)``: each group's
+          entries spread over all of ``U^T`` (its product over the groups, elementwise, is ``U^T``);
         * ``slots`` ``(G, [nb,] 2**m, n_slots 2 d**2)``: for every derivative slot (an angle, in the weights' order)
           the group's factor of ``dU/dt`` (a Kronecker product): ``dV/dt`` on the angle's group, ``V`` on the
           others, in the outer layout ``(r_0, c_0, r_1, c_1, ...)``."""
@@ -345,6 +348,9 @@ class FusedPath:
         wide = np.stack(
             [chain[i][..., 0, (gbits[:, None, i] * gdim + gbits[None, :, i]).reshape(-1)] for i in range(groups)]
         )  # (G, [nb,] F, D * D): entry (c, r) of U^T
+        spread = np.stack(
+            [chain[i][..., 0, (np.arange(gdim)[:, None] * gdim + gbits[None, :, i]).reshape(-1)] for i in range(groups)]
+        )  # (G, [nb,] F, d * D): V_i^T[r, c_i] at [r, c] (c_i: group i's bits of the column c)
         # the weights to the feature arguments of each (group, block): angle a of group i in block b is weight
         # weight_index[b, i g + a // r, a % r]
         nb = item.weight_index.shape[0]
@@ -357,7 +363,7 @@ class FusedPath:
         return dict(
             feat_map=feat_map.reshape(self.n_weights, -1),
             feat_offset=np.tile(offset, groups * nb),
-            value=interleave(chain[..., 0, :]),
+            value=interleave(spread),
             value_wide=interleave(wide) if groups > 1 and dim * dim * groups * n_feat <= 2**16 else None,
             slots=interleave(slots).reshape(*slots.shape[:-2], -1),
             groups=(groups, gdim, n_feat),
@@ -569,8 +575,14 @@ class FusedPath:
             for p in rest:
                 first = first * p  # U^T, entry by entry
         else:
-            pieces = self._apply_chain(feats, lay["value"], nb)
-            first = self._kron_pieces(th.view_as_complex(pieces.view(groups, nb * sets, gdim, gdim, 2)).unbind(0))  # U^T
+            pieces = th.view_as_complex(self._apply_chain(feats, lay["value"], nb).view(groups, nb * sets, gdim, dim, 2))
+            first = pieces[0]
+            if groups > 1:  # U^T: the product over the groups' row bits, the columns shared
+                shape = [nb * sets] + [1] * groups + [dim]
+                for i, p in enumerate(pieces.unbind(0)):
+                    shape[1 + i] = gdim
+                    first = p.view(shape) if i == 0 else first * p.view(shape)
+                    shape[1 + i] = 1
         mt = th.bmm(first.view(nb, sets * dim, dim), lay["post_t"])
         if lead:
             mt = mt.view(nb, *lead, dim, dim)
