@@ -135,9 +135,16 @@ class _Outer(th.autograd.Function):
     def backward(ctx, grad):
         a, b = ctx.saved_tensors
         g = grad.view(a.shape[0], a.shape[1], b.shape[1])
-        grad_a = th.bmm(g, b.conj().unsqueeze(-1)).squeeze(-1) if ctx.needs_input_grad[0] else None
+        grad_a = _matvec(g, b.conj()) if ctx.needs_input_grad[0] else None
         grad_b = th.bmm(a.conj().unsqueeze(-2), g).squeeze(-2) if ctx.needs_input_grad[1] else None
         return grad_a, grad_b
+
+
+def _matvec(m: th.Tensor, v: th.Tensor) -> th.Tensor:
+    """Batched ``m @ v``, ``(N, p, q) x (N, q) -> (N, p)``, as the row-vector product ``v^T m^T``: BLAS runs the
+    batched row-vector form as fast as the column form on small matrices and several times faster on larger ones
+    (``docs/benchmarks.md``)."""
+    return th.bmm(v.unsqueeze(1), m.mT).squeeze(1)
 
 
 def _outer(a: th.Tensor, b: th.Tensor) -> th.Tensor:
@@ -551,21 +558,20 @@ class StatevectorPath:
             # table = a (x) b: the conjugated gradients are a^T h of b and h b of a (no conjugate needed)
             if size == 4:  # a, b: the pairs (0, 1), (2, 3); then each pair's members
                 hv, pairs = h.view(rows, 64, 64), partials[0]
-                pair_grads = th.empty(rows, 2, 64, dtype=cdtype, device=g.device)
-                th.bmm(hv, pairs[:, 1].unsqueeze(-1), out=pair_grads[:, 0].unsqueeze(-1))
-                th.bmm(pairs[:, 0].unsqueeze(1), hv, out=pair_grads[:, 1].unsqueeze(1))
+                # (products into strided views of one buffer, out=, run slower than fresh results stacked)
+                pair_grads = th.stack((_matvec(hv, pairs[:, 1]), th.bmm(pairs[:, 0].unsqueeze(1), hv).squeeze(1)), 1)
                 pair_grads = pair_grads.view(2 * rows, 8, 8)
                 members = grouped.view(2 * rows, 2, 8)
-                per_member = th.empty(2, 2 * rows, 8, dtype=cdtype, device=g.device)
-                th.bmm(pair_grads, members[:, 1].unsqueeze(-1), out=per_member[0].unsqueeze(-1))
-                th.bmm(members[:, 0].unsqueeze(1), pair_grads, out=per_member[1].unsqueeze(1))
+                per_member = th.stack(
+                    (_matvec(pair_grads, members[:, 1]), th.bmm(members[:, 0].unsqueeze(1), pair_grads).squeeze(1))
+                )
                 per_qubit = per_member.transpose(0, 1).reshape(p, s_count, count * size, 8)
             else:  # a: the qubits before q, b: qubit q, from the last qubit to the first
                 per_qubit = th.empty(size, rows, 8, dtype=cdtype, device=g.device)
                 for q in range(size - 1, 0, -1):
                     hv = h.view(rows, -1, 8)
-                    th.bmm(partials[q - 1].unsqueeze(1), hv, out=per_qubit[q].unsqueeze(1))
-                    h = th.bmm(hv, grouped[:, q].unsqueeze(-1))
+                    per_qubit[q] = th.bmm(partials[q - 1].unsqueeze(1), hv).squeeze(1)
+                    h = _matvec(hv, grouped[:, q])
                 per_qubit[0] = h.view(rows, 8)
                 per_qubit = per_qubit.transpose(0, 1).reshape(p, s_count, count * size, 8)
             if c["qubits"] is None:
@@ -976,7 +982,7 @@ def _evolve_backward(
             hj = th.bmm(_first_stage_state(firsts[:j]).unsqueeze(1), hj)
         hj = hj.view(n, sizes[j], posts[j])
         if posts[j] > 1:
-            hj = th.bmm(hj, _first_stage_state(firsts[j + 1 :]).unsqueeze(-1))
+            hj = _matvec(hj, _first_stage_state(firsts[j + 1 :]))
         column_grads[c][i].copy_(hj.view(n, sizes[j]))
     return grads, column_grads
 
