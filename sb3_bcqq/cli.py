@@ -264,7 +264,13 @@ def cmd_collect(args: argparse.Namespace) -> None:
     if out.startswith("minari:"):  # checked before collecting; Minari does not replace a dataset, so no --overwrite
         check_new_minari_id(out.removeprefix("minari:"))
     else:
-        output_file(pathlib.Path(out) if out.endswith(".pkl") else npz_path(out), args.overwrite)
+        suffix = pathlib.Path(out).suffix
+        if suffix not in ("", ".npz", ".pkl"):  # numpy would write OUT.npz, a name that train --data refuses
+            raise CliError(
+                f"--out {out}: collect writes FILE.npz, FILE.pkl (an SB3 ReplayBuffer) or minari:NAMESPACE/NAME-vN, "
+                f"not {suffix!r} files"
+            )
+        output_file(pathlib.Path(out) if suffix == ".pkl" else npz_path(out), args.overwrite)
     env_kwargs = parse_env_kwargs(args.env_kwargs) or {}
     env = make_env(args.env, env_kwargs)
     policy = _behaviour(args.policy, args.algo, args.env)

@@ -280,6 +280,7 @@ def test_bad_values_give_one_line_and_no_traceback(tmp_path):
             "buffer_size, learning_starts, train_freq configure an online algorithm's data collection, which BCQQ",
         ),
         (["collect", "--n", "0"], "--n must be >= 1"),
+        (["collect", "--n", "5", "--out", tmp_path / "d.csv"], "d.csv: collect writes FILE.npz, FILE.pkl (an SB3 Repl"),
         (["collect", "--n", "5", "--seed", "-1"], "seed must be a non-negative integer"),
         (["demo", "--data-seed", "-1"], "--data-seed must be >= 0, got -1"),
         (["demo", "--steps", "0"], "--steps must be >= 1, got 0"),
