@@ -128,7 +128,7 @@ def parse_hyperparams(items: list[str]) -> dict:
 
 def parse_env_kwargs(items: list[str] | None) -> dict | None:
     """``KEY:VALUE`` pairs (rl-zoo's ``--env-kwargs``) -> the env's keyword arguments, each value a Python literal or
-    else the text itself; ``None`` where the option is not given."""
+    else the text itself; ``None`` where the option is not given, ``{}`` for the option alone."""
     if items is None:
         return None
     kwargs: dict = {}
@@ -141,6 +141,16 @@ def parse_env_kwargs(items: list[str] | None) -> dict | None:
         except (ValueError, SyntaxError, TypeError):
             kwargs[key.strip()] = value.strip()
     return kwargs
+
+
+def over_env_kwargs(items: list[str] | None, base: dict) -> dict | None:
+    """--env-kwargs over the keyword arguments ``base`` (the data's, the model's), as rl-zoo's ``enjoy`` updates those
+    of a run's ``args.yml``: the pairs given replace theirs, the rest stay; the option alone asks for the registered
+    env (``{}``); ``None`` where it is not given."""
+    given = parse_env_kwargs(items)
+    if not given:
+        return given
+    return {**base, **given}
 
 
 def _with_kwargs(env_id: str, env_kwargs: dict) -> str:
@@ -474,21 +484,23 @@ def _train_outputs(args: argparse.Namespace, evaluating: bool) -> tuple[pathlib.
 
 
 def _training_env_kwargs(args: argparse.Namespace, buffer: Any, env_id: str | None, configured: Any) -> dict:
-    """The env keyword arguments ``train`` records with the model: --env-kwargs, else the settings' ``env_kwargs``,
-    else the data's (where --env is its env); the env they make must be one the data fits."""
+    """The env keyword arguments ``train`` records with the model: the data's (where --env is its env), updated by the
+    settings' ``env_kwargs``, then by --env-kwargs (the option alone: the registered env); the env they make must be
+    one the data fits."""
     from sb3_bcqq.common.envs import check_env_kwargs
     from sb3_bcqq.common.spaces import env_spaces
     from sb3_bcqq.data import check_matching_spaces
     from sb3_bcqq.data.buffers import env_id_of, env_kwargs_of
 
     data_env = env_id_of(buffer)
-    given = parse_env_kwargs(args.env_kwargs)
-    if given is None and configured is not None:
-        given = check_env_kwargs(configured, "the settings' env_kwargs")
-    if given is not None and env_id is None:
+    base = env_kwargs_of(buffer) if env_id == data_env else {}
+    if configured is not None:
+        base = {**base, **check_env_kwargs(configured, "the settings' env_kwargs")}
+    given = over_env_kwargs(args.env_kwargs, base)
+    if (given is not None or configured is not None) and env_id is None:
         raise CliError("env kwargs are the arguments of an env: pass --env ID too (the data records none)")
-    env_kwargs = given if given is not None else (env_kwargs_of(buffer) if env_id == data_env else {})
-    if args.env is not None or given is not None:  # recorded with the model for evaluate: an env the data fits
+    env_kwargs = given if given is not None else base
+    if args.env is not None or given is not None or configured is not None:  # recorded for evaluate: the data fits it
         assert env_id is not None
         owner = f"--env {_with_kwargs(env_id, env_kwargs)}"
         check_matching_spaces(buffer, *env_spaces(env_id, env_kwargs), owner=owner)
@@ -605,7 +617,6 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
         raise CliError(f"--episodes must be >= 1, got {args.episodes}")
     if args.seed < 0:
         raise CliError(f"--seed must be >= 0 (episode i is reset with seed + i), got {args.seed}")
-    given = parse_env_kwargs(args.env_kwargs)
     try:
         found = algorithm_of(path if path.exists() else path.with_suffix(".zip"))
     except ValueError:  # the zip does not tell: --algo says it
@@ -624,12 +635,13 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
             raise CliError(
                 f"{path} was trained on data of {recorded}, not {args.env}; evaluate it on {recorded} (leave out --env)"
             )
-        env_kwargs = _evaluation_kwargs(given, getattr(model, "env_kwargs", None) or {})
+        recorded_kwargs = getattr(model, "env_kwargs", None) or {}
+        env_kwargs = _evaluation_kwargs(over_env_kwargs(args.env_kwargs, recorded_kwargs), recorded_kwargs)
         actor = model
     else:  # an online algorithm's model, e.g. the behaviour policy of a dataset, on the same seeded episodes
         if args.env is None:
             raise CliError(f"{path} is not a BCQQ model and records no environment: pass --env ID")
-        env_id, env_kwargs = args.env, given or {}
+        env_id, env_kwargs = args.env, parse_env_kwargs(args.env_kwargs) or {}
         actor = _behaviour(str(path), args.algo, env_id)
         vec_normalize = _vec_normalize_file(args.vecnormalize, str(path), env_id)
         if vec_normalize is not None:
@@ -644,10 +656,11 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
 
 def _evaluation_kwargs(given: dict | None, recorded: dict) -> dict:
     """The keyword arguments ``evaluate`` makes a BCQQ model's env with: those its data's env was made with, or
-    --env-kwargs (said when they differ: the model is then evaluated in an env other than its data's)."""
+    --env-kwargs over them (said when they differ: the model is then evaluated in an env other than its data's)."""
     if given is None or given == recorded:
         return recorded
-    print(f"note: the model's data came from its env with {recorded or 'the registered arguments'}; evaluating with {given}")
+    registered = "the registered arguments"
+    print(f"note: the model's data came from its env with {recorded or registered}; evaluating with {given or registered}")
     return given
 
 
@@ -799,7 +812,7 @@ def cmd_experiment(args: argparse.Namespace) -> None:
 
 # ------------------------------------------------------------------------------------------------ parser
 def _env_kwargs_option(parser: argparse.ArgumentParser, help_text: str) -> None:
-    parser.add_argument("--env-kwargs", nargs="+", default=None, metavar="KEY:VALUE", help=help_text)
+    parser.add_argument("--env-kwargs", nargs="*", default=None, metavar="KEY:VALUE", help=help_text)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -845,7 +858,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--env", default=None, help="the env id to record with the model (default: the data's)")
     _env_kwargs_option(
-        p, "the env's keyword arguments to record with the model (default: the data's); an --eval-env of the same id gets them"
+        p,
+        "the env's keyword arguments to record with the model, over the data's (--env-kwargs alone: the registered env); "
+        "an --eval-env of the same id gets them",
     )
     p.add_argument("--n-actions", type=int, default=None, help="number of actions, for data that does not record it")
     p.add_argument("--eval-env", default=None, help="evaluate during training in this env (default: the data's env)")
@@ -886,7 +901,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--algo", default=None, help="the algorithm of an SB3 --model (default: read from the zip)")
     p.add_argument("--env", default=None, help="default: the env a BCQQ model's data came from (needed for other models)")
-    _env_kwargs_option(p, "the env's keyword arguments (default: those a BCQQ model's data came with)")
+    _env_kwargs_option(
+        p, "the env's keyword arguments, over those a BCQQ model's data came with (--env-kwargs alone: the registered env)"
+    )
     p.add_argument("--episodes", type=int, default=10, help="number of episodes (default 10)")
     p.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i")
     p.add_argument(

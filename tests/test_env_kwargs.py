@@ -129,13 +129,27 @@ def test_the_command_line_collects_trains_and_evaluates_in_the_env_with_its_argu
     printed = capsys.readouterr().out
     assert "note: the model's data came from its env with {'sutton_barto_reward': True}; evaluating with" in printed
     assert "CartPole-v1 {'sutton_barto_reward': False}, 3 episodes" in printed
+    # as rl-zoo's enjoy: the pairs given update the model's, the others stay; the option alone: the registered env
+    main(["evaluate", "--model", str(model), "--episodes", "3", "--env-kwargs", "max_episode_steps:7"])
+    printed = capsys.readouterr().out
+    assert "CartPole-v1 {'sutton_barto_reward': True, 'max_episode_steps': 7}, 3 episodes" in printed
+    expected = evaluate_seeded(BCQQ.load(model), "CartPole-v1", 3, seed=1000, env_kwargs={**SUTTON, "max_episode_steps": 7})
+    assert f"mean {expected.mean():.1f} " in printed and expected.max() <= 0
+    main(["evaluate", "--model", str(model), "--episodes", "3", "--env-kwargs"])
+    printed = capsys.readouterr().out
+    assert "evaluating with the registered arguments" in printed and "CartPole-v1, 3 episodes" in printed
+    registered = evaluate_seeded(BCQQ.load(model), "CartPole-v1", 3, seed=1000, env_kwargs={})
+    assert f"mean {registered.mean():.1f} " in printed and registered.min() > 0
     conf = tmp_path / "conf.yml"  # a conf file's env_kwargs are the env's, as --env-kwargs are
     conf.write_text(yaml.safe_dump(dict(batch_size=16, env_kwargs=dict(max_episode_steps=60))))
     other = tmp_path / "conf_model.zip"
-    main(
-        ["train", "--data", str(data), "--policy", "MlpPolicy", "--steps", "5", "--conf-file", str(conf), "--out", str(other)]
-    )
-    assert BCQQ.load(other).env_kwargs == {"max_episode_steps": 60}
+    train_conf = ["train", "--data", str(data), "--policy", "MlpPolicy", "--steps", "5", "--conf-file", str(conf), "--out"]
+    main([*train_conf, str(other)])
+    assert BCQQ.load(other).env_kwargs == {**SUTTON, "max_episode_steps": 60}  # over the data's
+    main([*train_conf, str(tmp_path / "over.zip"), "--env-kwargs", "max_episode_steps:70"])
+    assert BCQQ.load(tmp_path / "over.zip").env_kwargs == {**SUTTON, "max_episode_steps": 70}  # then --env-kwargs
+    main([*train_conf, str(tmp_path / "plain.zip"), "--env-kwargs"])
+    assert BCQQ.load(tmp_path / "plain.zip").env_kwargs == {}
     for args, message in [
         (
             ["train", "--data", str(data), "--hyperparams", "env_id:'Acrobot-v1'", "--out", str(tmp_path / "y.zip")],
