@@ -262,6 +262,40 @@ def _vec_normalize_file(given: str | None, policy: str, env_id: str) -> pathlib.
     return zoo if model and zoo.is_file() else None
 
 
+def _zoo_env_kwargs(policy: str, env_id: str) -> tuple[dict, pathlib.Path | None]:
+    """The env keyword arguments an rl-zoo run trained a saved model with: ``env_kwargs`` of ``<the model's
+    folder>/<env id>/args.yml`` where that file exists (as rl-zoo's enjoy reads them), with the file; else none."""
+    path = pathlib.Path(policy).parent / env_id / "args.yml"
+    if policy in ("random", "expert") or not path.is_file():
+        return {}, None
+    from sb3_bcqq.common.envs import check_env_kwargs
+    from sb3_bcqq.common.yaml_files import load_yaml
+
+    try:
+        saved = load_yaml(path.read_text())
+    except Exception as err:  # yaml's errors, and text that is not YAML
+        raise CliError(f"{path}: not the args.yml rl-zoo saves ({err}); move it away or pass --env-kwargs") from err
+    kwargs = saved.get("env_kwargs") if isinstance(saved, dict) else None
+    if not kwargs:
+        return {}, path
+    try:
+        return check_env_kwargs(kwargs, f"{path}'s env_kwargs"), path
+    except ValueError as err:
+        raise CliError(str(err)) from err
+
+
+def _policy_env_kwargs(items: list[str] | None, policy: str, env_id: str) -> dict:
+    """The env keyword arguments to run a saved policy in: its rl-zoo run's (:func:`_zoo_env_kwargs`, said when used),
+    updated by --env-kwargs."""
+    saved, path = _zoo_env_kwargs(policy, env_id)
+    env_kwargs = over_env_kwargs(items, saved)
+    if env_kwargs is None:
+        env_kwargs = saved
+    if saved:
+        print(f"the policy's rl-zoo run made {env_id} with {saved} ({path}): using {env_kwargs or 'the registered env'}")
+    return env_kwargs
+
+
 def cmd_collect(args: argparse.Namespace) -> None:
     from sb3_bcqq.common.envs import make_env
     from sb3_bcqq.common.spaces import observations_match
@@ -281,7 +315,7 @@ def cmd_collect(args: argparse.Namespace) -> None:
                 f"not {suffix!r} files"
             )
         output_file(pathlib.Path(out) if suffix == ".pkl" else npz_path(out), args.overwrite)
-    env_kwargs = parse_env_kwargs(args.env_kwargs) or {}
+    env_kwargs = _policy_env_kwargs(args.env_kwargs, args.policy, args.env)
     env = make_env(args.env, env_kwargs)
     policy = _behaviour(args.policy, args.algo, args.env)
     if hasattr(policy, "observation_space") and not observations_match(policy.observation_space, env.observation_space):
@@ -641,7 +675,7 @@ def cmd_evaluate(args: argparse.Namespace) -> None:
     else:  # an online algorithm's model, e.g. the behaviour policy of a dataset, on the same seeded episodes
         if args.env is None:
             raise CliError(f"{path} is not a BCQQ model and records no environment: pass --env ID")
-        env_id, env_kwargs = args.env, parse_env_kwargs(args.env_kwargs) or {}
+        env_id, env_kwargs = args.env, _policy_env_kwargs(args.env_kwargs, str(path), args.env)
         actor = _behaviour(str(path), args.algo, env_id)
         vec_normalize = _vec_normalize_file(args.vecnormalize, str(path), env_id)
         if vec_normalize is not None:

@@ -1,5 +1,6 @@
 """The command line as an experiment tool (rl-zoo's conventions): collect -> train -> evaluate, options, errors."""
 
+import collections
 import json
 import re
 import shutil
@@ -129,6 +130,50 @@ def test_collect_normalises_what_an_rl_zoo_model_sees_with_its_saved_statistics(
         with pytest.raises(SystemExit) as exit_info:
             main([*common, *extra, "--out", str(tmp_path / "x.npz")])
         assert exit_info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_collect_and_evaluate_make_the_env_an_rl_zoo_model_was_trained_in(tmp_path, capsys):
+    import yaml
+
+    run = tmp_path / "logs" / "ppo" / "CartPole-v1_1"  # rl-zoo's layout; args.yml as its ExperimentManager dumps it
+    (run / "CartPole-v1").mkdir(parents=True)
+    PPO("MlpPolicy", "CartPole-v1", n_steps=64, batch_size=32, seed=0).save(run / "CartPole-v1.zip")
+    saved = dict(algo="ppo", env="CartPole-v1", env_kwargs=dict(sutton_barto_reward=True), seed=0, n_timesteps=-1)
+    (run / "CartPole-v1" / "args.yml").write_text(yaml.dump(collections.OrderedDict(sorted(saved.items()))))
+    assert (run / "CartPole-v1" / "args.yml").read_text().startswith("!!python/object/apply:collections.OrderedDict")
+    common = ["collect", "--policy", str(run / "CartPole-v1.zip"), "--n", "60", "--out"]
+    main([*common, str(tmp_path / "zoo.npz")])
+    assert "the policy's rl-zoo run made CartPole-v1 with {'sutton_barto_reward': True}" in capsys.readouterr().out
+    data = load_npz(tmp_path / "zoo.npz")
+    assert data.env_kwargs == {"sutton_barto_reward": True} and buffer_arrays(data)["reward"].max() <= 0
+    main([*common, str(tmp_path / "limit.npz"), "--env-kwargs", "max_episode_steps:9"])  # updates the run's, as enjoy
+    assert load_npz(tmp_path / "limit.npz").env_kwargs == {"sutton_barto_reward": True, "max_episode_steps": 9}
+    main([*common, str(tmp_path / "plain.npz"), "--env-kwargs"])  # the option alone: the registered env
+    plain = load_npz(tmp_path / "plain.npz")
+    assert plain.env_kwargs == {} and buffer_arrays(plain)["reward"].min() == 1
+    main(["evaluate", "--model", str(run / "CartPole-v1.zip"), "--env", "CartPole-v1", "--episodes", "2"])
+    printed = capsys.readouterr().out
+    ppo = PPO.load(run / "CartPole-v1.zip")
+    expected = evaluate_seeded(ppo, "CartPole-v1", 2, 1000, env_kwargs={"sutton_barto_reward": True})
+    assert "CartPole-v1 {'sutton_barto_reward': True}, 2 episodes" in printed and f"mean {expected.mean():.1f} " in printed
+    (run / "CartPole-v1" / "args.yml").write_text("env_kwargs: [1, 2]\n")
+    with pytest.raises(SystemExit) as exit_info:
+        main([*common, str(tmp_path / "x.npz")])
+    assert exit_info.value.code == 2 and "args.yml's env_kwargs must be a mapping of the env's argument names" in (
+        capsys.readouterr().err
+    )
+
+
+def test_the_yaml_rl_zoo_saves_with_a_run_reads_as_plain_values_and_nothing_runs():
+    import yaml
+
+    from sb3_bcqq.common.yaml_files import load_yaml
+
+    saved = collections.OrderedDict([("env_kwargs", {"size": (2, 3)}), ("learning_rate", 1e-3), ("seed", 0)])
+    assert load_yaml(yaml.dump(saved)) == {"env_kwargs": {"size": (2, 3)}, "learning_rate": 0.001, "seed": 0}
+    for text in ("!!python/object/apply:os.getcwd []", "!!python/object/apply:collections.OrderedDict [[1, 2], [3]]"):
+        with pytest.raises(yaml.YAMLError):
+            load_yaml(text)
 
 
 def test_collect_with_any_sb3_algorithm_and_into_minari(tmp_path, monkeypatch, capsys):
