@@ -120,12 +120,10 @@ def test_a_run_killed_mid_trial_and_resumed_gives_the_uninterrupted_table(tmp_pa
     )
     run_experiment(spec, tmp_path / "straight", workers=1, verbose=0)
 
-    def start(out, stdout=subprocess.DEVNULL):
+    def start(out, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL):
         """The run on the command line, in a session of its own (its Ray head and workers join it)."""
         command = [sys.executable, "-m", "sb3_bcqq", "experiment", "run", str(spec), "--out", str(out), "--workers", "1"]
-        return subprocess.Popen(
-            [*command, "-v", "0"], start_new_session=True, stdout=stdout, stderr=subprocess.DEVNULL, text=True
-        )
+        return subprocess.Popen([*command, "-v", "0"], start_new_session=True, stdout=stdout, stderr=stderr, text=True)
 
     out = tmp_path / "killed"
     process = start(out)
@@ -150,7 +148,7 @@ def test_a_run_killed_mid_trial_and_resumed_gives_the_uninterrupted_table(tmp_pa
     # SIGTERM (a batch system's time limit) stops the run as Ctrl-C does: Tune ends its trials, the summary says what
     # is left, Ray's processes end with the run, and --resume goes on from the checkpoints
     out = tmp_path / "stopped"
-    process = start(out, stdout=subprocess.PIPE)
+    process = start(out, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     first = out / "trials" / "vqc__default__n25__d0__s0" / "checkpoint" / "state.json"
     try:
         deadline = time.time() + 300
@@ -165,6 +163,7 @@ def test_a_run_killed_mid_trial_and_resumed_gives_the_uninterrupted_table(tmp_pa
     finally:
         kill_session(process.pid)
     assert process.returncode == 1 and "1 stopped before their end (--resume continues them)" in text, text
+    assert "Experiment has been interrupted" not in text and "Tuner.restore" not in text  # Tune's own advice: not ours
     assert not left
     run_experiment(spec, out, workers=1, verbose=0, resume=True)
     assert rows_of(out) == rows_of(tmp_path / "straight")

@@ -106,19 +106,31 @@ def _env_module_path(env_id: str) -> dict[str, str]:
     return {"PYTHONPATH": os.pathsep.join([root, *paths])}
 
 
+class _WithoutRestoreHint(logging.Filter):
+    """Drops Tune's closing advice after an interruption, to resume with ``Tuner.restore(...)``: a spec's run resumes
+    with ``--resume`` (``run_experiment(..., resume=True)``), which the run's summary names."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "Tuner.restore(" not in record.getMessage()
+
+
 @contextmanager
 def _without_tune_loggers() -> Iterator[None]:
     """Tune's own CSV / JSON / TensorBoard result loggers off while it runs (each trial writes its rows and checkpoints
     itself; Tune's copies cost time per result), the environment restored afterwards. Tune's closing warning that it
-    found none of those copies is silenced with them; the run's own summary says what completed."""
+    found none of those copies is silenced with them, and its advice to resume with ``Tuner.restore``; the run's own
+    summary says what completed and what ``--resume`` continues."""
     analysis = logging.getLogger("ray.tune.analysis.experiment_analysis")
     level = analysis.level
     analysis.setLevel(logging.ERROR)
+    tune_log, hint = logging.getLogger("ray.tune.tune"), _WithoutRestoreHint()
+    tune_log.addFilter(hint)
     try:
         with _environment(TUNE_DISABLE_AUTO_CALLBACK_LOGGERS="1"):
             yield
     finally:
         analysis.setLevel(level)
+        tune_log.removeFilter(hint)
 
 
 def _tune_trial(config: dict) -> None:
