@@ -269,12 +269,15 @@ def _zoo_env_kwargs(policy: str, env_id: str) -> tuple[dict, pathlib.Path | None
     if policy in ("random", "expert") or not path.is_file():
         return {}, None
     from sb3_bcqq.common.envs import check_env_kwargs
+    from sb3_bcqq.common.imports import require
     from sb3_bcqq.common.yaml_files import load_yaml
 
+    yaml = require("yaml", "pip install pyyaml (or: pip install 'sb3-bcqq[experiments]')")
     try:
         saved = load_yaml(path.read_text())
-    except Exception as err:  # yaml's errors, and text that is not YAML
-        raise CliError(f"{path}: not the args.yml rl-zoo saves ({err}); move it away or pass --env-kwargs") from err
+    except yaml.YAMLError as err:
+        first = str(err).splitlines()[0]
+        raise CliError(f"{path}: not the args.yml rl-zoo saves ({first}); move it away or pass --env-kwargs") from err
     kwargs = saved.get("env_kwargs") if isinstance(saved, dict) else None
     if not kwargs:
         return {}, path

@@ -156,12 +156,14 @@ def test_collect_and_evaluate_make_the_env_an_rl_zoo_model_was_trained_in(tmp_pa
     ppo = PPO.load(run / "CartPole-v1.zip")
     expected = evaluate_seeded(ppo, "CartPole-v1", 2, 1000, env_kwargs={"sutton_barto_reward": True})
     assert "CartPole-v1 {'sutton_barto_reward': True}, 2 episodes" in printed and f"mean {expected.mean():.1f} " in printed
-    (run / "CartPole-v1" / "args.yml").write_text("env_kwargs: [1, 2]\n")
-    with pytest.raises(SystemExit) as exit_info:
-        main([*common, str(tmp_path / "x.npz")])
-    assert exit_info.value.code == 2 and "args.yml's env_kwargs must be a mapping of the env's argument names" in (
-        capsys.readouterr().err
-    )
+    for text, message in [
+        ("env_kwargs: [1, 2]\n", "args.yml's env_kwargs must be a mapping of the env's argument names"),
+        ("!!python/object/apply:os.getcwd []\n", "args.yml: not the args.yml rl-zoo saves (could not determine a"),
+    ]:
+        (run / "CartPole-v1" / "args.yml").write_text(text)
+        with pytest.raises(SystemExit) as exit_info:
+            main([*common, str(tmp_path / "x.npz")])
+        assert exit_info.value.code == 2 and message in capsys.readouterr().err
 
 
 def test_the_yaml_rl_zoo_saves_with_a_run_reads_as_plain_values_and_nothing_runs():
