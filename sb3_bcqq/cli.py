@@ -977,7 +977,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--agents", default=None, help="run only these agents' trials, comma-separated (the rest stay for --resume)"
     )
-    p.add_argument("-v", "--verbose", type=int, default=1, help="Ray Tune's progress output, 0 (none) to 3 (default 1)")
+    p.add_argument("-v", "--verbose", type=int, default=1, help="Ray Tune's progress output, 0 (warnings) to 3 (default 1)")
     p.set_defaults(func=cmd_experiment)
     return parser
 

@@ -65,12 +65,15 @@ def kill_session(sid):
             pass
 
 
-def test_a_grid_gives_exactly_the_expected_rows_and_a_summary(tmp_path):
+def test_a_grid_gives_exactly_the_expected_rows_and_a_summary(tmp_path, capsys):
     spec = write_spec(tmp_path / "tiny.yml")
     with pytest.raises(ExperimentError, match="has no agent dqn; its agents: mlp, vqc"):
         run_experiment(spec, tmp_path / "out", agents=["mlp", "dqn"])
     assert not (tmp_path / "out").exists()  # refused before anything is written
+    capsys.readouterr()
     first = run_experiment(spec, tmp_path / "out", workers=2, verbose=0, agents=["mlp"])
+    printed = capsys.readouterr()
+    assert "Configuration for experiment" not in printed.out + printed.err and "Trial status" not in printed.out  # quiet
     assert sorted(first.completed) == ["mlp__default__n25__d0__s0", "mlp__default__n25__d1__s0"] and first.left == 2
     assert "* vqc__default__n25__d1__s0: not run yet (continue with --resume)" in (tmp_path / "out" / "summary.md").read_text()
     summary = run_experiment(spec, tmp_path / "out", workers=2, verbose=0, resume=True)

@@ -133,6 +133,25 @@ def _without_tune_loggers() -> Iterator[None]:
         tune_log.removeFilter(hint)
 
 
+@contextmanager
+def _tune_quiet(verbose: int) -> Iterator[None]:
+    """At ``verbose=0`` Tune prints nothing of its own but warnings: its newer console output prints the experiment's
+    configuration and results folder at every verbosity, so the block runs Tune's older one, silent at 0
+    (``RAY_AIR_NEW_OUTPUT=0``), and leaves out Tune's INFO lines (the state files it wrote). Other verbosities are
+    Tune's own."""
+    if verbose != 0:
+        yield
+        return
+    tune_log = logging.getLogger("ray.tune.tune")
+    level = tune_log.level
+    tune_log.setLevel(logging.WARNING)
+    try:
+        with _environment(RAY_AIR_NEW_OUTPUT="0"):
+            yield
+    finally:
+        tune_log.setLevel(level)
+
+
 def _tune_trial(config: dict) -> None:
     """The Ray Tune trainable: one trial, its metrics reported to Tune after every evaluation."""
     from ray import tune
@@ -239,7 +258,7 @@ def run_experiment(
     :param address: join this Ray cluster instead of starting a local Ray (``"auto"``, ``"HOST:PORT"``)
     :param resume: continue the run that ``out`` holds (finished trials are kept, interrupted ones continue from
         their checkpoints), with its spec or one that adds trials to it (:func:`prepare_folder`)
-    :param verbose: Tune's verbosity (0 quiet, 1 status tables)
+    :param verbose: Tune's verbosity (0 quiet but for warnings, 1 status tables)
     :param report: write ``evaluations.csv``, ``summary.md`` and the plots at the end
     :param agents: run only these agents' trials (default: all); the others stay pending for a later ``resume``, and
         the report covers what is complete
@@ -287,6 +306,7 @@ def run_experiment(
                         num_cpus=workers or cpus,
                         include_dashboard=False,
                         log_to_driver=False,
+                        logging_level=logging.WARNING if verbose == 0 else logging.INFO,
                     )
             try:
                 tune = tune_module()
@@ -307,7 +327,7 @@ def run_experiment(
                         verbose=verbose,
                     ),
                 )
-                with _without_tune_loggers(), _terminate_as_interrupt():
+                with _without_tune_loggers(), _tune_quiet(verbose), _terminate_as_interrupt():
                     tuner.fit()
             finally:
                 if local:  # before the report: Ray's daemons stop now, not after it
