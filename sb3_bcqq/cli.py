@@ -158,19 +158,25 @@ def _with_kwargs(env_id: str, env_kwargs: dict) -> str:
     return env_id + (f" {env_kwargs}" if env_kwargs else "")
 
 
-def load_conf_file(path: str, env_id: str | None) -> dict:
-    """A YAML file of settings: a mapping of BCQQ arguments, or rl-zoo's layout (env id -> settings)."""
+def _read_yaml(path: pathlib.Path, problem: str) -> Any:
+    """The YAML document in ``path`` (:func:`~sb3_bcqq.common.yaml_files.load_yaml`); where it is not YAML, a one-line
+    error: ``problem`` with ``{error}`` replaced by the first line of YAML's."""
     from sb3_bcqq.common.imports import require
     from sb3_bcqq.common.yaml_files import load_yaml
 
     yaml = require("yaml", "pip install pyyaml (or: pip install 'sb3-bcqq[experiments]')")
+    try:
+        return load_yaml(path.read_text())
+    except yaml.YAMLError as err:
+        raise CliError(problem.format(error=str(err).splitlines()[0])) from err
+
+
+def load_conf_file(path: str, env_id: str | None) -> dict:
+    """A YAML file of settings: a mapping of BCQQ arguments, or rl-zoo's layout (env id -> settings)."""
     p = pathlib.Path(path)
     if not p.exists():
         raise CliError(f"--conf-file {path}: no such file")
-    try:
-        data = load_yaml(p.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise CliError(f"--conf-file {path}: not valid YAML ({str(err).splitlines()[0]})") from err
+    data = _read_yaml(p, f"--conf-file {path}: not valid YAML ({{error}})") or {}
     if not isinstance(data, dict):
         raise CliError(f"--conf-file {path}: expected a mapping of settings")
     if env_id is not None and isinstance(data.get(env_id), dict):
@@ -258,26 +264,24 @@ def _vec_normalize_file(given: str | None, policy: str, env_id: str) -> pathlib.
         if not pathlib.Path(given).is_file():
             raise CliError(f"--vecnormalize: no file {given!r} (VecNormalize.save's file, e.g. rl-zoo's vecnormalize.pkl)")
         return pathlib.Path(given)
-    zoo = pathlib.Path(policy).parent / env_id / "vecnormalize.pkl"
-    return zoo if model and zoo.is_file() else None
+    return _zoo_file(policy, env_id, "vecnormalize.pkl")
+
+
+def _zoo_file(policy: str, env_id: str, name: str) -> pathlib.Path | None:
+    """rl-zoo's ``<the model's folder>/<env id>/NAME`` beside a saved model ``policy``, where that file exists."""
+    path = pathlib.Path(policy).parent / env_id / name
+    return path if policy not in ("random", "expert") and path.is_file() else None
 
 
 def _zoo_env_kwargs(policy: str, env_id: str) -> tuple[dict, pathlib.Path | None]:
     """The env keyword arguments an rl-zoo run trained a saved model with: ``env_kwargs`` of ``<the model's
     folder>/<env id>/args.yml`` where that file exists (as rl-zoo's enjoy reads them), with the file; else none."""
-    path = pathlib.Path(policy).parent / env_id / "args.yml"
-    if policy in ("random", "expert") or not path.is_file():
+    path = _zoo_file(policy, env_id, "args.yml")
+    if path is None:
         return {}, None
     from sb3_bcqq.common.envs import check_env_kwargs
-    from sb3_bcqq.common.imports import require
-    from sb3_bcqq.common.yaml_files import load_yaml
 
-    yaml = require("yaml", "pip install pyyaml (or: pip install 'sb3-bcqq[experiments]')")
-    try:
-        saved = load_yaml(path.read_text())
-    except yaml.YAMLError as err:
-        first = str(err).splitlines()[0]
-        raise CliError(f"{path}: not the args.yml rl-zoo saves ({first}); move it away or pass --env-kwargs") from err
+    saved = _read_yaml(path, f"{path}: not the args.yml rl-zoo saves ({{error}}); move it away or pass --env-kwargs")
     kwargs = saved.get("env_kwargs") if isinstance(saved, dict) else None
     if not kwargs:
         return {}, path
