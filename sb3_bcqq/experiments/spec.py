@@ -354,213 +354,25 @@ def _check_stored_dataset(source: str, env_id: str, env_kwargs: dict, datasets: 
         )
 
 
-def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None) -> ExperimentSpec:  # noqa: C901
+def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None) -> ExperimentSpec:
     """Check a spec's keys and values; raise :class:`SpecError` naming the file and the key."""
-    if not isinstance(raw, dict):
-        raise SpecError(f"{source}: a spec is a mapping of keys (name, env, datasets, agents, seeds, steps, ...)")
-    unknown = set(raw) - TOP_KEYS
-    if unknown:
-        raise _fail(source, sorted(unknown)[0], f"is not a spec key; the keys are {sorted(TOP_KEYS)}")
-    for key in ("name", "env", "datasets", "agents", "seeds", "steps"):
-        if key not in raw:
-            raise _fail(source, key, "is required")
-    if not isinstance(raw["name"], str) or not _FOLDER_NAME.match(raw["name"]):
-        raise _fail(source, "name", f"must be a name without '/' (it names a folder), got {raw['name']!r}")
-    if not isinstance(raw["env"], str):
-        raise _fail(source, "env", f"must be a gymnasium id, got {raw['env']!r}")
-    _check_registered(source, raw["env"])
+    _check_top_level(source, raw)
     env_kwargs = _checked_env_kwargs(source, raw["env"], raw.get("env_kwargs"))
-    datasets = raw["datasets"]
-    if not isinstance(datasets, dict):
-        raise _fail(source, "datasets", "must be a mapping with a 'kind'")
-    kind = datasets.get("kind")
-    if kind not in DATASET_KINDS:
-        raise _fail(source, "datasets.kind", f"must be one of {DATASET_KINDS}, got {kind!r}")
-    allowed = {"kind", "size", "seeds", *_KIND_KEYS}
-    if set(datasets) - allowed:
-        raise _fail(source, f"datasets.{sorted(set(datasets) - allowed)[0]}", f"is not a dataset key ({sorted(allowed)})")
-    for key, owners in _KIND_KEYS.items():
-        if key in datasets and kind not in owners:
-            kinds = " and ".join(map(repr, owners))
-            raise _fail(source, f"datasets.{key}", f"applies to kind {kinds} only, not {kind!r}; leave it out")
-    if "sample" in datasets:
-        from sb3_bcqq.data.subsets import SAMPLE_UNITS
-
-        if datasets["sample"] not in SAMPLE_UNITS:
-            raise _fail(source, "datasets.sample", f"must be one of {SAMPLE_UNITS}, got {datasets['sample']!r}")
-        if "size" not in datasets:
-            raise _fail(source, "datasets.size", "is required with 'sample' (the transitions each dataset seed draws)")
-    if "size" in datasets:
-        _int_list(source, "datasets.size", datasets["size"], minimum=1)
-    elif kind in ("random", "noisy_expert"):
-        raise _fail(source, "datasets.size", f"is required for kind {kind!r}")
-    datasets = dict(datasets)
-    seeds_given = datasets.get("seeds", [0])
-    if isinstance(seeds_given, dict):
-        size = datasets.get("size")
-        sizes: list = size if isinstance(size, list) else [size]
-        if set(seeds_given) != set(sizes):
-            raise _fail(source, "datasets.seeds", f"as a mapping needs one entry per size {sizes}, got {sorted(seeds_given)}")
-        datasets["seeds"] = {int(k): _int_list(source, f"datasets.seeds.{k}", v) for k, v in seeds_given.items()}
-        all_seeds = sorted({s for v in datasets["seeds"].values() for s in v})
-    else:
-        datasets["seeds"] = _int_list(source, "datasets.seeds", seeds_given)
-        all_seeds = datasets["seeds"]
-    if kind == "noisy_expert":
-        eps = datasets.setdefault("epsilon", 0.1)
-        if not isinstance(eps, (int, float)) or not 0 <= eps <= 1:
-            raise _fail(source, "datasets.epsilon", f"must lie in [0, 1], got {eps!r}")
-        if raw["env"] != "CartPole-v1":
-            raise _fail(source, "datasets.kind", "noisy_expert uses the CartPole expert: env must be CartPole-v1")
-    if kind == "minari" and not isinstance(datasets.get("id"), str):
-        raise _fail(source, "datasets.id", "must name a Minari dataset (an id or a dataset folder)")
-    if kind == "file":
-        if not isinstance(datasets.get("path"), str):
-            raise _fail(source, "datasets.path", "must be the path of a dataset file (.npz, .pkl or .h5)")
-        path = pathlib.Path(datasets["path"])
-        if not path.is_absolute() and base is not None:
-            path = base / path
-        if not path.exists():
-            raise _fail(source, "datasets.path", f"names {path}, which does not exist")
-        datasets["path"] = str(path.resolve())  # the trials run in other working directories
-    if kind in ("minari", "file"):
-        if len(all_seeds) > 1 and "sample" not in datasets:
-            raise _fail(
-                source,
-                "datasets.seeds",
-                f"names {len(all_seeds)} datasets of one {kind} dataset, and without 'sample' every one would read the same "
-                "first transitions; set sample: episodes or sample: transitions (each dataset seed draws its own), or "
-                "give one seed",
-            )
-        _check_stored_dataset(source, raw["env"], env_kwargs, datasets)
+    datasets, all_seeds = _checked_datasets(source, raw["env"], env_kwargs, raw["datasets"], base)
     agents = raw["agents"]
     if not isinstance(agents, dict) or not agents:
         raise _fail(source, "agents", "must map agent names to BCQQ settings")
-    import inspect
-
-    from sb3_bcqq.bcqq.bcqq import BCQQ  # the keyword arguments the agents may set
-    from sb3_bcqq.bcqq.policies import BCQQPolicy
-    from sb3_bcqq.common.schedules import SCHEDULED, is_schedule_text, with_schedules
-
-    parameters = inspect.signature(BCQQ.__init__).parameters
-    bcqq_args = set(parameters) - {"self", "env", "replay_buffer", "_init_setup_model"}
-    policy_options = BCQQPolicy.option_names()
-    numeric = {k for k, p in parameters.items() if isinstance(p.default, (int, float)) and not isinstance(p.default, bool)}
-
-    def check_number(key: str, argument: str, value: Any) -> None:
-        if argument in SCHEDULED and is_schedule_text(value):  # rl-zoo's lin_X, read by with_schedules
-            return
-        if argument in numeric and isinstance(value, str):  # e.g. a quoted "0.001", which BCQQ would get as text
-            raise _fail(source, key, f"must be a number, got the string {value!r}")
-
+    arguments = _BCQQArguments.read()
     for name, settings in agents.items():
-        if not isinstance(name, str) or not _FOLDER_NAME.match(name):
-            raise _fail(source, f"agents.{name}", "must be named without '/' (its name is part of its trials' folders)")
-        if not isinstance(settings, dict) or "policy" not in settings:
-            raise _fail(source, f"agents.{name}", "must be a mapping with a 'policy' (MlpPolicy or VQCPolicy)")
-        if not isinstance(settings.get("policy_kwargs", {}), dict):
-            raise _fail(source, f"agents.{name}.policy_kwargs", f"must be a mapping, got {settings['policy_kwargs']!r}")
-        if settings["policy"] not in _POLICIES:
-            raise _fail(source, f"agents.{name}.policy", f"must be MlpPolicy or VQCPolicy, got {settings['policy']!r}")
-        for key in settings:
-            if key in _ENV_ARGUMENTS:
-                raise _fail(
-                    source, f"agents.{name}.{key}", "is the spec's, for every agent: set env (and env_kwargs) at the top"
-                )
-            if key in policy_options and key not in bcqq_args:
-                raise _fail(source, f"agents.{name}.{key}", "is a policy option: put it under policy_kwargs")
-            if key not in bcqq_args | {"dataset_seeds", "steps"}:
-                raise _fail(source, f"agents.{name}.{key}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
-            check_number(f"agents.{name}.{key}", key, settings[key])
-        if "dataset_seeds" in settings:
-            seeds = _int_list(source, f"agents.{name}.dataset_seeds", settings["dataset_seeds"])
-            if set(seeds) - set(all_seeds):
-                raise _fail(source, f"agents.{name}.dataset_seeds", f"must be among datasets.seeds {all_seeds}")
-        if "steps" in settings:
-            _positive_int(source, f"agents.{name}.steps", settings["steps"])
-        for key in _RUNNER_KEYS:
-            if key in settings:
-                raise _fail(source, f"agents.{name}.{key}", "is set by the runner, not the spec")
+        _check_agent(source, name, settings, all_seeds, arguments)
     seeds = _int_list(source, "seeds", raw["seeds"])
     steps = _positive_int(source, "steps", raw["steps"])
-    evaluation = dict(every=1000, episodes=10, seed=1000)
-    given = raw.get("evaluation") or {}
-    if not isinstance(given, dict) or set(given) - set(evaluation):
-        raise _fail(source, "evaluation", f"takes the keys {sorted(evaluation)}, got {given!r}")
-    evaluation.update(given)
-    for key in ("every", "episodes"):
-        _positive_int(source, f"evaluation.{key}", evaluation[key])
-    if not isinstance(evaluation["seed"], int) or isinstance(evaluation["seed"], bool) or evaluation["seed"] < 0:
-        raise _fail(source, "evaluation.seed", f"must be an integer >= 0 (a reset seed), got {evaluation['seed']!r}")
-    early = raw.get("early_stopping")
-    if early is not None:
-        if not isinstance(early, dict) or early.get("rule") not in EARLY_STOPPING_RULES:
-            raise _fail(source, "early_stopping.rule", f"must be one of {EARLY_STOPPING_RULES}")
-        if set(early) - {"rule", "threshold", "every"}:
-            raise _fail(source, "early_stopping", "takes the keys rule, threshold, every")
-        if "every" in early and early["rule"] != "authors":
-            raise _fail(
-                source,
-                "early_stopping.every",
-                "applies to the rule 'authors' only (its own one-episode checks); the rule 'paper' stops at the "
-                "evaluations, every evaluation.every steps",
-            )
-        if "threshold" not in early and (raw["env"] != "CartPole-v1" or env_kwargs):
-            made = f"env {raw['env']}" + (f" with env_kwargs {env_kwargs}" if env_kwargs else "")
-            raise _fail(
-                source,
-                "early_stopping.threshold",
-                f"is needed for {made}: the default, 500, is the registered CartPole-v1's largest return",
-            )
-        early = dict(dict(threshold=500.0, every=50), **early)
-        _positive_int(source, "early_stopping.every", early["every"])
-        _number(source, "early_stopping.threshold", early["threshold"])
+    evaluation = _checked_evaluation(source, raw.get("evaluation"))
+    early = _checked_early_stopping(source, raw["env"], env_kwargs, raw.get("early_stopping"))
     search = raw.get("search")
     if search is not None:
-        if not isinstance(search, dict) or not isinstance(search.get("grid"), dict) or not search["grid"]:
-            raise _fail(source, "search.grid", "must map agent settings (dotted keys) to lists of values")
-        for dotted, values in search["grid"].items():
-            if not isinstance(values, list) or not values:
-                raise _fail(source, f"search.grid.{dotted}", "must be a non-empty list of values")
-            twice = [v for i, v in enumerate(values) if v in values[:i]]
-            if twice:
-                raise _fail(source, f"search.grid.{dotted}", f"lists {twice[0]!r} more than once; give each value once")
-            if dotted.split(".")[0] in policy_options - bcqq_args:
-                raise _fail(source, f"search.grid.{dotted}", f"is a policy option: write policy_kwargs.{dotted}")
-            if dotted.split(".")[0] not in bcqq_args:
-                raise _fail(source, f"search.grid.{dotted}", f"is not a BCQQ argument ({sorted(bcqq_args)})")
-            if dotted.split(".")[0] in _ENV_ARGUMENTS:
-                raise _fail(source, f"search.grid.{dotted}", "is the spec's env, the same for every trial: one env per spec")
-            if dotted in _RUNNER_KEYS:
-                raise _fail(source, f"search.grid.{dotted}", "is set by the runner, not the spec (training seeds: seeds)")
-            for value in values:
-                check_number(f"search.grid.{dotted}", dotted, value)
-                if dotted == "policy" and value not in _POLICIES:
-                    raise _fail(source, "search.grid.policy", f"must list MlpPolicy or VQCPolicy, got {value!r}")
-        names = search.get("agents", list(agents))
-        if not isinstance(names, list) or set(names) - set(agents):
-            raise _fail(source, "search.agents", f"must list agents of the spec ({sorted(agents)})")
-    summary = dict(threshold=registered_threshold(raw["env"]), bootstrap=2000)
-    given = raw.get("summary") or {}
-    if not isinstance(given, dict) or set(given) - set(summary):
-        raise _fail(source, "summary", f"takes the keys {sorted(summary)}")
-    summary.update(given)
-    if env_kwargs and "threshold" not in given:
-        raise _fail(
-            source,
-            "summary.threshold",
-            f"is needed with env_kwargs {env_kwargs}: the env's registered reward_threshold is for the env as registered; "
-            "give the return its runs are counted solved at, e.g. summary: {threshold: 1.0}",
-        )
-    if summary["threshold"] is None:
-        raise _fail(
-            source,
-            "summary.threshold",
-            f"is needed: env {raw['env']} registers no reward_threshold, the return its runs are counted solved at; "
-            "give one, e.g. summary: {threshold: 1.0}",
-        )
-    _number(source, "summary.threshold", summary["threshold"])
-    _positive_int(source, "summary.bootstrap", summary["bootstrap"])
+        _check_search(source, search, agents, arguments)
+    summary = _checked_summary(source, raw["env"], env_kwargs, raw.get("summary"))
     every = _positive_int(source, "checkpoint_every", raw.get("checkpoint_every", 1))
     spec = ExperimentSpec(
         name=raw["name"],
@@ -579,7 +391,285 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
         source=source,
         raw=json.loads(json.dumps(raw)),
     )
+    _check_configurations(spec)
+    return spec
+
+
+def _check_top_level(source: str, raw: Any) -> None:
+    """The spec is a mapping of known keys with the required ones, a folder-safe ``name`` and a registered ``env``."""
+    if not isinstance(raw, dict):
+        raise SpecError(f"{source}: a spec is a mapping of keys (name, env, datasets, agents, seeds, steps, ...)")
+    unknown = set(raw) - TOP_KEYS
+    if unknown:
+        raise _fail(source, sorted(unknown)[0], f"is not a spec key; the keys are {sorted(TOP_KEYS)}")
+    for key in ("name", "env", "datasets", "agents", "seeds", "steps"):
+        if key not in raw:
+            raise _fail(source, key, "is required")
+    if not isinstance(raw["name"], str) or not _FOLDER_NAME.match(raw["name"]):
+        raise _fail(source, "name", f"must be a name without '/' (it names a folder), got {raw['name']!r}")
+    if not isinstance(raw["env"], str):
+        raise _fail(source, "env", f"must be a gymnasium id, got {raw['env']!r}")
+    _check_registered(source, raw["env"])
+
+
+def _checked_datasets(
+    source: str, env_id: str, env_kwargs: dict, given: Any, base: pathlib.Path | None
+) -> tuple[dict, list[int]]:
+    """The ``datasets`` section with its defaults (``seeds``, a ``noisy_expert``'s ``epsilon``) and a ``file``'s path
+    made absolute, and every dataset seed of the spec."""
+    _check_dataset_keys(source, given)
+    datasets = dict(given)
+    datasets["seeds"], all_seeds = _checked_dataset_seeds(source, datasets)
+    kind = datasets["kind"]
+    if kind == "noisy_expert":
+        eps = datasets.setdefault("epsilon", 0.1)
+        if not isinstance(eps, (int, float)) or not 0 <= eps <= 1:
+            raise _fail(source, "datasets.epsilon", f"must lie in [0, 1], got {eps!r}")
+        if env_id != "CartPole-v1":
+            raise _fail(source, "datasets.kind", "noisy_expert uses the CartPole expert: env must be CartPole-v1")
+    if kind == "minari" and not isinstance(datasets.get("id"), str):
+        raise _fail(source, "datasets.id", "must name a Minari dataset (an id or a dataset folder)")
+    if kind == "file":
+        datasets["path"] = _checked_dataset_path(source, datasets.get("path"), base)
+    if kind in ("minari", "file"):
+        if len(all_seeds) > 1 and "sample" not in datasets:
+            raise _fail(
+                source,
+                "datasets.seeds",
+                f"names {len(all_seeds)} datasets of one {kind} dataset, and without 'sample' every one would read the same "
+                "first transitions; set sample: episodes or sample: transitions (each dataset seed draws its own), or "
+                "give one seed",
+            )
+        _check_stored_dataset(source, env_id, env_kwargs, datasets)
+    return datasets, all_seeds
+
+
+def _check_dataset_keys(source: str, given: Any) -> None:
+    """``datasets`` is a mapping with a known ``kind``, the keys of that kind, and ``size`` where it is needed."""
+    if not isinstance(given, dict):
+        raise _fail(source, "datasets", "must be a mapping with a 'kind'")
+    kind = given.get("kind")
+    if kind not in DATASET_KINDS:
+        raise _fail(source, "datasets.kind", f"must be one of {DATASET_KINDS}, got {kind!r}")
+    allowed = {"kind", "size", "seeds", *_KIND_KEYS}
+    if set(given) - allowed:
+        raise _fail(source, f"datasets.{sorted(set(given) - allowed)[0]}", f"is not a dataset key ({sorted(allowed)})")
+    for key, owners in _KIND_KEYS.items():
+        if key in given and kind not in owners:
+            kinds = " and ".join(map(repr, owners))
+            raise _fail(source, f"datasets.{key}", f"applies to kind {kinds} only, not {kind!r}; leave it out")
+    if "sample" in given:
+        from sb3_bcqq.data.subsets import SAMPLE_UNITS
+
+        if given["sample"] not in SAMPLE_UNITS:
+            raise _fail(source, "datasets.sample", f"must be one of {SAMPLE_UNITS}, got {given['sample']!r}")
+        if "size" not in given:
+            raise _fail(source, "datasets.size", "is required with 'sample' (the transitions each dataset seed draws)")
+    if "size" in given:
+        _int_list(source, "datasets.size", given["size"], minimum=1)
+    elif kind in ("random", "noisy_expert"):
+        raise _fail(source, "datasets.size", f"is required for kind {kind!r}")
+
+
+def _checked_dataset_path(source: str, path: Any, base: pathlib.Path | None) -> str:
+    """A ``file`` dataset's path, made absolute (relative paths are the spec's: the trials run in other working
+    directories)."""
+    if not isinstance(path, str):
+        raise _fail(source, "datasets.path", "must be the path of a dataset file (.npz, .pkl or .h5)")
+    resolved = pathlib.Path(path)
+    if not resolved.is_absolute() and base is not None:
+        resolved = base / resolved
+    if not resolved.exists():
+        raise _fail(source, "datasets.path", f"names {resolved}, which does not exist")
+    return str(resolved.resolve())
+
+
+def _checked_dataset_seeds(source: str, datasets: dict) -> tuple[list[int] | dict[int, list[int]], list[int]]:
+    """``datasets.seeds`` (default ``[0]``; a mapping needs one list per size) and all of its seeds, sorted."""
+    given = datasets.get("seeds", [0])
+    if not isinstance(given, dict):
+        seeds = _int_list(source, "datasets.seeds", given)
+        return seeds, seeds
+    size = datasets.get("size")
+    sizes: list = size if isinstance(size, list) else [size]
+    if set(given) != set(sizes):
+        raise _fail(source, "datasets.seeds", f"as a mapping needs one entry per size {sizes}, got {sorted(given)}")
+    per_size = {int(k): _int_list(source, f"datasets.seeds.{k}", v) for k, v in given.items()}
+    return per_size, sorted({s for v in per_size.values() for s in v})
+
+
+@dataclass(frozen=True)
+class _BCQQArguments:
+    """The names an agent or a search point is checked against: ``names``, the keyword arguments of :class:`BCQQ`
+    (of which the env's and the runner's are refused apart); ``policy_options``, the policy's (refused with a pointer
+    to ``policy_kwargs``); ``numeric``, those whose defaults are numbers (a quoted number is refused)."""
+
+    names: set[str]
+    policy_options: set[str]
+    numeric: set[str]
+
+    @classmethod
+    def read(cls) -> _BCQQArguments:
+        import inspect
+
+        from sb3_bcqq.bcqq.bcqq import BCQQ
+        from sb3_bcqq.bcqq.policies import BCQQPolicy
+
+        parameters = inspect.signature(BCQQ.__init__).parameters
+        return cls(
+            names=set(parameters) - {"self", "env", "replay_buffer", "_init_setup_model"},
+            policy_options=BCQQPolicy.option_names(),
+            numeric={
+                k for k, p in parameters.items() if isinstance(p.default, (int, float)) and not isinstance(p.default, bool)
+            },
+        )
+
+    def check_value(self, source: str, key: str, argument: str, value: Any) -> None:
+        """Refuse a string where ``argument`` takes a number (e.g. a quoted ``"0.001"``, which BCQQ would get as
+        text), unless it is rl-zoo's schedule ``lin_X`` of an argument that takes one."""
+        from sb3_bcqq.common.schedules import SCHEDULED, is_schedule_text
+
+        if argument in SCHEDULED and is_schedule_text(value):  # read by with_schedules
+            return
+        if argument in self.numeric and isinstance(value, str):
+            raise _fail(source, key, f"must be a number, got the string {value!r}")
+
+
+def _check_agent(source: str, name: Any, settings: Any, all_seeds: list[int], arguments: _BCQQArguments) -> None:
+    """One entry of ``agents``: a folder-safe name, a policy, and BCQQ keyword arguments (plus its own
+    ``dataset_seeds`` and ``steps``)."""
+    if not isinstance(name, str) or not _FOLDER_NAME.match(name):
+        raise _fail(source, f"agents.{name}", "must be named without '/' (its name is part of its trials' folders)")
+    if not isinstance(settings, dict) or "policy" not in settings:
+        raise _fail(source, f"agents.{name}", "must be a mapping with a 'policy' (MlpPolicy or VQCPolicy)")
+    if not isinstance(settings.get("policy_kwargs", {}), dict):
+        raise _fail(source, f"agents.{name}.policy_kwargs", f"must be a mapping, got {settings['policy_kwargs']!r}")
+    if settings["policy"] not in _POLICIES:
+        raise _fail(source, f"agents.{name}.policy", f"must be MlpPolicy or VQCPolicy, got {settings['policy']!r}")
+    for key in settings:
+        if key in _ENV_ARGUMENTS:
+            raise _fail(source, f"agents.{name}.{key}", "is the spec's, for every agent: set env (and env_kwargs) at the top")
+        if key in arguments.policy_options and key not in arguments.names:
+            raise _fail(source, f"agents.{name}.{key}", "is a policy option: put it under policy_kwargs")
+        if key not in arguments.names | {"dataset_seeds", "steps"}:
+            raise _fail(source, f"agents.{name}.{key}", f"is not a BCQQ argument ({sorted(arguments.names)})")
+        arguments.check_value(source, f"agents.{name}.{key}", key, settings[key])
+    if "dataset_seeds" in settings:
+        seeds = _int_list(source, f"agents.{name}.dataset_seeds", settings["dataset_seeds"])
+        if set(seeds) - set(all_seeds):
+            raise _fail(source, f"agents.{name}.dataset_seeds", f"must be among datasets.seeds {all_seeds}")
+    if "steps" in settings:
+        _positive_int(source, f"agents.{name}.steps", settings["steps"])
+    for key in _RUNNER_KEYS:
+        if key in settings:
+            raise _fail(source, f"agents.{name}.{key}", "is set by the runner, not the spec")
+
+
+def _checked_evaluation(source: str, given: Any) -> dict:
+    """The ``evaluation`` section over its defaults."""
+    evaluation = dict(every=1000, episodes=10, seed=1000)
+    given = given or {}
+    if not isinstance(given, dict) or set(given) - set(evaluation):
+        raise _fail(source, "evaluation", f"takes the keys {sorted(evaluation)}, got {given!r}")
+    evaluation.update(given)
+    for key in ("every", "episodes"):
+        _positive_int(source, f"evaluation.{key}", evaluation[key])
+    if not isinstance(evaluation["seed"], int) or isinstance(evaluation["seed"], bool) or evaluation["seed"] < 0:
+        raise _fail(source, "evaluation.seed", f"must be an integer >= 0 (a reset seed), got {evaluation['seed']!r}")
+    return evaluation
+
+
+def _checked_early_stopping(source: str, env_id: str, env_kwargs: dict, early: Any) -> dict | None:
+    """The ``early_stopping`` section over its defaults, or ``None`` without one."""
+    if early is None:
+        return None
+    if not isinstance(early, dict) or early.get("rule") not in EARLY_STOPPING_RULES:
+        raise _fail(source, "early_stopping.rule", f"must be one of {EARLY_STOPPING_RULES}")
+    if set(early) - {"rule", "threshold", "every"}:
+        raise _fail(source, "early_stopping", "takes the keys rule, threshold, every")
+    if "every" in early and early["rule"] != "authors":
+        raise _fail(
+            source,
+            "early_stopping.every",
+            "applies to the rule 'authors' only (its own one-episode checks); the rule 'paper' stops at the "
+            "evaluations, every evaluation.every steps",
+        )
+    if "threshold" not in early and (env_id != "CartPole-v1" or env_kwargs):
+        made = f"env {env_id}" + (f" with env_kwargs {env_kwargs}" if env_kwargs else "")
+        raise _fail(
+            source,
+            "early_stopping.threshold",
+            f"is needed for {made}: the default, 500, is the registered CartPole-v1's largest return",
+        )
+    early = dict(dict(threshold=500.0, every=50), **early)
+    _positive_int(source, "early_stopping.every", early["every"])
+    _number(source, "early_stopping.threshold", early["threshold"])
+    return early
+
+
+def _check_search(source: str, search: Any, agents: dict, arguments: _BCQQArguments) -> None:
+    """The ``search`` section: a grid of agent keyword arguments (dotted keys) to lists of distinct values, and the
+    agents it applies to."""
+    if not isinstance(search, dict) or not isinstance(search.get("grid"), dict) or not search["grid"]:
+        raise _fail(source, "search.grid", "must map agent settings (dotted keys) to lists of values")
+    for dotted, values in search["grid"].items():
+        key, argument = f"search.grid.{dotted}", dotted.split(".")[0]
+        if not isinstance(values, list) or not values:
+            raise _fail(source, key, "must be a non-empty list of values")
+        twice = [v for i, v in enumerate(values) if v in values[:i]]
+        if twice:
+            raise _fail(source, key, f"lists {twice[0]!r} more than once; give each value once")
+        if argument in arguments.policy_options - arguments.names:
+            raise _fail(source, key, f"is a policy option: write policy_kwargs.{dotted}")
+        if argument not in arguments.names:
+            raise _fail(source, key, f"is not a BCQQ argument ({sorted(arguments.names)})")
+        if argument in _ENV_ARGUMENTS:
+            raise _fail(source, key, "is the spec's env, the same for every trial: one env per spec")
+        if dotted in _RUNNER_KEYS:
+            raise _fail(source, key, "is set by the runner, not the spec (training seeds: seeds)")
+        for value in values:
+            arguments.check_value(source, key, dotted, value)
+            if dotted == "policy" and value not in _POLICIES:
+                raise _fail(source, "search.grid.policy", f"must list MlpPolicy or VQCPolicy, got {value!r}")
+    names = search.get("agents", list(agents))
+    if not isinstance(names, list) or set(names) - set(agents):
+        raise _fail(source, "search.agents", f"must list agents of the spec ({sorted(agents)})")
+
+
+def _checked_summary(source: str, env_id: str, env_kwargs: dict, given: Any) -> dict:
+    """The ``summary`` section over its defaults (the env's registered ``reward_threshold``, which a spec with
+    ``env_kwargs`` or an env that registers none must replace)."""
+    summary = dict(threshold=registered_threshold(env_id), bootstrap=2000)
+    given = given or {}
+    if not isinstance(given, dict) or set(given) - set(summary):
+        raise _fail(source, "summary", f"takes the keys {sorted(summary)}")
+    summary.update(given)
+    if env_kwargs and "threshold" not in given:
+        raise _fail(
+            source,
+            "summary.threshold",
+            f"is needed with env_kwargs {env_kwargs}: the env's registered reward_threshold is for the env as registered; "
+            "give the return its runs are counted solved at, e.g. summary: {threshold: 1.0}",
+        )
+    if summary["threshold"] is None:
+        raise _fail(
+            source,
+            "summary.threshold",
+            f"is needed: env {env_id} registers no reward_threshold, the return its runs are counted solved at; "
+            "give one, e.g. summary: {threshold: 1.0}",
+        )
+    _number(source, "summary.threshold", summary["threshold"])
+    _positive_int(source, "summary.bootstrap", summary["bootstrap"])
+    return summary
+
+
+def _check_configurations(spec: ExperimentSpec) -> None:
+    """Build every configuration once (its BCQQ arguments checked, its policy made on the env's spaces), so that what
+    only building tells fails on load, naming the agent (and the search point), before any trial starts."""
+    from sb3_bcqq.bcqq.bcqq import BCQQ
+    from sb3_bcqq.bcqq.policies import BCQQPolicy
     from sb3_bcqq.common.classes import with_classes
+    from sb3_bcqq.common.schedules import with_schedules
     from sb3_bcqq.common.spaces import env_spaces
 
     checked = set()
@@ -597,13 +687,12 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
                 unused = policy.unused_options(**options)
                 if unused:
                     raise ValueError(f"{unused}; leave it out")
-                # what only building tells (a circuit's size and layers, an angle scaling's name), before any trial
-                # starts: the networks on the env's spaces, without their optimizer (check_options checked its
-                # arguments' names; making one imports torch._dynamo, which takes seconds)
+                # what only building tells (a circuit's size and layers, an angle scaling's name): the networks on the
+                # env's spaces, without their optimizer (check_options checked its arguments' names; making one
+                # imports torch._dynamo, which takes seconds)
                 policy(observation_space, action_space, lambda _: 1e-3, **{**options, **_unbuilt_optimizer()})
             except (ValueError, TypeError) as err:
-                raise _fail(source, where, str(err)) from err
-    return spec
+                raise _fail(spec.source, where, str(err)) from err
 
 
 def _unbuilt_optimizer() -> dict[str, Any]:
