@@ -309,26 +309,7 @@ def run_experiment(
                         logging_level=logging.WARNING if verbose == 0 else logging.INFO,
                     )
             try:
-                tune = tune_module()
-                concurrent = workers if workers is not None else None
-                tuner = tune.Tuner(
-                    tune.with_resources(_tune_trial, {"cpu": 1}),
-                    param_space=dict(trial=tune.grid_search([t.as_dict() for t in pending]), out=str(out)),
-                    tune_config=tune.TuneConfig(
-                        max_concurrent_trials=concurrent,
-                        reuse_actors=True,
-                        trial_name_creator=lambda t: t.config["trial"]["key"],
-                        trial_dirname_creator=lambda t: t.config["trial"]["key"],
-                    ),
-                    run_config=tune.RunConfig(
-                        name=spec.name,
-                        storage_path=str(out / "ray"),
-                        failure_config=tune.FailureConfig(max_failures=1),  # a killed worker: its trial continues once
-                        verbose=verbose,
-                    ),
-                )
-                with _without_tune_loggers(), _tune_quiet(verbose), _terminate_as_interrupt():
-                    tuner.fit()
+                _fit(tune_module(), spec, pending, out, workers, verbose)
             finally:
                 if local:  # before the report: Ray's daemons stop now, not after it
                     _shutdown(ray, local=True)
@@ -348,6 +329,29 @@ def run_experiment(
 
             write_report(out)
         return summary
+
+
+def _fit(tune: Any, spec: ExperimentSpec, pending: list[Trial], out: pathlib.Path, workers: int | None, verbose: int) -> None:
+    """Run ``pending`` as Tune trials of one grid on the Ray this process is connected to, ``workers`` at a time
+    (default: as many as Ray's CPUs allow), each trial named by its key (its folder under ``out``)."""
+    tuner = tune.Tuner(
+        tune.with_resources(_tune_trial, {"cpu": 1}),
+        param_space=dict(trial=tune.grid_search([t.as_dict() for t in pending]), out=str(out)),
+        tune_config=tune.TuneConfig(
+            max_concurrent_trials=workers,
+            reuse_actors=True,
+            trial_name_creator=lambda t: t.config["trial"]["key"],
+            trial_dirname_creator=lambda t: t.config["trial"]["key"],
+        ),
+        run_config=tune.RunConfig(
+            name=spec.name,
+            storage_path=str(out / "ray"),
+            failure_config=tune.FailureConfig(max_failures=1),  # a killed worker: its trial continues once
+            verbose=verbose,
+        ),
+    )
+    with _without_tune_loggers(), _tune_quiet(verbose), _terminate_as_interrupt():
+        tuner.fit()
 
 
 @contextmanager
