@@ -548,13 +548,10 @@ def _training_env_kwargs(args: argparse.Namespace, buffer: Any, env_id: str | No
     return env_kwargs
 
 
-def cmd_train(args: argparse.Namespace) -> None:
-    import json
-
-    from sb3_bcqq.bcqq.bcqq import BCQQ
-    from sb3_bcqq.data.buffers import buffer_fingerprint, env_id_of
-
-    # any evaluation option turns evaluations on (every 1000 steps unless --eval-freq says otherwise)
+def _evaluation_options(args: argparse.Namespace) -> bool:
+    """Whether ``train`` evaluates: any evaluation option turns evaluations on (every 1000 steps unless
+    ``--eval-freq`` says otherwise); fills in the defaults of ``--eval-episodes`` and ``--eval-seed`` and checks the
+    counts."""
     evaluating = bool(args.eval_freq) or any(
         value is not None for value in (args.stop_at, args.eval_env, args.eval_episodes, args.eval_seed)
     )
@@ -565,6 +562,16 @@ def cmd_train(args: argparse.Namespace) -> None:
     for option, least in (("eval_freq", 0), ("save_freq", 0), ("log_interval", 0), ("eval_episodes", 1), ("eval_seed", 0)):
         if getattr(args, option) < least:
             raise CliError(f"--{option.replace('_', '-')} must be >= {least}, got {getattr(args, option)}")
+    return evaluating
+
+
+def cmd_train(args: argparse.Namespace) -> None:
+    import json
+
+    from sb3_bcqq.bcqq.bcqq import BCQQ
+    from sb3_bcqq.data.buffers import buffer_fingerprint, env_id_of
+
+    evaluating = _evaluation_options(args)
     out, eval_dir, checkpoint_dir = _train_outputs(args, evaluating)
     buffer = load_data(args.data, args.n_actions)
     env_id = args.env or env_id_of(buffer)

@@ -134,20 +134,7 @@ def from_arrays(
             raise ValueError(
                 "Without next_obs the episodes' ends must be known: pass terminated= (and truncated=), or next_obs="
             )
-        next_observations = np.empty_like(observations)
-        next_observations[:-1] = observations[1:]
-        next_observations[-1] = observations[-1]
-        next_observations[terminal] = observations[terminal]  # not used: a terminal row is not bootstrapped
-        known = terminal | ~(cut | (np.arange(n) == n - 1))
-        if not known.all():
-            warnings.warn(
-                f"{int((~known).sum())} of {n} rows have no known next observation (truncated, or the last row) and are "
-                "left out; pass next_obs= to keep them",
-                stacklevel=2,
-            )
-        keep = np.flatnonzero(known)
-        if keep.size == 0:
-            raise ValueError("No row has a known next observation; pass next_obs=")
+        next_observations, keep = _next_in_episode_order(observations, terminal, cut)
         observations, next_observations = observations[keep], next_observations[keep]
         actions, rewards, terminal, cut = actions[keep], rewards[keep], terminal[keep], cut[keep]
     else:
@@ -180,6 +167,28 @@ def from_arrays(
         obs=observations, action=actions, reward=rewards, next_obs=next_observations, terminated=terminal, truncated=cut
     )
     return arrays_to_buffer(data, observation_space, space, device=device)
+
+
+def _next_in_episode_order(observations: np.ndarray, terminal: np.ndarray, cut: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The next observations of rows that are consecutive steps of episodes (row ``i + 1``'s observation, unless row
+    ``i`` ends one) and the indices of the rows whose next observation is known: terminal rows (not bootstrapped) and
+    rows that neither are truncated nor are the last; the others are counted in a warning."""
+    n = observations.shape[0]
+    next_observations = np.empty_like(observations)
+    next_observations[:-1] = observations[1:]
+    next_observations[-1] = observations[-1]
+    next_observations[terminal] = observations[terminal]  # not used: a terminal row is not bootstrapped
+    known = terminal | ~(cut | (np.arange(n) == n - 1))
+    if not known.all():
+        warnings.warn(
+            f"{int((~known).sum())} of {n} rows have no known next observation (truncated, or the last row) and are "
+            "left out; pass next_obs= to keep them",
+            stacklevel=3,
+        )
+    keep = np.flatnonzero(known)
+    if keep.size == 0:
+        raise ValueError("No row has a known next observation; pass next_obs=")
+    return next_observations, keep
 
 
 def npz_path(path: str | pathlib.Path) -> pathlib.Path:
