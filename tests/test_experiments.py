@@ -496,10 +496,12 @@ def test_the_shipped_specs_load_and_expand():
     vqc = {(t.dataset["size"], t.dataset["seed"], t.seed) for t in trials if t.agent == "vqc"}
     assert len(vqc) == 3 * 10 * 3  # three sizes, 10 datasets, 3 seeds
     reported = {t.dataset["seed"] for t in trials}
+    confirming = {t.dataset["seed"] for t in load_spec("noisy-expert-confirm").trials()}
+    assert len(confirming) == 10 and not confirming & reported  # a second look, on datasets of its own
     tuning_specs = [name for name in names if name.startswith("noisy-expert-tuning")]
     assert len(tuning_specs) >= 3
     for name in tuning_specs:  # settings chosen on other datasets than reported on
-        assert not {t.dataset["seed"] for t in load_spec(name).trials()} & reported, name
+        assert not {t.dataset["seed"] for t in load_spec(name).trials()} & (reported | confirming), name
     lake = {t.dataset["seed"] for t in load_spec("frozen-lake").trials()}
     assert lake and not {t.dataset["seed"] for t in load_spec("frozen-lake-tuning").trials()} & lake
     table = load_spec("random-buffers").trials()
