@@ -105,6 +105,140 @@ class _BlockGroup:
         self.items = items  # _RotationItem | _FixedItem, in the order they act
 
 
+def _segments(circuit: Any) -> list[tuple[str, list]]:
+    """The gate list as runs of one kind: ``"E"`` encoding blocks (gates that read a feature), ``"V"`` variational
+    blocks (the rest)."""
+    segments: list[tuple[str, list]] = []
+    for gate in circuit.gates:
+        kind = "E" if gate.feature is not None else "V"
+        if not segments or segments[-1][0] != kind:
+            segments.append((kind, []))
+        segments[-1][1].append(gate)
+    if segments[-1][0] == "E":
+        raise ValueError("The circuit ends with an encoding block; add a gate after it (its readout is Z-diagonal)")
+    return segments
+
+
+def _steps(segments: list[tuple[str, list]], n_features: int, z: np.ndarray) -> tuple[np.ndarray, list, list[list]]:
+    """The encoding phases ``(n_features, n_encodings 2**n)`` (per encoding block, each feature's ``Z`` signs summed
+    over the qubits it is uploaded to), the steps (``("diag", encoding)`` and ``("dense", block)`` in circuit order)
+    and the gates of each variational block."""
+    dim = z.shape[0]
+    enc_phase = np.zeros((n_features, 0))
+    steps: list[tuple[str, int]] = []
+    blocks: list[list] = []
+    for kind, gates in segments:
+        if kind == "V":
+            steps.append(("dense", len(blocks)))
+            blocks.append(gates)
+            continue
+        wires = [g.wires[0] for g in gates]
+        if any(g.name != "rx" for g in gates) or len(set(wires)) != len(wires):
+            raise ValueError(
+                "An encoding block must be Rx gates on distinct qubits; separate repeated uploads with a trainable "
+                f"or fixed gate (got {[(g.name, g.wires) for g in gates]})"
+            )
+        block_phase = np.zeros((n_features, dim))
+        for g in gates:
+            block_phase[g.feature] += z[:, g.wires[0]]
+        steps.append(("diag", enc_phase.shape[1] // dim))
+        enc_phase = np.concatenate([enc_phase, block_phase], axis=1)
+    return enc_phase, steps, blocks
+
+
+def _basis_changes(steps: list[tuple[str, int]], n_blocks: int, n_qubits: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per variational block the Hadamard basis change of the encoding before it (``pre``) and after it (``post``),
+    the identity where there is none, ``(n_blocks, 2**n, 2**n)`` each; and the start state: ``|0...0>``, or its
+    Hadamard transform when the circuit begins with an encoding block."""
+    dim = 2**n_qubits
+    h_all = np.array([[1.0]])
+    for _ in range(n_qubits):
+        h_all = np.kron(h_all, _local_fixed("h"))
+    pre = np.stack([np.eye(dim)] * n_blocks)
+    post = np.stack([np.eye(dim)] * n_blocks)
+    for i, (kind, v) in enumerate(steps):
+        if kind != "dense":
+            continue
+        if i > 0 and steps[i - 1][0] == "diag":
+            pre[v] = h_all
+        if i + 1 < len(steps) and steps[i + 1][0] == "diag":
+            post[v] = h_all
+    start = np.zeros(dim)
+    if steps[0][0] == "diag":
+        start[:] = 1.0 / math.sqrt(dim)
+    else:
+        start[0] = 1.0
+    return pre, post, start
+
+
+def _same_structure(blocks: list[list]) -> list[list[int]]:
+    """The variational blocks grouped by structure (gate names and wires), in order of first appearance."""
+    by_signature: dict = {}
+    for v, gates in enumerate(blocks):
+        by_signature.setdefault(tuple((g.name, g.wires) for g in gates), []).append(v)
+    return list(by_signature.values())
+
+
+def _block_group(members: list[int], blocks: list[list], n_qubits: int) -> _BlockGroup:
+    """The items of blocks of one structure: runs of rotations (per qubit, their positions in the block) and runs of
+    fixed gates (one matrix each)."""
+    gates = blocks[members[0]]
+    items: list = []  # ("rot", [per-qubit list of gate positions]) | ("fixed", matrix)
+    for pos, g in enumerate(gates):
+        if g.name in ROTATIONS:
+            if not items or items[-1][0] != "rot":
+                items.append(("rot", [[] for _ in range(n_qubits)]))
+            items[-1][1][g.wires[0]].append(pos)
+        else:
+            full = _embed(_local_fixed(g.name), g.wires, n_qubits)
+            if items and items[-1][0] == "fixed":
+                items[-1] = ("fixed", full @ items[-1][1])
+            else:
+                items.append(("fixed", full))
+    compiled: list[Any] = []
+    for kind, payload in items:
+        if kind == "fixed":
+            compiled.append(_FixedItem(payload))
+        else:
+            compiled.append(_rotation_item(payload, members, blocks, n_qubits))
+    return _BlockGroup(members, compiled)
+
+
+def _rotation_item(positions: list[list[int]], members: list[int], blocks: list[list], n_qubits: int) -> _RotationItem:
+    """A run of rotations from each qubit's gate positions in the blocks ``members`` (of one structure)."""
+    depth = max(len(seq) for seq in positions)
+    weight_index = np.zeros((len(members), n_qubits, depth), dtype=np.int64)
+    pad = np.ones((n_qubits, depth), dtype=bool)
+    q = np.zeros((n_qubits, depth, 2, 2), dtype=complex)
+    for k, seq in enumerate(positions):
+        for j, pos in enumerate(seq):
+            pad[k, j] = False
+            q[k, j] = _MINUS_I_PAULI[blocks[members[0]][pos].name]
+            for b, v in enumerate(members):
+                weight_index[b, k, j] = blocks[v][pos].weight
+    return _RotationItem(weight_index, q, pad)
+
+
+def _fold_constants(groups: list[_BlockGroup], pre: np.ndarray, post: np.ndarray) -> None:
+    """Fold the fixed parts around each block into its items and ``post`` (in place), so that the dense steps are
+    ``post @ U``: a trailing fixed item (the entangler) into ``post``, and the block's leading Hadamards (the basis
+    change of the encoding before it) into its first item: the first rotation of every qubit (``R_0 -> R_0 H``) or
+    the leading fixed matrix."""
+    dim = pre.shape[-1]
+    for group in groups:
+        if len(group.items) > 1 and isinstance(group.items[-1], _FixedItem):
+            fixed = group.items.pop().matrix
+            for v in group.blocks:
+                post[v] = post[v] @ fixed
+    for group in groups:
+        first = group.items[0]
+        folded = [not np.allclose(pre[v], np.eye(dim)) for v in group.blocks]
+        if isinstance(first, _FixedItem):
+            first.matrix = np.stack([first.matrix @ pre[v] for v in group.blocks])  # per block (nb, D, D)
+        elif any(folded):
+            first.right = np.stack([_local_fixed("h") if f else np.eye(2) for f in folded])  # per block (nb, 2, 2)
+
+
 class FusedPath:
     """The fused simulation path of a :class:`~sb3_bcqq.quantum.kernel.plan.KernelPlan` (see the module docstring).
 
@@ -117,7 +251,7 @@ class FusedPath:
 
     name = "fused"
 
-    def __init__(self, plan: KernelPlan):  # noqa: C901  (one compilation pass, kept in one place)
+    def __init__(self, plan: KernelPlan):
         circuit = plan.circuit
         self.plan = plan
         self.circuit = circuit
@@ -128,118 +262,25 @@ class FusedPath:
         self.n_weights = circuit.n_weights
         self.n_features = circuit.n_features
         z = z_signs(n)
-        hadamard = _embed(_local_fixed("h"), (0,), 1)
-        h_all = np.array([[1.0]])
-        for _ in range(n):
-            h_all = np.kron(h_all, hadamard)
-
-        # split the gate list into encoding blocks and variational blocks
-        segments: list[tuple[str, list]] = []
-        for gate in circuit.gates:
-            kind = "E" if gate.feature is not None else "V"
-            if not segments or segments[-1][0] != kind:
-                segments.append((kind, []))
-            segments[-1][1].append(gate)
-        self.segments = segments  # (kind, gates) runs: "E" encoding blocks, "V" variational blocks, as the steps
-        if segments[-1][0] == "E":
-            raise ValueError("The circuit ends with an encoding block; add a gate after it (its readout is Z-diagonal)")
-
-        enc_phase = np.zeros((circuit.n_features, 0))
-        steps: list[tuple[str, int]] = []
-        blocks: list[list] = []
-        for kind, gates in segments:
-            if kind == "E":
-                wires = [g.wires[0] for g in gates]
-                if any(g.name != "rx" for g in gates) or len(set(wires)) != len(wires):
-                    raise ValueError(
-                        "An encoding block must be Rx gates on distinct qubits; separate repeated uploads with a trainable "
-                        f"or fixed gate (got {[(g.name, g.wires) for g in gates]})"
-                    )
-                block_phase = np.zeros((circuit.n_features, dim))
-                for g in gates:
-                    block_phase[g.feature] += z[:, g.wires[0]]
-                steps.append(("diag", enc_phase.shape[1] // dim))
-                enc_phase = np.concatenate([enc_phase, block_phase], axis=1)
-            else:
-                steps.append(("dense", len(blocks)))
-                blocks.append(gates)
+        self.segments = _segments(circuit)  # (kind, gates) runs: "E" encoding blocks, "V" variational blocks
+        enc_phase, self.steps, blocks = _steps(self.segments, circuit.n_features, z)
         self.n_encodings = enc_phase.shape[1] // dim
         self.n_blocks = len(blocks)
-        self.steps = steps
+        pre, post, self._start = _basis_changes(self.steps, self.n_blocks, n)
+        self.groups = [_block_group(members, blocks, n) for members in _same_structure(blocks)]
+        _fold_constants(self.groups, pre, post)
+        self._post = post
+        self._layered = self._is_layered()
+        self._enc_half = 0.5 * enc_phase
+        self._obs = np.stack([np.prod(z[:, list(o)], axis=1) for o in circuit.observables], axis=1)
+        self._runtimes: dict = {}
 
-        pre = np.stack([np.eye(dim)] * len(blocks))
-        post = np.stack([np.eye(dim)] * len(blocks))
-        for i, (kind, v) in enumerate(steps):
-            if kind != "dense":
-                continue
-            if i > 0 and steps[i - 1][0] == "diag":
-                pre[v] = h_all
-            if i + 1 < len(steps) and steps[i + 1][0] == "diag":
-                post[v] = h_all
-        start = np.zeros(dim)
-        if steps[0][0] == "diag":
-            start[:] = 1.0 / math.sqrt(dim)
-        else:
-            start[0] = 1.0
-
-        # group the variational blocks by structure; a group is built for all its blocks at once
-        self.groups: list[_BlockGroup] = []
-        by_signature: dict = {}
-        for v, gates in enumerate(blocks):
-            signature = tuple((g.name, g.wires) for g in gates)
-            by_signature.setdefault(signature, []).append(v)
-        for members in by_signature.values():
-            items: list = []  # ("rot", [per-qubit list of gate positions]) | ("fixed", matrix)
-            for pos, g in enumerate(blocks[members[0]]):
-                if g.name in ROTATIONS:
-                    if not items or items[-1][0] != "rot":
-                        items.append(("rot", [[] for _ in range(n)]))
-                    items[-1][1][g.wires[0]].append(pos)
-                else:
-                    full = _embed(_local_fixed(g.name), g.wires, n)
-                    if items and items[-1][0] == "fixed":
-                        items[-1] = ("fixed", full @ items[-1][1])
-                    else:
-                        items.append(("fixed", full))
-            compiled: list[Any] = []
-            for kind, payload in items:
-                if kind == "fixed":
-                    compiled.append(_FixedItem(payload))
-                    continue
-                depth = max(len(seq) for seq in payload)
-                weight_index = np.zeros((len(members), n, depth), dtype=np.int64)
-                pad = np.ones((n, depth), dtype=bool)
-                q = np.zeros((n, depth, 2, 2), dtype=complex)
-                for k, seq in enumerate(payload):
-                    for j, pos in enumerate(seq):
-                        pad[k, j] = False
-                        q[k, j] = _MINUS_I_PAULI[blocks[members[0]][pos].name]
-                        for b, v in enumerate(members):
-                            weight_index[b, k, j] = blocks[v][pos].weight
-                compiled.append(_RotationItem(weight_index, q, pad))
-            self.groups.append(_BlockGroup(members, compiled))
-
-        # fold a trailing fixed item (the entangler) into the constant that follows the block
-        for group in self.groups:
-            if len(group.items) > 1 and isinstance(group.items[-1], _FixedItem):
-                fixed = group.items.pop().matrix
-                for v in group.blocks:
-                    post[v] = post[v] @ fixed
-        # fold each block's leading Hadamards (the basis change of the encoding before it) into its first item: the
-        # first rotation of every qubit (R_0 -> R_0 H) or the leading fixed matrix; the dense steps are then post @ U
-        hadamard_1q = _local_fixed("h")
-        for group in self.groups:
-            first = group.items[0]
-            folded = [not np.allclose(pre[v], np.eye(dim)) for v in group.blocks]
-            if isinstance(first, _FixedItem):
-                first.matrix = np.stack([first.matrix @ pre[v] for v in group.blocks])  # per block (nb, D, D)
-            elif any(folded):
-                first.right = np.stack([hadamard_1q if f else np.eye(2) for f in folded])  # per block (nb, 2, 2)
-        self._post, self._start = post, start
-        # the layered form (the paper's circuit): every variational block one run of rotations of one structure, no
-        # padding, depth at most 3: its unitaries and all their angle derivatives come from one product chain
+    def _is_layered(self) -> bool:
+        """Whether the circuit has the layered form (the paper's circuit): every variational block one run of
+        rotations of one structure, no padding, depth at most 3; its unitaries and all their angle derivatives then
+        come from one product chain."""
         group = self.groups[0]
-        self._layered = (
+        return (
             len(self.groups) == 1
             and group.blocks == list(range(self.n_blocks))
             and len(group.items) == 1
@@ -247,9 +288,6 @@ class FusedPath:
             and not group.items[0].has_pad
             and group.items[0].q.shape[1] <= 3
         )
-        self._enc_half = 0.5 * enc_phase
-        self._obs = np.stack([np.prod(z[:, list(o)], axis=1) for o in circuit.observables], axis=1)
-        self._runtimes: dict = {}
 
     def _layered_plan(self) -> list[tuple[int, int]]:
         """The steps as ``(encoding or -1, dense step)`` pairs: every encoding is followed by a dense step."""
