@@ -863,11 +863,8 @@ def _env_kwargs_option(parser: argparse.ArgumentParser, help_text: str) -> None:
     parser.add_argument("--env-kwargs", nargs="*", default=None, metavar="KEY:VALUE", help=help_text)
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog=PROG, description="Offline discrete BCQ with variational quantum circuits (BCQQ)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1: these networks are small)")
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
-
+def _add_collect(sub: Any) -> None:
+    """The ``collect`` command and its options."""
     p = sub.add_parser("collect", help="collect a dataset with a behaviour policy")
     p.add_argument("--env", default="CartPole-v1", help="gymnasium id")
     p.add_argument("--n", type=int, default=1000, help="number of transitions")
@@ -888,6 +885,9 @@ def build_parser() -> argparse.ArgumentParser:
     _env_kwargs_option(p, "the env's keyword arguments, e.g. sutton_barto_reward:True (recorded with the data)")
     p.set_defaults(func=cmd_collect)
 
+
+def _add_train(sub: Any) -> None:
+    """The ``train`` command and its options."""
     p = sub.add_parser("train", help="train BCQQ on a dataset")
     p.add_argument("--data", required=True, help="FILE.npz, FILE.pkl, FILE.h5 (d3rlpy), minari:ID or a Minari dataset folder")
     p.add_argument(
@@ -941,6 +941,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_train)
 
+
+def _add_evaluate(sub: Any) -> None:
+    """The ``evaluate`` command and its options."""
     p = sub.add_parser("evaluate", help="evaluate a saved model on seeded episodes")
     p.add_argument(
         "--model",
@@ -962,6 +965,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_evaluate)
 
+
+def _add_demo(sub: Any) -> None:
+    """The ``demo`` command and its options."""
     p = sub.add_parser(
         "demo", help="the main job in about 3 minutes: the VQC against a 4x4 MLP on 50 noisy-expert transitions"
     )
@@ -972,6 +978,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--progress", action="store_true", help="show a progress bar")
     p.set_defaults(func=cmd_demo)
 
+
+def _add_experiment(sub: Any) -> None:
+    """The ``experiment`` command and its options."""
     p = sub.add_parser("experiment", help="run an experiment spec on Ray Tune, or rebuild its report")
     p.add_argument(
         "action",
@@ -990,6 +999,14 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("-v", "--verbose", type=int, default=1, help="Ray Tune's progress output, 0 (warnings) to 3 (default 1)")
     p.set_defaults(func=cmd_experiment)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog=PROG, description="Offline discrete BCQ with variational quantum circuits (BCQQ)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1: these networks are small)")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    for add in (_add_collect, _add_train, _add_evaluate, _add_demo, _add_experiment):
+        add(sub)
     return parser
 
 
