@@ -60,47 +60,66 @@ def collect_transitions(
     environment: gym.Env = make_env(env, kwargs) if isinstance(env, str) else env
     try:
         check_spaces(environment.observation_space, environment.action_space)
-        act: Callable[[np.ndarray], int] | None
-        if policy is None or (isinstance(policy, str) and policy == "random"):
-            if vec_normalize is not None:
-                raise ValueError("vec_normalize normalises what a policy sees; a random policy sees nothing: leave it out")
-            act = None
-        elif callable(policy) or hasattr(policy, "predict"):
-            act = normalised_actor(policy, vec_normalize, environment.observation_space)
-        else:
-            raise ValueError(f"policy must be 'random', a callable obs -> action or an SB3 model, got {policy!r}")
-        rng = np.random.default_rng(seed)
-        observation_space = environment.observation_space
+        act = _behaviour(policy, vec_normalize, environment.observation_space)
+        data = _transitions(environment, act, n, epsilon, np.random.default_rng(seed), seeded=seed is not None)
         action_space = cast(spaces.Discrete, environment.action_space)
-        n_actions = int(action_space.n)
-        obs_shape = stored_shape(observation_space)
-        data: dict[str, np.ndarray] = dict(
-            obs=np.empty((n, *obs_shape), dtype=np.float32),
-            next_obs=np.empty((n, *obs_shape), dtype=np.float32),
-            action=np.empty(n, dtype=np.int64),
-            reward=np.empty(n, dtype=np.float32),
-            terminated=np.zeros(n, dtype=bool),
-            truncated=np.zeros(n, dtype=bool),
-        )
-        obs, _ = environment.reset(seed=None if seed is None else int(rng.integers(2**31)))
-        for i in range(n):
-            if act is None or rng.random() < epsilon:
-                action = int(rng.integers(n_actions))
-            else:
-                action = check_action(act(obs), action_space)
-            next_obs, reward, terminated, truncated, _ = environment.step(action)
-            data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i] = obs, next_obs, action, reward
-            data["terminated"][i], data["truncated"][i] = terminated, truncated and not terminated
-            obs = next_obs
-            if terminated or truncated:
-                obs, _ = environment.reset()
-        buffer = arrays_to_buffer(data, observation_space, action_space, device=device)
+        buffer = arrays_to_buffer(data, environment.observation_space, action_space, device=device)
         # an id as given (a module:Id names the module that registers it, for a later process)
         env_id = env if isinstance(env, str) else getattr(environment.spec, "id", None)
         return record_env_id(buffer, env_id, made_with(environment))
     finally:
         if own_env:
             environment.close()
+
+
+def _behaviour(
+    policy: Any, vec_normalize: VecNormalize | str | os.PathLike | None, observation_space: spaces.Space
+) -> Callable[[np.ndarray], int] | None:
+    """The behaviour policy's ``obs -> action`` (:func:`normalised_actor`), or ``None`` for the uniform one."""
+    if policy is None or (isinstance(policy, str) and policy == "random"):
+        if vec_normalize is not None:
+            raise ValueError("vec_normalize normalises what a policy sees; a random policy sees nothing: leave it out")
+        return None
+    if callable(policy) or hasattr(policy, "predict"):
+        return normalised_actor(policy, vec_normalize, observation_space)
+    raise ValueError(f"policy must be 'random', a callable obs -> action or an SB3 model, got {policy!r}")
+
+
+def _transitions(
+    environment: gym.Env,
+    act: Callable[[np.ndarray], int] | None,
+    n: int,
+    epsilon: float,
+    rng: np.random.Generator,
+    seeded: bool,
+) -> dict[str, np.ndarray]:
+    """The first ``n`` transitions of episodes run back to back, as arrays: ``act``'s action (uniform where it is
+    ``None``), replaced by a uniform one with probability ``epsilon``; the first reset is seeded from ``rng`` when
+    ``seeded``, the later ones continue the env's own generator."""
+    action_space = cast(spaces.Discrete, environment.action_space)
+    n_actions = int(action_space.n)
+    obs_shape = stored_shape(environment.observation_space)
+    data: dict[str, np.ndarray] = dict(
+        obs=np.empty((n, *obs_shape), dtype=np.float32),
+        next_obs=np.empty((n, *obs_shape), dtype=np.float32),
+        action=np.empty(n, dtype=np.int64),
+        reward=np.empty(n, dtype=np.float32),
+        terminated=np.zeros(n, dtype=bool),
+        truncated=np.zeros(n, dtype=bool),
+    )
+    obs, _ = environment.reset(seed=int(rng.integers(2**31)) if seeded else None)
+    for i in range(n):
+        if act is None or rng.random() < epsilon:
+            action = int(rng.integers(n_actions))
+        else:
+            action = check_action(act(obs), action_space)
+        next_obs, reward, terminated, truncated, _ = environment.step(action)
+        data["obs"][i], data["next_obs"][i], data["action"][i], data["reward"][i] = obs, next_obs, action, reward
+        data["terminated"][i], data["truncated"][i] = terminated, truncated and not terminated
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = environment.reset()
+    return data
 
 
 def normalised_actor(
