@@ -146,10 +146,25 @@ def from_arrays(
                 f"next_obs must have the shape of obs {observations.shape} (one next observation per row), got "
                 f"{next_observations.shape}"
             )
+    observation_space = _checked_observation_space(observation_space, observations, next_observations, space)
+    data = dict(
+        obs=observations, action=actions, reward=rewards, next_obs=next_observations, terminated=terminal, truncated=cut
+    )
+    return arrays_to_buffer(data, observation_space, space, device=device)
+
+
+def _checked_observation_space(
+    observation_space: spaces.Space | None,
+    observations: np.ndarray,
+    next_observations: np.ndarray,
+    action_space: spaces.Discrete,
+) -> spaces.Space:
+    """The observation space of :func:`from_arrays` (as given, or an unbounded ``Box`` of the observations' shape),
+    checked against the action space, the observations' shape and every observation and next observation."""
     if observation_space is None:
         shape = observations.shape[1:]
         observation_space = spaces.Box(-np.inf, np.inf, shape=shape, dtype=np.float32)
-    check_spaces(observation_space, space)
+    check_spaces(observation_space, action_space)
     shape = stored_shape(observation_space)
     if shape != observations.shape[1:]:
         raise ValueError(
@@ -163,10 +178,7 @@ def from_arrays(
                 f"{key}[{rows[0]}] = {values[rows[0]].tolist()} is no state of the observation space {observation_space}; "
                 "give integer states in its range"
             )
-    data = dict(
-        obs=observations, action=actions, reward=rewards, next_obs=next_observations, terminated=terminal, truncated=cut
-    )
-    return arrays_to_buffer(data, observation_space, space, device=device)
+    return observation_space
 
 
 def _next_in_episode_order(observations: np.ndarray, terminal: np.ndarray, cut: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -573,47 +585,11 @@ def from_d3rlpy(
         :func:`from_arrays`)
     :param device: device of the buffer
     """
-    if isinstance(dataset, (str, pathlib.Path)):
-        episodes = _d3rlpy_episodes_from_file(pathlib.Path(dataset))
-    elif hasattr(dataset, "episodes"):
-        episodes = [
-            dict(observations=e.observations, actions=e.actions, rewards=e.rewards, terminated=e.terminated)
-            for e in dataset.episodes
-        ]
-        info = getattr(dataset, "dataset_info", None)
-        known = None if info is None else getattr(info, "action_size", None)
-        if known is not None:
-            if n_actions is not None and int(n_actions) != int(known):
-                raise ValueError(f"The dataset has action_size={known}, got n_actions={n_actions}")
-            n_actions = int(known)
-    else:
-        raise TypeError(f"Expected a d3rlpy dataset (with .episodes) or the path of its dump file, got {type(dataset)}")
+    episodes, n_actions = _d3rlpy_episodes(dataset, n_actions)
     if not episodes:
         raise ValueError("The d3rlpy dataset has no episodes")
     _action_space(n_actions, None)  # the action count is known before any work
-    parts = []
-    for ep in episodes:
-        obs = np.asarray(ep["observations"])
-        if isinstance(ep["observations"], (list, tuple)):
-            raise ValueError("Tuple observations are not supported: flatten them into one array first")
-        t = obs.shape[0]
-        terminal = bool(np.asarray(ep["terminated"]).reshape(-1)[0])
-        rows = t if terminal else t - 1
-        if rows <= 0:
-            continue
-        next_obs = np.concatenate([obs[1:], obs[-1:]])[:rows]
-        flags, cut = np.zeros(rows, dtype=bool), np.zeros(rows, dtype=bool)
-        (flags if terminal else cut)[-1] = True  # the episode's end, bootstrapped unless terminal
-        parts.append(
-            dict(
-                obs=obs[:rows],
-                next_obs=next_obs,
-                action=np.asarray(ep["actions"]).reshape(t, -1)[:rows, 0],
-                reward=np.asarray(ep["rewards"]).reshape(t, -1)[:rows, 0],
-                terminated=flags,
-                truncated=cut,
-            )
-        )
+    parts = [rows for rows in map(_d3rlpy_rows, episodes) if rows is not None]
     if not parts:
         raise ValueError("Every episode of the d3rlpy dataset is a single non-terminal step: no transition is complete")
     data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
@@ -634,4 +610,47 @@ def from_d3rlpy(
         n_actions=n_actions,
         observation_space=observation_space,
         device=device,
+    )
+
+
+def _d3rlpy_episodes(dataset: Any, n_actions: int | None) -> tuple[list[dict], int | None]:
+    """The episodes of a d3rlpy dataset object or dump file (their arrays), and the action count: the object's
+    ``dataset_info.action_size`` where it has one (refused if ``n_actions`` differs), else ``n_actions``."""
+    if isinstance(dataset, (str, pathlib.Path)):
+        return _d3rlpy_episodes_from_file(pathlib.Path(dataset)), n_actions
+    if not hasattr(dataset, "episodes"):
+        raise TypeError(f"Expected a d3rlpy dataset (with .episodes) or the path of its dump file, got {type(dataset)}")
+    episodes = [
+        dict(observations=e.observations, actions=e.actions, rewards=e.rewards, terminated=e.terminated)
+        for e in dataset.episodes
+    ]
+    info = getattr(dataset, "dataset_info", None)
+    known = None if info is None else getattr(info, "action_size", None)
+    if known is not None:
+        if n_actions is not None and int(n_actions) != int(known):
+            raise ValueError(f"The dataset has action_size={known}, got n_actions={n_actions}")
+        n_actions = int(known)
+    return episodes, n_actions
+
+
+def _d3rlpy_rows(episode: dict) -> dict[str, np.ndarray] | None:
+    """One d3rlpy episode's transitions (row ``t`` gets ``obs[t + 1]``; the last row of an episode that was not
+    terminated is left out and the row before it ends the episode as a truncation), or ``None`` if it has none."""
+    obs = np.asarray(episode["observations"])
+    if isinstance(episode["observations"], (list, tuple)):
+        raise ValueError("Tuple observations are not supported: flatten them into one array first")
+    t = obs.shape[0]
+    terminal = bool(np.asarray(episode["terminated"]).reshape(-1)[0])
+    rows = t if terminal else t - 1
+    if rows <= 0:
+        return None
+    flags, cut = np.zeros(rows, dtype=bool), np.zeros(rows, dtype=bool)
+    (flags if terminal else cut)[-1] = True  # the episode's end, bootstrapped unless terminal
+    return dict(
+        obs=obs[:rows],
+        next_obs=np.concatenate([obs[1:], obs[-1:]])[:rows],
+        action=np.asarray(episode["actions"]).reshape(t, -1)[:rows, 0],
+        reward=np.asarray(episode["rewards"]).reshape(t, -1)[:rows, 0],
+        terminated=flags,
+        truncated=cut,
     )
