@@ -266,15 +266,11 @@ def run_experiment(
     ray = require("ray", EXTRA)
     spec = load_spec(spec_path)
     out = pathlib.Path(out).resolve()
-    if agents is not None:
-        unknown = sorted(set(agents) - set(spec.agents))
-        if unknown or not agents:
-            raise ExperimentError(
-                f"{spec.source} has no agent {', '.join(unknown) or '(none given)'}; its agents: {', '.join(spec.agents)}"
-            )
+    _check_agents(spec, agents)
     started = not ray.is_initialized()
-    cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-    if started and address is None and workers is not None and workers > cpus:
+    local = started and address is None
+    cpus = _cpu_count()
+    if local and workers is not None and workers > cpus:
         raise ExperimentError(
             f"workers={workers} is more than the {cpus} CPUs of this machine: each trial is a busy process of its own "
             f"(with torch and its data), so more at a time only slow each other down and fill the memory; give at most "
@@ -296,39 +292,69 @@ def run_experiment(
         )
         start = time.perf_counter()
         if pending:
-            local = started and address is None
-            # Tune's large import runs while ray.init waits for Ray's daemons to start
-            tune_module = require_in_background("ray.tune", EXTRA) if local else (lambda: require("ray.tune", EXTRA))
-            if local:
-                with _environment(**_env_module_path(spec.env)):  # Ray's workers inherit it from its daemons
-                    ray.init(
-                        address="local",
-                        num_cpus=workers or cpus,
-                        include_dashboard=False,
-                        log_to_driver=False,
-                        logging_level=logging.WARNING if verbose == 0 else logging.INFO,
-                    )
-            try:
-                _fit(tune_module(), spec, pending, out, workers, verbose)
-            finally:
-                if local:  # before the report: Ray's daemons stop now, not after it
-                    _shutdown(ray, local=True)
-        for t in pending:
-            if is_complete(out, t):
-                summary.completed.append(t.key)
-            elif (error := trial_error(out, t)) is not None:
-                summary.failed[t.key] = error
-            elif trial_dir(out, t).exists():
-                summary.unfinished.append(t.key)
-            else:
-                summary.not_started.append(t.key)
-        _record_failures(out, summary.failed)
+            _run_trials(ray, spec, pending, out, workers, verbose, local)
+        _record_outcomes(summary, pending, out)
         summary.wall_s = time.perf_counter() - start
         if report:
             from sb3_bcqq.experiments.results import write_report
 
             write_report(out)
         return summary
+
+
+def _check_agents(spec: ExperimentSpec, agents: list[str] | None) -> None:
+    """Refuse an ``agents`` selection that is empty or names an agent the spec does not have."""
+    if agents is None:
+        return
+    unknown = sorted(set(agents) - set(spec.agents))
+    if unknown or not agents:
+        raise ExperimentError(
+            f"{spec.source} has no agent {', '.join(unknown) or '(none given)'}; its agents: {', '.join(spec.agents)}"
+        )
+
+
+def _cpu_count() -> int:
+    """The CPUs this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+
+
+def _run_trials(
+    ray: Any, spec: ExperimentSpec, pending: list[Trial], out: pathlib.Path, workers: int | None, verbose: int, local: bool
+) -> None:
+    """Run ``pending`` on Tune, ``workers`` at a time (``None``: as many as the CPUs allow): on a local Ray of
+    ``workers`` CPUs (default: all) that it starts and stops (``local``), else on the Ray this process is connected
+    to."""
+    # Tune's large import runs while ray.init waits for Ray's daemons to start
+    tune_module = require_in_background("ray.tune", EXTRA) if local else (lambda: require("ray.tune", EXTRA))
+    if local:
+        with _environment(**_env_module_path(spec.env)):  # Ray's workers inherit it from its daemons
+            ray.init(
+                address="local",
+                num_cpus=workers or _cpu_count(),
+                include_dashboard=False,
+                log_to_driver=False,
+                logging_level=logging.WARNING if verbose == 0 else logging.INFO,
+            )
+    try:
+        _fit(tune_module(), spec, pending, out, workers, verbose)
+    finally:
+        if local:  # before the report: Ray's daemons stop now, not after it
+            _shutdown(ray, local=True)
+
+
+def _record_outcomes(summary: RunSummary, pending: list[Trial], out: pathlib.Path) -> None:
+    """Sort the trials that were run into completed, failed (with their errors, also written to ``out``), unfinished
+    and not started."""
+    for t in pending:
+        if is_complete(out, t):
+            summary.completed.append(t.key)
+        elif (error := trial_error(out, t)) is not None:
+            summary.failed[t.key] = error
+        elif trial_dir(out, t).exists():
+            summary.unfinished.append(t.key)
+        else:
+            summary.not_started.append(t.key)
+    _record_failures(out, summary.failed)
 
 
 def _fit(tune: Any, spec: ExperimentSpec, pending: list[Trial], out: pathlib.Path, workers: int | None, verbose: int) -> None:
