@@ -80,6 +80,49 @@ def test_general_gate_lists_match_the_reference(path):
     _check_against_reference(circuit, path, seed=1, sets=2)
 
 
+def _random_circuit(rng: np.random.Generator, n: int) -> Circuit:
+    """A gate list drawn at random: runs of ``Rx`` encodings on distinct qubits, trainable rotations (some sharing a
+    weight), one- and two-qubit fixed gates, in any order, ending with a trainable rotation."""
+    gates: list[Gate] = []
+    n_weights = 0
+    for _ in range(int(rng.integers(3, 13))):
+        kind = rng.random()
+        if kind < 0.25:
+            qubits = rng.permutation(n)[: int(rng.integers(1, n + 1))]
+            gates += [Gate("rx", (int(q),), feature=int(rng.integers(n))) for q in qubits]
+        elif kind < 0.7:
+            shared = n_weights > 0 and rng.random() < 0.2
+            weight = int(rng.integers(n_weights)) if shared else n_weights
+            gates.append(Gate(str(rng.choice(["rx", "ry", "rz"])), (int(rng.integers(n)),), weight=weight))
+            n_weights += 0 if shared else 1
+        elif kind < 0.85 or n < 2:
+            gates.append(Gate(str(rng.choice(["h", "x", "z"])), (int(rng.integers(n)),)))
+        else:
+            pair = tuple(int(q) for q in rng.permutation(n)[:2])
+            gates.append(Gate(str(rng.choice(["cz", "cx", "swap"])), pair))
+    gates.append(Gate("ry", (int(rng.integers(n)),), weight=n_weights))
+    features = sorted({g.feature for g in gates if g.feature is not None})
+    remap = {f: i for i, f in enumerate(features)}  # every input angle is read
+    gates = [Gate(g.name, g.wires, weight=g.weight, feature=remap[g.feature]) if g.feature is not None else g for g in gates]
+    observables = ((0,),) if n == 1 else ((0,), tuple(range(n)))
+    return Circuit(
+        n_qubits=n, gates=tuple(gates), observables=observables, n_weights=n_weights + 1, n_features=len(features) or 1
+    )
+
+
+@pytest.mark.parametrize("path", PATHS)
+def test_random_gate_lists_match_the_reference(path):
+    """Twenty gate lists drawn at random on 1-4 qubits (the fused path: those it compiles), values and gradients."""
+    rng = np.random.default_rng(7)
+    checked = 0
+    while checked < 20:
+        circuit = _random_circuit(rng, int(rng.integers(1, 5)))
+        if path == "fused" and choose_path(circuit) != "fused":
+            continue
+        _check_against_reference(circuit, path, seed=checked, batch=3, sets=2 if checked % 2 else None)
+        checked += 1
+
+
 def test_gate_lists_only_the_statevector_path_takes():
     """Encodings by Ry and Rz, two on one qubit in a row, an encoding after a fixed gate, a circuit that ends with an
     encoding: the fused path cannot compile them, so the choice goes to the statevector path."""
