@@ -290,7 +290,8 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(search=dict(grid=dict(threshold=[0.3, "0.1"]))), "'search.grid.threshold' must be a number, got the string"),
         (
             dict(agents=dict(a=dict(policy="MlpPolicy", policy_kwargs=dict(net_arh=[4])))),
-            r"'agents.a' policy_kwargs 'net_arh': not an option of the policy \(its options: activation_fn, .*net_arch",
+            r"'agents.a' policy_kwargs 'net_arh': not an option of the policy BCQQPolicy; did you mean 'net_arch'\? \(its "
+            r"options: activation_fn, .*net_arch",
         ),
         (
             dict(agents=dict(a=dict(policy="VQCPolicy", policy_kwargs=dict(exploration_rate=2)))),

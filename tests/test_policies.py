@@ -94,6 +94,31 @@ def test_options_for_networks_the_policy_does_not_have_warn():
     assert [m.out_features for m in mixed.policy.generator.modules() if isinstance(m, th.nn.Linear)] == [8, 2]
 
 
+def test_unknown_policy_options_are_named_with_where_they_belong():
+    buffer = noisy_expert_transitions(20, epsilon=0.1, seed=0)
+    for policy, options, message in (
+        (
+            "VQCPolicy",
+            dict(n_qubits=8),
+            r"policy_kwargs 'n_qubits': not an option of the policy VQCPolicy; n_qubits is an argument of the VQC: "
+            r"policy_kwargs=dict\(vqc_kwargs=dict\(n_qubits=...\)\) \(its options: activation_fn, angle_scaling, ",
+        ),
+        ("MlpPolicy", dict(gamma=0.9), r"'gamma': not an option of the policy BCQQPolicy; gamma is an argument of BCQQ: "),
+        ("MlpPolicy", dict(netarch=[4]), r"'netarch': not an option of the policy BCQQPolicy; did you mean 'net_arch'\? "),
+        ("VQCPolicy", dict(n_layer=3), r"'n_layer': .*; did you mean policy_kwargs=dict\(vqc_kwargs=dict\(n_layers=...\)\)"),
+        ("VQCPolicy", dict(zz=1, n_qubits=8), r"policy_kwargs 'n_qubits', 'zz': not an option of the policy VQCPolicy; n_q"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            BCQQ(policy, None, replay_buffer=buffer, policy_kwargs=options)
+
+    class WithOptions(VQCPolicy):  # a subclass that takes keyword arguments of its own is left to them
+        def __init__(self, *args, width: int = 1, **kwargs):
+            self.width = width
+            super().__init__(*args, **kwargs)
+
+    assert BCQQ(WithOptions, None, replay_buffer=buffer, policy_kwargs=dict(width=3)).policy.width == 3
+
+
 def test_mlp_options_torch_would_fail_on_are_named():
     buffer = noisy_expert_transitions(20, epsilon=0.1, seed=0)
     for net_arch in ([64.5], "64", 64, [0], [-3], dict(pi=[64], qf=[64])):

@@ -315,6 +315,8 @@ class BCQQ(OffPolicyAlgorithm):
     def _setup_model(self) -> None:
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
+        if issubclass(self.policy_class, BCQQPolicy):
+            self.policy_class.check_option_names(self.policy_kwargs)
         policy = self.policy_class(self.observation_space, self.action_space, self.lr_schedule, **self.policy_kwargs)
         self.policy = cast(BCQQPolicy, policy.to(self.device))
         self.policy.threshold = self.threshold

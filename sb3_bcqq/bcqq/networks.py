@@ -158,13 +158,18 @@ def check_vqc_options(vqc_kwargs: Any) -> None:
     for key, reason in _SET_BY_NETWORK.items():
         if key in vqc_kwargs:
             raise ValueError(f"vqc_kwargs {key!r} is set by the network ({reason}); do not pass it")
-    names = set(inspect.signature(VQC.__init__).parameters) - {"self", *_SET_BY_NETWORK}
+    names = vqc_option_names()
     unknown = sorted(map(str, set(vqc_kwargs) - names))
     if unknown:
         raise ValueError(
             f"vqc_kwargs {', '.join(map(repr, unknown))}: not an argument of the VQC (its arguments: "
             f"{', '.join(sorted(names))})"
         )
+
+
+def vqc_option_names() -> set[str]:
+    """The :class:`~sb3_bcqq.quantum.vqc.VQC` arguments ``vqc_kwargs`` may set (those the network sets aside)."""
+    return set(inspect.signature(VQC.__init__).parameters) - {"self", *_SET_BY_NETWORK}
 
 
 def default_n_qubits(n_features: int, n_actions: int) -> int:

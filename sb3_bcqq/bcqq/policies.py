@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import inspect
 import warnings
 from typing import TYPE_CHECKING, Any, NamedTuple, cast
@@ -23,12 +24,16 @@ from sb3_bcqq.bcqq.networks import (
     joint_forward,
     joint_forward_with_next,
     make_network,
+    vqc_option_names,
 )
 from sb3_bcqq.common.seeds import is_count, is_number
 from sb3_bcqq.common.spaces import check_spaces, n_features
 
 if TYPE_CHECKING:
     from sb3_bcqq.quantum.estimators import SPSAPerturbation
+
+
+_GIVEN_BY_SB3 = {"self", "observation_space", "action_space", "lr_schedule"}  # not for policy_kwargs
 
 
 class BCQValues(NamedTuple):
@@ -162,12 +167,7 @@ class BCQQPolicy(BasePolicy):
     @staticmethod
     def option_names() -> set[str]:
         """The names a model's ``policy_kwargs`` may set (the constructor's arguments that SB3 does not pass)."""
-        return set(inspect.signature(BCQQPolicy.__init__).parameters) - {
-            "self",
-            "observation_space",
-            "action_space",
-            "lr_schedule",
-        }
+        return set(inspect.signature(BCQQPolicy.__init__).parameters) - _GIVEN_BY_SB3
 
     @classmethod
     def check_options(cls, **options: Any) -> None:
@@ -175,15 +175,42 @@ class BCQQPolicy(BasePolicy):
         naming them, without building anything (options left out take their defaults). E.g. an experiment spec's
         agents are checked so before any trial starts."""
         parameters = inspect.signature(BCQQPolicy.__init__).parameters
-        names = cls.option_names()
-        unknown = sorted(set(options) - names)
-        if unknown:
-            raise ValueError(
-                f"policy_kwargs {', '.join(map(repr, unknown))}: not an option of the policy (its options: "
-                f"{', '.join(sorted(names))})"
-            )
+        cls.check_option_names(options)
         values = {**{k: p.default for k, p in parameters.items()}, **cls._default_options(), **options}
         cls._check_settings(**{k: values[k] for k in inspect.signature(cls._check_settings).parameters})
+
+    @classmethod
+    def check_option_names(cls, options: dict[str, Any]) -> None:
+        """Refuse, in one message, ``policy_kwargs`` keys this policy does not take: an argument of the VQC points to
+        ``vqc_kwargs``, one of BCQQ to ``BCQQ(...)``, a near miss to the option it resembles. A subclass whose own
+        constructor takes further keyword arguments (``**kwargs`` of its own) is not checked."""
+        names = cls.option_names()
+        for klass in cls.__mro__[: cls.__mro__.index(BCQQPolicy)]:
+            parameters = inspect.signature(klass.__init__).parameters.values()  # type: ignore[misc]
+            if any(p.kind is p.VAR_KEYWORD for p in parameters) and not klass.__module__.startswith("sb3_bcqq."):
+                return
+            names |= {p.name for p in parameters if p.kind is not p.VAR_KEYWORD} - _GIVEN_BY_SB3
+        unknown = sorted(map(str, set(options) - names))
+        if not unknown:
+            return
+        from sb3_bcqq.bcqq.bcqq import BCQQ  # the algorithm imports this module
+
+        algorithm = set(inspect.signature(BCQQ.__init__).parameters) - {"self", "policy_kwargs"}
+        hints = []
+        for key in unknown:
+            if key in vqc_option_names():
+                hints.append(f"{key} is an argument of the VQC: policy_kwargs=dict(vqc_kwargs=dict({key}=...))")
+            elif key in algorithm:
+                hints.append(f"{key} is an argument of BCQQ: BCQQ(..., {key}=...)")
+            elif close := difflib.get_close_matches(key, sorted(names), n=1):
+                hints.append(f"did you mean {close[0]!r}?")
+            elif close := difflib.get_close_matches(key, sorted(vqc_option_names()), n=1):
+                hints.append(f"did you mean policy_kwargs=dict(vqc_kwargs=dict({close[0]}=...))?")
+        raise ValueError(
+            f"policy_kwargs {', '.join(map(repr, unknown))}: not an option of the policy {cls.__name__}"
+            + (f"; {'; '.join(hints)}" if hints else "")
+            + f" (its options: {', '.join(sorted(names))})"
+        )
 
     @classmethod
     def unused_options(cls, **options: Any) -> str | None:
