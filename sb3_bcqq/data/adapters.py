@@ -181,6 +181,21 @@ def _checked_observation_space(
     return observation_space
 
 
+def _from_episode_rows(parts: list[dict[str, np.ndarray]], **options: Any) -> ReplayBuffer:
+    """:func:`from_arrays` of episodes' transitions given one dict of columns (``obs``, ``action``, ``reward``,
+    ``next_obs``, ``terminated``, ``truncated``) per episode; ``options``: its spaces and device."""
+    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    return from_arrays(
+        data["obs"],
+        data["action"],
+        data["reward"],
+        next_obs=data["next_obs"],
+        terminated=data["terminated"],
+        truncated=data["truncated"],
+        **options,
+    )
+
+
 def _next_in_episode_order(observations: np.ndarray, terminal: np.ndarray, cut: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The next observations of rows that are consecutive steps of episodes (row ``i + 1``'s observation, unless row
     ``i`` ends one) and the indices of the rows whose next observation is known: terminal rows (not bootstrapped) and
@@ -399,17 +414,8 @@ def from_minari(dataset: Any, device: str = "cpu", download: bool = False) -> Re
     ]
     if not parts:
         raise ValueError(f"The Minari dataset {dataset.spec.dataset_id!r} has no episodes")
-    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    buffer = from_arrays(
-        data["obs"],
-        data["action"],
-        data["reward"],
-        next_obs=data["next_obs"],
-        terminated=data["terminated"],
-        truncated=data["truncated"],
-        action_space=dataset.action_space,
-        observation_space=dataset.observation_space,
-        device=device,
+    buffer = _from_episode_rows(
+        parts, action_space=dataset.action_space, observation_space=dataset.observation_space, device=device
     )
     env_spec = getattr(dataset.spec, "env_spec", None)
     return record_env_id(buffer, getattr(env_spec, "id", None), made_with(env_spec) if env_spec is not None else None)
@@ -592,7 +598,6 @@ def from_d3rlpy(
     parts = [rows for rows in map(_d3rlpy_rows, episodes) if rows is not None]
     if not parts:
         raise ValueError("Every episode of the d3rlpy dataset is a single non-terminal step: no transition is complete")
-    data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     dropped = sum(1 for ep in episodes if not bool(np.asarray(ep["terminated"]).reshape(-1)[0]))
     if dropped:
         warnings.warn(
@@ -600,17 +605,7 @@ def from_d3rlpy(
             "(as d3rlpy does)",
             stacklevel=2,
         )
-    return from_arrays(
-        data["obs"],
-        data["action"],
-        data["reward"],
-        next_obs=data["next_obs"],
-        terminated=data["terminated"],
-        truncated=data["truncated"],
-        n_actions=n_actions,
-        observation_space=observation_space,
-        device=device,
-    )
+    return _from_episode_rows(parts, n_actions=n_actions, observation_space=observation_space, device=device)
 
 
 def _d3rlpy_episodes(dataset: Any, n_actions: int | None) -> tuple[list[dict], int | None]:
