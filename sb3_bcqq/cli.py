@@ -565,6 +565,54 @@ def _evaluation_options(args: argparse.Namespace) -> bool:
     return evaluating
 
 
+def _run_record(
+    args: argparse.Namespace,
+    data: str,
+    env_id: str | None,
+    env_kwargs: dict | None,
+    policy: str,
+    settings: dict,
+    eval_id: str | None,
+) -> dict:
+    """Everything that decides a ``train`` run's models and evaluations, which ``--resume`` compares (not ``--steps``:
+    a run may go on): the data's fingerprint, the env, the policy and its settings, the seed, the evaluation."""
+    import json
+
+    return dict(
+        data=data,
+        env=env_id,
+        **(dict(env_kwargs=env_kwargs) if env_kwargs else {}),
+        policy=policy,
+        settings=json.loads(json.dumps(settings, sort_keys=True, default=repr)),
+        seed=args.seed,
+        evaluation=dict(
+            env=eval_id, every=args.eval_freq, episodes=args.eval_episodes, seed=args.eval_seed, stop_at=args.stop_at
+        )
+        if eval_id is not None
+        else None,
+    )
+
+
+def _learn(
+    args: argparse.Namespace, model: Any, steps: int, callbacks: list, out: pathlib.Path, checkpoint_dir: pathlib.Path
+) -> None:
+    """``model.learn`` for ``train``; on Ctrl-C it says where the run can continue from and exits with status 130."""
+    try:
+        model.learn(
+            steps,
+            callback=callbacks or None,
+            progress_bar=args.progress,
+            log_interval=args.log_interval,
+            reset_num_timesteps=not args.resume,
+        )
+    except KeyboardInterrupt:
+        state = _latest_state(out, checkpoint_dir, None) if args.save_freq or args.resume else None
+        where = "no checkpoint yet (--save-freq N saves them)" if state is None else f"the newest checkpoint {state[0]}"
+        hint = "; the same command with --resume continues from it" if state is not None else ""
+        print(f"\n{PROG} train: interrupted at step {model.num_timesteps}, {where}{hint}", file=sys.stderr)
+        raise SystemExit(130) from None
+
+
 def cmd_train(args: argparse.Namespace) -> None:
     import json
 
@@ -588,20 +636,7 @@ def cmd_train(args: argparse.Namespace) -> None:
     eval_id = (args.eval_env or env_id) if evaluating else None
     if evaluating and eval_id is None:
         raise CliError("evaluation needs an env: pass --eval-env ID (the data records none)")
-    # everything that decides the run's models and evaluations, compared by --resume (not --steps: a run may go on)
-    record = dict(
-        data=buffer_fingerprint(buffer),
-        env=env_id,
-        **(dict(env_kwargs=env_kwargs) if env_kwargs else {}),
-        policy=policy,
-        settings=json.loads(json.dumps(settings, sort_keys=True, default=repr)),
-        seed=args.seed,
-        evaluation=dict(
-            env=eval_id, every=args.eval_freq, episodes=args.eval_episodes, seed=args.eval_seed, stop_at=args.stop_at
-        )
-        if evaluating
-        else None,
-    )
+    record = _run_record(args, buffer_fingerprint(buffer), env_id, env_kwargs, policy, settings, eval_id)
     resumed_at = 0
     if args.resume:
         state = _state_to_resume(record, out, checkpoint_dir, steps)
@@ -629,20 +664,7 @@ def cmd_train(args: argparse.Namespace) -> None:
         checkpoint_dir.mkdir(parents=True, exist_ok=True)
         (checkpoint_dir / RUN_RECORD).write_text(json.dumps(record, indent=1) + "\n")
     start = time.perf_counter()
-    try:
-        model.learn(
-            steps - resumed_at,
-            callback=callbacks or None,
-            progress_bar=args.progress,
-            log_interval=args.log_interval,
-            reset_num_timesteps=not args.resume,
-        )
-    except KeyboardInterrupt:
-        state = _latest_state(out, checkpoint_dir, None) if args.save_freq or args.resume else None
-        where = "no checkpoint yet (--save-freq N saves them)" if state is None else f"the newest checkpoint {state[0]}"
-        hint = "; the same command with --resume continues from it" if state is not None else ""
-        print(f"\n{PROG} train: interrupted at step {model.num_timesteps}, {where}{hint}", file=sys.stderr)
-        raise SystemExit(130) from None
+    _learn(args, model, steps - resumed_at, callbacks, out, checkpoint_dir)
     model.save(out)
     if (checkpoint_dir / RUN_RECORD).exists():  # the model's step; ended by --stop-at, a --resume does not train on
         ended = dict(record, final=model.num_timesteps)
