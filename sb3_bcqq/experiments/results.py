@@ -16,6 +16,7 @@ import warnings
 from collections import defaultdict
 from collections.abc import Iterator
 from contextlib import contextmanager
+from typing import Any
 
 import numpy as np
 
@@ -210,15 +211,25 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
-        from matplotlib.lines import Line2D
     except ImportError:
         print("matplotlib is not installed (pip install 'sb3-bcqq[plots]'): no plots")
         return []
-    metrics = require("rliable.metrics", EXTRA)
-    rly = require("rliable.library", EXTRA)
     curves = _curves(rows)
     sizes = sorted({k[2] for k in curves}, key=_size_order)
-    written = []
+    top = max(float(r["mean_return"]) for r in rows)
+    return [
+        _plot_learning_curves(plt, curves, sizes, reps, out / "learning_curves.png"),
+        _plot_profiles(plt, curves, sizes, np.linspace(0.0, max(top, 1.0), 101), reps, out / "performance_profiles.png"),
+    ]
+
+
+def _label(agent: str, config: str) -> str:
+    return agent if config == "default" else f"{agent} ({config})"
+
+
+def _plot_learning_curves(plt: Any, curves: dict, sizes: list, reps: int, path: pathlib.Path) -> pathlib.Path:
+    """Per dataset size, each agent's IQM over runs at every evaluation with its 95% CI band."""
+    metrics = require("rliable.metrics", EXTRA)
     fig, axes = plt.subplots(1, len(sizes), figsize=(5 * len(sizes), 3.8), squeeze=False, sharey=True)
     for ax, size in zip(axes[0], sizes, strict=True):
         for (agent, config, s), (steps, matrix) in curves.items():
@@ -231,11 +242,14 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
                 iqm.append(point["x"][0])
                 bounds.append(interval["x"][:, 0])
             ci = np.array(bounds)
-            label = agent if config == "default" else f"{agent} ({config})"
             runs = matrix.shape[0]
             # a marker per evaluation where there are few of them (a single one is no line)
             ax.plot(
-                steps, iqm, marker="o" if len(steps) <= 20 else None, ms=3, label=f"{label}, {runs} run{'s' * (runs != 1)}"
+                steps,
+                iqm,
+                marker="o" if len(steps) <= 20 else None,
+                ms=3,
+                label=f"{_label(agent, config)}, {runs} run{'s' * (runs != 1)}",
             )
             ax.fill_between(steps, ci[:, 0], ci[:, 1], alpha=0.2)
         ax.set_title(f"dataset size {size or 'all'}")
@@ -243,21 +257,23 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
         ax.legend(fontsize=7, loc="lower right")  # per panel: the run counts differ between sizes
     axes[0][0].set_ylabel("IQM of the mean return (95% CI)")
     fig.tight_layout()
-    path = out / "learning_curves.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    written.append(path)
+    return path
+
+
+def _plot_profiles(plt: Any, curves: dict, sizes: list, taus: np.ndarray, reps: int, path: pathlib.Path) -> pathlib.Path:
+    """Per dataset size, rliable's performance profiles of the final returns (the fraction of runs above each tau)."""
+    from matplotlib.lines import Line2D
+
+    rly = require("rliable.library", EXTRA)
     plot_utils = require("rliable.plot_utils", EXTRA)
     fig, axes = plt.subplots(1, len(sizes), figsize=(5 * len(sizes), 3.8), squeeze=False)
-    top = max(float(r["mean_return"]) for r in rows)
-    taus = np.linspace(0.0, max(top, 1.0), 101)
     with _numpy_global_seed(0):
         for ax, size in zip(axes[0], sizes, strict=True):
-            scores = {}
-            for (agent, config, s), (_, matrix) in curves.items():
-                if s == size:
-                    label = agent if config == "default" else f"{agent} ({config})"
-                    scores[label] = matrix[:, -1:].copy()
+            scores = {
+                _label(agent, config): matrix[:, -1:].copy() for (agent, config, s), (_, matrix) in curves.items() if s == size
+            }
             profiles, cis = rly.create_performance_profile(scores, taus, reps=reps)
             colors = {label: f"C{i}" for i, label in enumerate(scores)}  # the learning curves' colours
             plot_utils.plot_performance_profiles(
@@ -267,11 +283,9 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
             handles = [Line2D([0], [0], color=color, label=label) for label, color in colors.items()]
             ax.legend(handles=handles, fontsize=7)  # the bands are artists too: name the lines only
     fig.tight_layout()
-    path = out / "performance_profiles.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    written.append(path)
-    return written
+    return path
 
 
 def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
