@@ -314,8 +314,28 @@ class StatevectorPath:
         """The numeric program of a list of stages: the maps from weights to every (stage, qubit) matrix pair
         ``E0, E1``, from input angles to every (stage, group) factor's trigonometric features, and each stage's signed
         permutation."""
+        s_count = len(stages)
+        positions, feature_index, has_feature = self._single_qubit_runs(stages)
+        classes = [self._weight_class(pattern, n_rot, members) for (pattern, n_rot), members in positions.items()]
+        order = np.concatenate([c["where"] for c in classes])
+        perms, signs_ = zip(*[signed_permutation(stage.pairs, self.n_qubits) for stage in stages], strict=True)
+        return dict(
+            n_stages=s_count,
+            classes=classes,
+            inverse=np.argsort(order),  # from the classes' order back to (stage, qubit) order
+            single_class=len(classes) == 1 and np.array_equal(order, np.arange(s_count * self.n_qubits)),
+            size_classes=self._size_classes(feature_index, has_feature),
+            perms=list(perms),
+            signs=list(signs_),
+            readout_skip=self._readout_skip(perms[-1]) if s_count > 1 else (),
+        )
+
+    def _single_qubit_runs(self, stages: list[Stage]) -> tuple[dict[tuple, list], np.ndarray, np.ndarray]:
+        """Each (stage, qubit)'s run of one-qubit gates, by its pattern (the rotations' names after and before its
+        encoding, the encoding's axis) and number of trainable rotations: ``{(pattern, n_rot): [(stage, qubit, weight
+        indices)]}``; and the feature each (stage, qubit) encodes, ``(S, n)``, where ``has_feature``."""
         n, s_count = self.n_qubits, len(stages)
-        positions: dict[tuple, list] = {}  # (pattern, n_rot) -> [(stage, qubit, weight indices)]
+        positions: dict[tuple, list] = {}
         feature_index = np.zeros((s_count, n), dtype=np.int64)
         has_feature = np.zeros((s_count, n), dtype=bool)
         for s, stage in enumerate(stages):
@@ -329,28 +349,31 @@ class StatevectorPath:
                 rotations = [g.weight for g in (*before, *after) if g.weight is not None]
                 pattern = (tuple(g.name for g in after), tuple(g.name for g in before), axis)
                 positions.setdefault((pattern, len(rotations)), []).append((s, k, rotations))
-        classes = []
-        for (pattern, n_rot), members in positions.items():
-            fit = self._fit(pattern, n_rot)
-            signs, offsets = _feature_signs(n_rot)
-            n_feat = len(offsets) if n_rot else 1
-            # weights -> feature arguments of every member: (n_weights, members * n_feat)
-            feat_map = np.zeros((self.n_weights, len(members), n_feat))
-            for i, (_, _, rotations) in enumerate(members):
-                for j, w in enumerate(rotations):
-                    feat_map[w, i] += signs[j]
-            classes.append(
-                dict(
-                    where=np.array([s * n + k for s, k, _ in members]),
-                    n_feat=n_feat,
-                    n_rot=n_rot,
-                    feat_map=feat_map.reshape(self.n_weights, -1),
-                    feat_offset=np.tile(offsets if n_rot else np.zeros(1), len(members)),
-                    fit=fit,
-                )
-            )
-        order = np.concatenate([c["where"] for c in classes])
-        # the qubit groups, by size: a size class holds the groups of one size (at most two sizes)
+        return positions, feature_index, has_feature
+
+    def _weight_class(self, pattern: tuple, n_rot: int, members: list) -> dict:
+        """The (stage, qubit) runs of one pattern: where they are, the fitted map from their features to ``E0, E1``,
+        and the map from the weights to their feature arguments ``(n_weights, members * n_feat)``."""
+        signs, offsets = _feature_signs(n_rot)
+        n_feat = len(offsets) if n_rot else 1
+        feat_map = np.zeros((self.n_weights, len(members), n_feat))
+        for i, (_, _, rotations) in enumerate(members):
+            for j, w in enumerate(rotations):
+                feat_map[w, i] += signs[j]
+        return dict(
+            where=np.array([s * self.n_qubits + k for s, k, _ in members]),
+            n_feat=n_feat,
+            n_rot=n_rot,
+            feat_map=feat_map.reshape(self.n_weights, -1),
+            feat_offset=np.tile(offsets if n_rot else np.zeros(1), len(members)),
+            fit=self._fit(pattern, n_rot),
+        )
+
+    def _size_classes(self, feature_index: np.ndarray, has_feature: np.ndarray) -> list[dict]:
+        """The qubit groups by size (at most two sizes), each with the map from the input angles to the feature
+        arguments of each (stage, group) of that size ``(n_features, S |J| n_feat)`` and from those features to the
+        products of ``cos`` and ``sin``."""
+        s_count = feature_index.shape[0]
         starts = np.cumsum([0, *self.groups[:-1]])
         sizes: dict[int, list[int]] = {}
         for j, size in enumerate(self.groups):
@@ -359,7 +382,6 @@ class StatevectorPath:
         for size, members in sizes.items():
             signs, offsets = _feature_signs(size)
             n_feat = 2**size
-            # angles -> feature arguments of each (stage, group) of this size: (n_features, S * |J| * n_feat)
             enc_map = np.zeros((self.n_features, s_count, len(members), n_feat))
             for s in range(s_count):
                 for i, j in enumerate(members):
@@ -377,17 +399,7 @@ class StatevectorPath:
                     to_products=_monomial_map(size),  # (n_feat, 2**size): features -> products of cos / sin
                 )
             )
-        perms, signs_ = zip(*[signed_permutation(stage.pairs, n) for stage in stages], strict=True)
-        return dict(
-            n_stages=s_count,
-            classes=classes,
-            inverse=np.argsort(order),  # from the classes' order back to (stage, qubit) order
-            single_class=len(classes) == 1 and np.array_equal(order, np.arange(s_count * n)),
-            size_classes=size_classes,
-            perms=list(perms),
-            signs=list(signs_),
-            readout_skip=self._readout_skip(perms[-1]) if s_count > 1 else (),
-        )
+        return size_classes
 
     @staticmethod
     def _main_entries(program: dict, size_class: dict) -> tuple[int, int]:
