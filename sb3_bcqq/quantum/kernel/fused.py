@@ -427,73 +427,11 @@ class FusedPath:
         real = lambda a: th.as_tensor(np.array(a, dtype=np.float64), dtype=dtype, device=device).contiguous()  # noqa: E731
         cplx = lambda a: th.as_tensor(np.array(a, dtype=np.complex128), dtype=cdtype, device=device).contiguous()  # noqa: E731
         index = lambda a: th.as_tensor(np.asarray(a, dtype=np.int64), device=device)  # noqa: E731
-        rot90 = np.array([[0.0, 1.0], [-1.0, 0.0]])  # [c, s] @ rot90 = [-s, c]: R(t + pi) = 2 dR/dt, so that
-        # [c, s] @ (0.5 rot90 @ basis) is dR/dt
-        groups = []
-        for group in self.groups:
-            items: list[Any] = []
-            for item in group.items:
-                if isinstance(item, _FixedItem):
-                    items.append(("fixed", cplx(item.matrix)))
-                    continue
-                # R = c I + s (-iP) written as [c, s] @ basis, the 2 x 2 entries interleaved (re, im); with a folded
-                # Hadamard the first rotation of each qubit is R H = c H + s (-iP) H, per block
-                terms = np.stack([np.broadcast_to(np.eye(2), item.q.shape), item.q], axis=-3).astype(complex)
-                if item.right is not None:
-                    terms = np.repeat(terms[None], len(item.right), axis=0)  # (nb, n, r, 2, 2, 2)
-                    terms[:, :, 0] = terms[:, :, 0] @ item.right[:, None, None]
-                flat = terms.reshape(*terms.shape[:-2], 4)
-                basis = np.zeros((*flat.shape[:-1], 8))
-                basis[..., 0::2], basis[..., 1::2] = flat.real, flat.imag
-                basis_shift = rot90 @ basis
-                basis_shift[..., item.pad, :, :] = 0.0  # the derivative of a padded identity is 0
-                r = item.q.shape[1]
-                # slot k * r + j holds the Kronecker product with factor k replaced by its derivative in angle j
-                slot_qubit = np.repeat(np.arange(self.n_qubits), r)
-                slot_mask = slot_qubit[:, None] == np.arange(self.n_qubits)[None, :]
-                items.append(
-                    (
-                        "rot",
-                        index(item.weight_index),
-                        index(item.weight_index.reshape(-1)),
-                        real(basis),
-                        real(0.5 * basis_shift),
-                        th.as_tensor(item.pad, device=device) if item.has_pad else None,
-                        th.as_tensor(slot_mask[:, :, None, None], device=device),
-                    )
-                )
-            groups.append((index(group.blocks), items))
-        layered = None
-        if self._layered:
-            item = self.groups[0].items[0]
-            n, dim = self.n_qubits, self.dim
-            consts = self._layered_chain(item)
-            # the derivatives' factors are in the outer layout, indexed (r_0, c_0, r_1, c_1, ...): one gather brings
-            # a block's gradient, a matrix, into that layout
-            bits = np.arange(dim * dim).reshape([2] * (2 * n))
-            to_outer = bits.transpose([v for k in range(n) for v in (k, n + k)]).reshape(-1)
-            # the gradient is used transposed, (group 0's index, the rest's) -> (the rest's, group 0's)
-            gdim = consts["groups"][1]
-            to_outer = to_outer.reshape(gdim * gdim, -1).T.reshape(-1)
-            layered = dict(
-                groups=consts["groups"],  # number of groups, group dimension, features per group
-                n_slots=item.weight_index[0].size,
-                to_outer=index(to_outer),
-                identity=np.array_equal(item.weight_index.reshape(-1), np.arange(self.n_weights)),  # a view, no gather
-                flat_index=index(item.weight_index.reshape(-1)),
-                feat_map=real(consts["feat_map"]),
-                feat_offset=real(consts["feat_offset"]),
-                value=real(consts["value"]),
-                value_wide=None if consts["value_wide"] is None else real(consts["value_wide"]),
-                slots=real(consts["slots"]),
-                post_t=cplx(np.swapaxes(self._post, -1, -2)),
-                # (basis state, re | im) columns per encoding: exp(-i h) = cos(h) + i cos(h + pi/2)
-                enc_single=real(np.repeat(self._enc_half, 2, -1)),
-                offset_single=real(np.tile([0.0, math.pi / 2], self.n_encodings * dim)),
-                # (n_obs, D): the conjugated state gradient is 2 (grad @ signs^T) conj(psi)
-                signs_grad=real(2.0 * self._obs.T),
-                plan=self._layered_plan(),
-            )
+        groups = [
+            (index(group.blocks), [self._item_constants(item, real, cplx, index, device) for item in group.items])
+            for group in self.groups
+        ]
+        layered = self._layered_constants(real, cplx, index) if self._layered else None
         rt = dict(
             cdtype=cdtype,
             enc=real(self._enc_half),
@@ -509,6 +447,70 @@ class FusedPath:
         )
         self._runtimes[key] = self._runtimes[(cdtype, device)] = rt
         return rt
+
+    def _item_constants(self, item: Any, real: Any, cplx: Any, index: Any, device: th.device) -> tuple:
+        """A block item's constants: ``("fixed", matrix)``, or for a run of rotations ``("rot", weight index, flat
+        weight index, basis, derivative basis, padding mask, slot mask)``."""
+        if isinstance(item, _FixedItem):
+            return ("fixed", cplx(item.matrix))
+        # R = c I + s (-iP) written as [c, s] @ basis, the 2 x 2 entries interleaved (re, im); with a folded Hadamard the
+        # first rotation of each qubit is R H = c H + s (-iP) H, per block
+        terms = np.stack([np.broadcast_to(np.eye(2), item.q.shape), item.q], axis=-3).astype(complex)
+        if item.right is not None:
+            terms = np.repeat(terms[None], len(item.right), axis=0)  # (nb, n, r, 2, 2, 2)
+            terms[:, :, 0] = terms[:, :, 0] @ item.right[:, None, None]
+        flat = terms.reshape(*terms.shape[:-2], 4)
+        basis = np.zeros((*flat.shape[:-1], 8))
+        basis[..., 0::2], basis[..., 1::2] = flat.real, flat.imag
+        # [c, s] @ rot90 = [-s, c]: R(t + pi) = 2 dR/dt, so that [c, s] @ (0.5 rot90 @ basis) is dR/dt
+        basis_shift = np.array([[0.0, 1.0], [-1.0, 0.0]]) @ basis
+        basis_shift[..., item.pad, :, :] = 0.0  # the derivative of a padded identity is 0
+        r = item.q.shape[1]
+        # slot k * r + j holds the Kronecker product with factor k replaced by its derivative in angle j
+        slot_qubit = np.repeat(np.arange(self.n_qubits), r)
+        slot_mask = slot_qubit[:, None] == np.arange(self.n_qubits)[None, :]
+        return (
+            "rot",
+            index(item.weight_index),
+            index(item.weight_index.reshape(-1)),
+            real(basis),
+            real(0.5 * basis_shift),
+            th.as_tensor(item.pad, device=device) if item.has_pad else None,
+            th.as_tensor(slot_mask[:, :, None, None], device=device),
+        )
+
+    def _layered_constants(self, real: Any, cplx: Any, index: Any) -> dict:
+        """The layered form's constants (:meth:`_layered_chain`) as tensors, with the gather into the derivatives'
+        outer layout, the encodings' phase maps and the readout's gradient signs."""
+        item = self.groups[0].items[0]
+        n, dim = self.n_qubits, self.dim
+        consts = self._layered_chain(item)
+        # the derivatives' factors are in the outer layout, indexed (r_0, c_0, r_1, c_1, ...): one gather brings a
+        # block's gradient, a matrix, into that layout
+        bits = np.arange(dim * dim).reshape([2] * (2 * n))
+        to_outer = bits.transpose([v for k in range(n) for v in (k, n + k)]).reshape(-1)
+        # the gradient is used transposed, (group 0's index, the rest's) -> (the rest's, group 0's)
+        gdim = consts["groups"][1]
+        to_outer = to_outer.reshape(gdim * gdim, -1).T.reshape(-1)
+        return dict(
+            groups=consts["groups"],  # number of groups, group dimension, features per group
+            n_slots=item.weight_index[0].size,
+            to_outer=index(to_outer),
+            identity=np.array_equal(item.weight_index.reshape(-1), np.arange(self.n_weights)),  # a view, no gather
+            flat_index=index(item.weight_index.reshape(-1)),
+            feat_map=real(consts["feat_map"]),
+            feat_offset=real(consts["feat_offset"]),
+            value=real(consts["value"]),
+            value_wide=None if consts["value_wide"] is None else real(consts["value_wide"]),
+            slots=real(consts["slots"]),
+            post_t=cplx(np.swapaxes(self._post, -1, -2)),
+            # (basis state, re | im) columns per encoding: exp(-i h) = cos(h) + i cos(h + pi/2)
+            enc_single=real(np.repeat(self._enc_half, 2, -1)),
+            offset_single=real(np.tile([0.0, math.pi / 2], self.n_encodings * dim)),
+            # (n_obs, D): the conjugated state gradient is 2 (grad @ signs^T) conj(psi)
+            signs_grad=real(2.0 * self._obs.T),
+            plan=self._layered_plan(),
+        )
 
     # ------------------------------------------------------------------ forward
     @staticmethod
