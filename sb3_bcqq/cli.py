@@ -383,13 +383,11 @@ _ONLINE_SETTINGS = {
 
 def _check_bcqq_keys(settings: dict) -> None:
     """Refuse, in one line, the settings ``BCQQ(...)`` does not take (an rl-zoo DQN file has several)."""
-    import inspect
-
     from sb3_bcqq.bcqq.bcqq import BCQQ
     from sb3_bcqq.bcqq.policies import BCQQPolicy
 
-    options = {"self", "policy", "env", "replay_buffer", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model"}
-    taken = sorted(set(inspect.signature(BCQQ.__init__).parameters) - options)
+    options = {"policy", "env", "replay_buffer", "seed", "device", "tensorboard_log", "verbose", "_init_setup_model"}
+    taken = sorted(set(BCQQ.arguments()) - options)
     policy_options = BCQQPolicy.option_names()
     online = [key for key in settings if key in _ONLINE_SETTINGS]
     nested = [key for key in settings if key in policy_options and key not in taken]

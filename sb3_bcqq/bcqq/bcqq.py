@@ -274,13 +274,21 @@ class BCQQ(OffPolicyAlgorithm):
         return self.policy_aliases[policy_name]
 
     @classmethod
+    def arguments(cls) -> dict[str, Any]:
+        """The constructor's arguments and their defaults (``inspect.Parameter.empty`` where there is none): what the
+        command line, experiment specs and the policy's option check read settings against."""
+        import inspect
+
+        return {k: p.default for k, p in inspect.signature(cls.__init__).parameters.items() if k != "self"}
+
+    @classmethod
     def check_arguments(cls, **kwargs: Any) -> None:
         """Refuse keyword arguments of ``BCQQ(...)`` outside their range, naming them, without building anything
         (what the constructor checks first; arguments left out take their defaults). E.g. an experiment spec's agents
         are checked so before any trial starts."""
         import inspect
 
-        values = {**{k: p.default for k, p in inspect.signature(cls.__init__).parameters.items()}, **kwargs}
+        values = {**cls.arguments(), **kwargs}
         cls._check_settings(**{k: values[k] for k in inspect.signature(cls._check_settings).parameters})
 
     @staticmethod

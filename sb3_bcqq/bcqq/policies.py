@@ -195,16 +195,16 @@ class BCQQPolicy(BasePolicy):
             return
         from sb3_bcqq.bcqq.bcqq import BCQQ  # the algorithm imports this module
 
-        algorithm = set(inspect.signature(BCQQ.__init__).parameters) - {"self", "policy_kwargs"}
+        algorithm, vqc_names = set(BCQQ.arguments()) - {"policy_kwargs"}, vqc_option_names()
         hints = []
         for key in unknown:
-            if key in vqc_option_names():
+            if key in vqc_names:
                 hints.append(f"{key} is an argument of the VQC: policy_kwargs=dict(vqc_kwargs=dict({key}=...))")
             elif key in algorithm:
                 hints.append(f"{key} is an argument of BCQQ: BCQQ(..., {key}=...)")
             elif close := difflib.get_close_matches(key, sorted(names), n=1):
                 hints.append(f"did you mean {close[0]!r}?")
-            elif close := difflib.get_close_matches(key, sorted(vqc_option_names()), n=1):
+            elif close := difflib.get_close_matches(key, sorted(vqc_names), n=1):
                 hints.append(f"did you mean policy_kwargs=dict(vqc_kwargs=dict({close[0]}=...))?")
         raise ValueError(
             f"policy_kwargs {', '.join(map(repr, unknown))}: not an option of the policy {cls.__name__}"

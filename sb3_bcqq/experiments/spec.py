@@ -510,18 +510,14 @@ class _BCQQArguments:
 
     @classmethod
     def read(cls) -> _BCQQArguments:
-        import inspect
-
         from sb3_bcqq.bcqq.bcqq import BCQQ
         from sb3_bcqq.bcqq.policies import BCQQPolicy
 
-        parameters = inspect.signature(BCQQ.__init__).parameters
+        defaults = BCQQ.arguments()
         return cls(
-            names=set(parameters) - {"self", "env", "replay_buffer", "_init_setup_model"},
+            names=set(defaults) - {"env", "replay_buffer", "_init_setup_model"},
             policy_options=BCQQPolicy.option_names(),
-            numeric={
-                k for k, p in parameters.items() if isinstance(p.default, (int, float)) and not isinstance(p.default, bool)
-            },
+            numeric={k for k, v in defaults.items() if isinstance(v, (int, float)) and not isinstance(v, bool)},
         )
 
     def check_value(self, source: str, key: str, argument: str, value: Any) -> None:
