@@ -226,6 +226,45 @@ def test_a_failing_trial_is_reported_and_the_others_finish(tmp_path, monkeypatch
     assert "bad__default__n25__d7__s0: " in text.split("Trials not complete:")[1] and "cannot start from seed" in text
 
 
+def test_a_held_out_test_scores_each_runs_last_model_and_is_made_once(tmp_path):
+    """With ``evaluation.test`` every trial ends with one test row of its last model (here at an early stop), on
+    reset seeds no evaluation saw; the summary's final scores are the tests'; a trial killed after its last
+    checkpoint tests the same model again, without a second row."""
+    from sb3_bcqq import BCQQ, evaluate_seeded
+    from sb3_bcqq.experiments.runner import run_in_process_pool
+    from sb3_bcqq.experiments.trial import run_trial, trial_dir
+
+    spec_path = write_spec(
+        tmp_path / "tiny.yml",
+        agents=dict(mlp=SPEC["agents"]["mlp"]),
+        evaluation=dict(every=100, episodes=2, seed=1000, test=dict(episodes=3, seed=2000)),
+        early_stopping=dict(rule="paper", threshold=1),  # every return reaches 1: the first evaluation stops
+    )
+    out = tmp_path / "out"
+    run_in_process_pool(spec_path, out, workers=1)
+    text = write_report(out, plots=False)
+    rows = rows_of(out)
+    spec = load_spec(spec_path)
+    for trial in spec.trials():
+        mine = [r for r in rows if r["trial"] == trial.key]
+        assert [(r["step"], r["split"]) for r in mine] == [("100", "evaluation"), ("100", "test")]
+        model = BCQQ.load(trial_dir(out, trial) / "checkpoint" / "model.zip")
+        expected = evaluate_seeded(model, "CartPole-v1", 3, seed=2000)
+        assert mine[1]["returns"] == " ".join(f"{r:g}" for r in expected)
+        assert float(mine[1]["mean_return"]) == pytest.approx(float(np.mean(expected)))
+    tests = np.array([float(r["mean_return"]) for r in rows if r["split"] == "test"])
+    records = json.loads((out / "summary.json").read_text())
+    assert len(records) == 1 and records[0]["final_mean"] == pytest.approx(tests.mean())
+    assert "held-out test (3 episodes from reset seeds 2000-2002, which no evaluation sees)" in text
+    # killed after the last checkpoint, before the result: the rerun tests the checkpoint's model, once
+    trial = spec.trials()[0]
+    before = (trial_dir(out, trial) / "evaluations.csv").read_text()
+    (trial_dir(out, trial) / "result.json").unlink()
+    (trial_dir(out, trial) / "evaluations.csv").unlink()
+    run_trial(trial, out)
+    assert (trial_dir(out, trial) / "evaluations.csv").read_text() == before
+
+
 def test_spec_errors_name_the_file_and_the_key(tmp_path):
     cases = [
         (dict(steps=0), "'steps' must be a positive integer"),
@@ -236,6 +275,16 @@ def test_spec_errors_name_the_file_and_the_key(tmp_path):
         (dict(agents=dict(a=dict(policy="MlpPolicy", learnin_rate=0.1))), "'agents.a.learnin_rate' is not a BCQQ argument"),
         (dict(evaluation=dict(every=0)), "'evaluation.every' must be a positive integer"),
         (dict(early_stopping=dict(rule="never")), "'early_stopping.rule' must be one of"),
+        (dict(evaluation=dict(test=dict(episodes=10))), r"'evaluation.test' takes the keys episodes and seed \(e.g."),
+        (dict(evaluation=dict(test=dict(episodes=0, seed=2000))), "'evaluation.test.episodes' must be a positive integer"),
+        (
+            dict(evaluation=dict(seed=1000, episodes=10, test=dict(episodes=20, seed=995))),
+            r"'evaluation.test.seed' its reset seeds 995-1014 overlap the evaluations' \(1000-1009\): a held-out test",
+        ),
+        (
+            dict(early_stopping=dict(rule="authors"), evaluation=dict(test=dict(episodes=10, seed=5004))),
+            r"'evaluation.test.seed' its reset seeds 5004-5013 overlap the authors' early stopping's \(5000-5007\)",
+        ),
         (dict(search=dict(grid=dict(learning_rate=[]))), "'search.grid.learning_rate' must be a non-empty list"),
         (dict(datasets=dict(kind="file", path="missing.npz")), "'datasets.path' names"),
         (dict(seeds="zero"), "'seeds' must be an integer or a list of integers"),

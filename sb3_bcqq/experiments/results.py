@@ -2,7 +2,8 @@
 confidence intervals, Agarwal et al. 2021), learning curves with CI bands and performance profiles.
 
 A *run* is one (dataset, training seed) pair of an agent configuration: its score is the mean return of its last
-evaluation (``final``) or the mean of its evaluations in the last quarter of the step budget (``last quarter``).
+evaluation (``final``; with a held-out test in the spec, ``evaluation.test``, the test's mean return instead) or the
+mean of its evaluations in the last quarter of the step budget (``last quarter``).
 The confidence intervals resample the runs (datasets x seeds) with a fixed random state, so a report is the same
 every time it is made from the same rows.
 """
@@ -22,7 +23,7 @@ import numpy as np
 
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.experiments.spec import Trial, registered_threshold
-from sb3_bcqq.experiments.trial import COLUMNS, is_complete, trial_dir, why_incomplete
+from sb3_bcqq.experiments.trial import COLUMNS, TEST, is_complete, trial_dir, why_incomplete
 
 EXTRA = "pip install 'sb3-bcqq[experiments]'"
 
@@ -48,19 +49,31 @@ def write_evaluations(out: pathlib.Path, rows: list[dict]) -> pathlib.Path:
     return path
 
 
+def _is_test(row: dict) -> bool:
+    return row.get("split") == TEST  # rows written without the column are evaluations
+
+
 def _runs(rows: list[dict]) -> dict[tuple, dict[tuple, list[tuple[int, float]]]]:
-    """(agent, config, size) -> (dataset seed, seed) -> [(step, mean return)]."""
+    """(agent, config, size) -> (dataset seed, seed) -> [(step, mean return)] of the evaluations (no test rows)."""
     groups: dict = defaultdict(lambda: defaultdict(list))
     for r in rows:
-        groups[(r["agent"], r["config"], r["dataset_size"])][(int(r["dataset_seed"]), int(r["seed"]))].append(
-            (int(r["step"]), float(r["mean_return"]))
-        )
+        if not _is_test(r):
+            groups[(r["agent"], r["config"], r["dataset_size"])][(int(r["dataset_seed"]), int(r["seed"]))].append(
+                (int(r["step"]), float(r["mean_return"]))
+            )
     return groups
 
 
-def _final(points: list[tuple[int, float]]) -> float:
-    """A run's final score: the mean return of its last evaluation."""
-    return max(points)[1]
+def _finals(rows: list[dict]) -> dict[tuple, dict[tuple, float]]:
+    """(agent, config, size) -> (dataset seed, seed) -> the run's final score: the mean return of its held-out test
+    where it has one, else of its last evaluation."""
+    finals = {key: {run: max(points)[1] for run, points in runs.items()} for key, runs in _runs(rows).items()}
+    for r in rows:
+        if _is_test(r):
+            finals[(r["agent"], r["config"], r["dataset_size"])][(int(r["dataset_seed"]), int(r["seed"]))] = float(
+                r["mean_return"]
+            )
+    return finals
 
 
 def _size_order(size) -> str:
@@ -101,12 +114,13 @@ def summary_table(rows: list[dict], trials: list[Trial], threshold: float, reps:
     """``summary.md``'s table and its rows as dicts."""
     metrics = require("rliable.metrics", EXTRA)
     budget = {(t.agent, t.config): t.steps for t in trials}
+    finals = _finals(rows)
     records = []
     for (agent, config, size), runs in _runs(rows).items():
-        final = np.array([_final(points) for points in runs.values()])
+        final = np.array([finals[(agent, config, size)][run] for run in runs])
         steps = budget.get((agent, config), max(s for points in runs.values() for s, _ in points))
         quarter = np.array(
-            [np.mean([v for s, v in points if s > 0.75 * steps] or [_final(points)]) for points in runs.values()]
+            [np.mean([v for s, v in points if s > 0.75 * steps] or [max(points)[1]]) for points in runs.values()]
         )
         scores = dict(final=final, quarter=quarter)
         iqm, iqm_ci = _interval(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps)
@@ -159,10 +173,10 @@ def dataset_seed_table(rows: list[dict], threshold: float) -> str:
     the seeds of a dataset always agree, 0 when the datasets do not differ on average; ``-`` for one dataset, or
     where every score is the same)."""
     lines = []
-    for (agent, config, size), runs in sorted(_runs(rows).items(), key=lambda kv: (_size_order(kv[0][2]), kv[0][:2])):
+    for (agent, config, size), runs in sorted(_finals(rows).items(), key=lambda kv: (_size_order(kv[0][2]), kv[0][:2])):
         per_dataset: dict[int, list[float]] = defaultdict(list)
-        for (dataset, _), points in runs.items():
-            per_dataset[dataset].append(_final(points))
+        for (dataset, _), final in runs.items():
+            per_dataset[dataset].append(final)
         groups = [np.array(v) for _, v in sorted(per_dataset.items()) if len(v) > 1]
         if not groups:
             continue
@@ -217,9 +231,10 @@ def plot_results(out: pathlib.Path, rows: list[dict], reps: int = 500) -> list[p
     curves = _curves(rows)
     sizes = sorted({k[2] for k in curves}, key=_size_order)
     top = max(float(r["mean_return"]) for r in rows)
+    finals = {key: np.array(list(runs.values())).reshape(-1, 1) for key, runs in _finals(rows).items()}
     return [
         _plot_learning_curves(plt, curves, sizes, reps, out / "learning_curves.png"),
-        _plot_profiles(plt, curves, sizes, np.linspace(0.0, max(top, 1.0), 101), reps, out / "performance_profiles.png"),
+        _plot_profiles(plt, finals, sizes, np.linspace(0.0, max(top, 1.0), 101), reps, out / "performance_profiles.png"),
     ]
 
 
@@ -262,8 +277,9 @@ def _plot_learning_curves(plt: Any, curves: dict, sizes: list, reps: int, path: 
     return path
 
 
-def _plot_profiles(plt: Any, curves: dict, sizes: list, taus: np.ndarray, reps: int, path: pathlib.Path) -> pathlib.Path:
-    """Per dataset size, rliable's performance profiles of the final returns (the fraction of runs above each tau)."""
+def _plot_profiles(plt: Any, finals: dict, sizes: list, taus: np.ndarray, reps: int, path: pathlib.Path) -> pathlib.Path:
+    """Per dataset size, rliable's performance profiles of the final scores ``finals`` ((agent, config, size) ->
+    (runs, 1)): the fraction of runs above each tau."""
     from matplotlib.lines import Line2D
 
     rly = require("rliable.library", EXTRA)
@@ -271,9 +287,7 @@ def _plot_profiles(plt: Any, curves: dict, sizes: list, taus: np.ndarray, reps: 
     fig, axes = plt.subplots(1, len(sizes), figsize=(5 * len(sizes), 3.8), squeeze=False)
     with _numpy_global_seed(0):
         for ax, size in zip(axes[0], sizes, strict=True):
-            scores = {
-                _label(agent, config): matrix[:, -1:].copy() for (agent, config, s), (_, matrix) in curves.items() if s == size
-            }
+            scores = {_label(agent, config): final.copy() for (agent, config, s), final in finals.items() if s == size}
             profiles, cis = rly.create_performance_profile(scores, taus, reps=reps)
             colors = {label: f"C{i}" for i, label in enumerate(scores)}  # the learning curves' colours
             plot_utils.plot_performance_profiles(
@@ -320,10 +334,16 @@ def write_report(out: str | pathlib.Path, plots: bool = True) -> str:
         (out / "summary.md").write_text(text)
         return text
     table, records = summary_table(rows, trials, threshold, reps)
+    test = (spec.get("evaluation") or {}).get("test")
+    final = (
+        f"the mean return of each run's held-out test ({test['episodes']} episodes from reset seeds {test['seed']}-"
+        f"{test['seed'] + test['episodes'] - 1}, which no evaluation sees) of its last model (final)"
+        if test
+        else "the mean return of each run's last evaluation (final)"
+    )
     note = (
-        f"Scores: the mean return of each run's last evaluation (final) and of its evaluations after 75% of the steps "
-        f"(last quarter); IQM and mean over the runs (datasets x seeds) with 95% stratified-bootstrap intervals "
-        f"({reps} resamples, rliable).\n\n"
+        f"Scores: {final} and of its evaluations after 75% of the steps (last quarter); IQM and mean over the runs "
+        f"(datasets x seeds) with 95% stratified-bootstrap intervals ({reps} resamples, rliable).\n\n"
     )
     spread = dataset_seed_table(rows, threshold)
     if spread:

@@ -37,7 +37,10 @@ required):
   a ``learning_rate`` may be rl-zoo's linear schedule ``lin_X`` (:mod:`sb3_bcqq.common.schedules`);
 * ``seeds`` *: training seeds; ``steps`` *: gradient steps per trial;
 * ``evaluation``: ``every`` (steps between evaluations, default 1000), ``episodes`` (10), ``seed`` (1000: episode
-  ``i`` is reset with ``seed + i``);
+  ``i`` is reset with ``seed + i``), ``test`` (optional: ``episodes`` and ``seed`` of a held-out evaluation of each
+  trial's last model, at its stop or its last step, on reset seeds that neither the evaluations nor the early stopping
+  use; where a spec has one, the summary's final scores are its scores, so that early stopping, which selects on the
+  evaluations, is scored on episodes it never saw);
 * ``early_stopping``: ``rule`` ``paper`` (stop when every episode of an evaluation reaches ``threshold``) or
   ``authors`` (one episode every ``every`` steps from fresh seeds, stop at the first that reaches ``threshold``),
   ``threshold`` (default 500, CartPole-v1's largest return: needed for other envs), ``every`` (``authors`` only: 50);
@@ -67,6 +70,7 @@ _POLICIES = ("MlpPolicy", "VQCPolicy")
 _RUNNER_KEYS = ("device", "tensorboard_log", "verbose", "seed")  # BCQQ arguments every trial sets itself
 _FOLDER_NAME = re.compile(r"^(?!\.{1,2}$)[^/\\\0]+$")  # a spec's and its agents' names become folder names
 EARLY_STOPPING_RULES = ("paper", "authors")
+AUTHORS_SEED = 5000  # the authors' early-stopping episodes use fresh reset seeds 5000, 5001, ...
 _ENV_ARGUMENTS = ("env_id", "env_kwargs")  # BCQQ arguments that the spec's env sets, the same for every trial
 _KIND_KEYS = {  # dataset keys that some kinds read
     "epsilon": ("noisy_expert",),
@@ -369,6 +373,8 @@ def validate(raw: Any, source: str = "<spec>", base: pathlib.Path | None = None)
     steps = _positive_int(source, "steps", raw["steps"])
     evaluation = _checked_evaluation(source, raw.get("evaluation"))
     early = _checked_early_stopping(source, raw["env"], env_kwargs, raw.get("early_stopping"))
+    budgets = [steps] + [v["steps"] for v in agents.values() if isinstance(v, dict) and isinstance(v.get("steps"), int)]
+    _check_test_seeds(source, evaluation, early, max(budgets))
     search = raw.get("search")
     if search is not None:
         _check_search(source, search, agents, arguments)
@@ -562,17 +568,48 @@ def _check_agent(source: str, name: Any, settings: Any, all_seeds: list[int], ar
 
 
 def _checked_evaluation(source: str, given: Any) -> dict:
-    """The ``evaluation`` section over its defaults."""
-    evaluation = dict(every=1000, episodes=10, seed=1000)
+    """The ``evaluation`` section over its defaults (``test`` only where it is given)."""
+    evaluation: dict[str, Any] = dict(every=1000, episodes=10, seed=1000)
     given = given or {}
-    if not isinstance(given, dict) or set(given) - set(evaluation):
-        raise _fail(source, "evaluation", f"takes the keys {sorted(evaluation)}, got {given!r}")
+    if not isinstance(given, dict) or set(given) - {*evaluation, "test"}:
+        raise _fail(source, "evaluation", f"takes the keys {sorted([*evaluation, 'test'])}, got {given!r}")
     evaluation.update(given)
     for key in ("every", "episodes"):
         _positive_int(source, f"evaluation.{key}", evaluation[key])
-    if not isinstance(evaluation["seed"], int) or isinstance(evaluation["seed"], bool) or evaluation["seed"] < 0:
-        raise _fail(source, "evaluation.seed", f"must be an integer >= 0 (a reset seed), got {evaluation['seed']!r}")
+    _reset_seed(source, "evaluation.seed", evaluation["seed"])
+    if "test" in given:
+        test = given["test"]
+        if not isinstance(test, dict) or set(test) != {"episodes", "seed"}:
+            example = "{episodes: 100, seed: 2000}"
+            raise _fail(source, "evaluation.test", f"takes the keys episodes and seed (e.g. {example}), got {test!r}")
+        _positive_int(source, "evaluation.test.episodes", test["episodes"])
+        _reset_seed(source, "evaluation.test.seed", test["seed"])
+        evaluation["test"] = dict(episodes=test["episodes"], seed=test["seed"])
     return evaluation
+
+
+def _reset_seed(source: str, key: str, value: Any) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+        raise _fail(source, key, f"must be an integer >= 0 (a reset seed), got {value!r}")
+
+
+def _check_test_seeds(source: str, evaluation: dict, early: dict | None, steps: int) -> None:
+    """The held-out test's reset seeds overlap neither the evaluations' nor the authors' early-stopping episodes'."""
+    test = evaluation.get("test")
+    if test is None:
+        return
+    seeds = range(test["seed"], test["seed"] + test["episodes"])
+    used = [("the evaluations'", range(evaluation["seed"], evaluation["seed"] + evaluation["episodes"]))]
+    if early is not None and early["rule"] == "authors":
+        used.append(("the authors' early stopping's", range(AUTHORS_SEED, AUTHORS_SEED + steps // early["every"])))
+    for whose, other in used:
+        if seeds.start < other.stop and other.start < seeds.stop:
+            raise _fail(
+                source,
+                "evaluation.test.seed",
+                f"its reset seeds {seeds.start}-{seeds.stop - 1} overlap {whose} ({other.start}-{other.stop - 1}): a "
+                "held-out test needs episodes that nothing else sees; choose a seed outside that range",
+            )
 
 
 def _checked_early_stopping(source: str, env_id: str, env_kwargs: dict, early: Any) -> dict | None:

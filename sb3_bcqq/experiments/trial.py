@@ -33,7 +33,7 @@ from sb3_bcqq.common.classes import with_classes
 from sb3_bcqq.common.schedules import with_schedules
 from sb3_bcqq.evaluation import evaluate_seeded
 from sb3_bcqq.experiments.datasets import load_dataset
-from sb3_bcqq.experiments.spec import Trial
+from sb3_bcqq.experiments.spec import AUTHORS_SEED, Trial
 
 COLUMNS = (
     "trial",
@@ -48,9 +48,10 @@ COLUMNS = (
     "min_return",
     "max_return",
     "returns",
+    "split",
 )
 DATASET_CACHE = "datasets"  # in an experiment's folder: each dataset made once, read by every trial on it
-AUTHORS_SEED = 5000  # the authors' early-stopping episodes use fresh seeds 5000, 5001, ...
+EVALUATION, TEST = "evaluation", "test"  # a row's split: an evaluation in training, or the held-out test at the end
 
 
 def trial_dir(out: pathlib.Path, trial: Trial) -> pathlib.Path:
@@ -102,7 +103,7 @@ class TrialRunner:
         self.model: BCQQ | None = None
 
     # ------------------------------------------------------------------ evaluation and checkpoints
-    def _row(self, step: int, returns: np.ndarray) -> dict:
+    def _row(self, step: int, returns: np.ndarray, split: str = EVALUATION) -> dict:
         t = self.trial
         return dict(
             trial=t.key,
@@ -117,6 +118,7 @@ class TrialRunner:
             min_return=float(returns.min()),
             max_return=float(returns.max()),
             returns=" ".join(f"{r:g}" for r in returns),
+            split=split,
         )
 
     def _evaluate(self, step: int) -> np.ndarray:
@@ -166,6 +168,15 @@ class TrialRunner:
         tmp.rename(final)
         shutil.rmtree(old, ignore_errors=True)
 
+    def _test(self, test: dict) -> None:
+        """The held-out test of the last model (``evaluation.test``), after the last checkpoint: a trial killed before
+        its result is written tests the checkpoint's model again, which is the same model."""
+        assert self.model is not None
+        returns = evaluate_seeded(
+            self.model, self.trial.env, test["episodes"], seed=test["seed"], env_kwargs=self.trial.env_kwargs
+        )
+        self.rows.append(self._row(int(self.model.num_timesteps), returns, TEST))
+
     # ------------------------------------------------------------------ the run
     def _model(self, buffer) -> BCQQ:
         checkpoint = self.dir / "checkpoint"
@@ -198,6 +209,9 @@ class TrialRunner:
                 self.model.learn(
                     self.trial.steps - done, callback=_Protocol(self), log_interval=0, reset_num_timesteps=done == 0
                 )
+            test = self.trial.evaluation.get("test")
+            if test is not None:
+                self._test(test)
         except Exception:
             (self.dir / "error.txt").write_text(traceback.format_exc())
             raise
@@ -206,7 +220,7 @@ class TrialRunner:
             steps=int(self.model.num_timesteps),
             stopped_at=self.state["stopped_at"],
             evaluations=len(self.rows),
-            final_mean_return=self.rows[-1]["mean_return"] if self.rows else None,
+            final_mean_return=self.rows[-1]["mean_return"] if self.rows else None,  # the test's, where there is one
             wall_s=round(time.perf_counter() - start, 2),
             pid=os.getpid(),
         )
