@@ -255,6 +255,7 @@ def test_a_held_out_test_scores_each_runs_last_model_and_is_made_once(tmp_path):
     tests = np.array([float(r["mean_return"]) for r in rows if r["split"] == "test"])
     records = json.loads((out / "summary.json").read_text())
     assert len(records) == 1 and records[0]["final_mean"] == pytest.approx(tests.mean())
+    assert records[0]["quarter_iqm"] == records[0]["final_iqm"]  # stopped at step 100 of 400: the policy held, tested
     assert "held-out test (3 episodes from reset seeds 2000-2002, which no evaluation sees)" in text
     # killed after the last checkpoint, before the result: the rerun tests the checkpoint's model, once
     trial = spec.trials()[0]

@@ -110,6 +110,14 @@ def _grid(record: dict) -> str:
     return f"{record['datasets']} datasets, 1-{record['seeds']} seeds each"
 
 
+def _last_quarter(points: list[tuple[int, float]], steps: int, final: float) -> float:
+    """A run's mean evaluation after 75% of its ``steps``; a run that stopped before them holds its policy from the
+    stop on, so its score there is its ``final`` one (its held-out test's, where it has one, not the evaluation that
+    stopped it)."""
+    late = [v for s, v in points if s > 0.75 * steps]
+    return float(np.mean(late)) if late else final
+
+
 def summary_table(rows: list[dict], trials: list[Trial], threshold: float, reps: int) -> tuple[str, list[dict]]:
     """``summary.md``'s table and its rows as dicts."""
     metrics = require("rliable.metrics", EXTRA)
@@ -119,9 +127,7 @@ def summary_table(rows: list[dict], trials: list[Trial], threshold: float, reps:
     for (agent, config, size), runs in _runs(rows).items():
         final = np.array([finals[(agent, config, size)][run] for run in runs])
         steps = budget.get((agent, config), max(s for points in runs.values() for s, _ in points))
-        quarter = np.array(
-            [np.mean([v for s, v in points if s > 0.75 * steps] or [max(points)[1]]) for points in runs.values()]
-        )
+        quarter = np.array([_last_quarter(points, steps, finals[(agent, config, size)][run]) for run, points in runs.items()])
         scores = dict(final=final, quarter=quarter)
         iqm, iqm_ci = _interval(scores, lambda x: np.array([metrics.aggregate_iqm(x)]), reps)
         mean, mean_ci = _interval(scores, lambda x: np.array([metrics.aggregate_mean(x)]), reps)
