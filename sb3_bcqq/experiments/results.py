@@ -23,7 +23,7 @@ import numpy as np
 
 from sb3_bcqq.common.imports import require
 from sb3_bcqq.experiments.spec import Trial, registered_threshold
-from sb3_bcqq.experiments.trial import COLUMNS, TEST, is_complete, trial_dir, why_incomplete
+from sb3_bcqq.experiments.trial import COLUMNS, EVALUATION, TEST, is_complete, trial_dir, why_incomplete
 
 EXTRA = "pip install 'sb3-bcqq[experiments]'"
 
@@ -36,7 +36,7 @@ def collect_rows(out: pathlib.Path) -> list[dict]:
         if not is_complete(out, t):
             continue
         with open(trial_dir(out, t) / "evaluations.csv", newline="") as fh:
-            rows.extend(csv.DictReader(fh))
+            rows.extend(dict(r, split=r.get("split") or EVALUATION) for r in csv.DictReader(fh))  # older rows: evaluations
     return rows
 
 
