@@ -5,7 +5,9 @@ A trial owns a folder ``OUT/trials/<key>/``:
 * ``checkpoint/``: ``model.zip`` (the model with its optimizer and random generators) and ``state.json`` (the
   evaluation rows so far, the early-stopping state), replaced atomically after every ``checkpoint_every``
   evaluations;
-* ``evaluations.csv`` and ``result.json`` once the trial is complete; ``error.txt`` if it failed.
+* ``evaluations.csv`` and ``result.json`` once the trial is complete (one row per evaluation, ``split``
+  ``evaluation``; with ``evaluation.test`` in the spec, a last row, ``split`` ``test``, of the held-out test of the
+  last model); ``error.txt`` if it failed.
 
 A trial that finds a checkpoint continues from it: the model, the mini-batch stream and the SPSA directions are the
 saved ones, so its rows equal an uninterrupted trial's, and the rows after the checkpoint are made again, once. It
