@@ -815,8 +815,22 @@ def cmd_demo(args: argparse.Namespace) -> None:
 
 # ------------------------------------------------------------------------------------------------ experiments
 def cmd_experiment(args: argparse.Namespace) -> None:
-    from sb3_bcqq.experiments.spec import shipped_specs
+    _check_experiment_options(args)
+    if args.action == "list":
+        from sb3_bcqq.experiments.spec import shipped_specs
 
+        for name in shipped_specs():
+            print(name)
+    elif args.action == "report":
+        from sb3_bcqq.experiments.results import write_report
+
+        print(write_report(args.target))
+    else:
+        _run_experiment(args)
+
+
+def _check_experiment_options(args: argparse.Namespace) -> None:
+    """Refuse the options of ``experiment run`` on the other actions, an argument of ``list``, and bad run options."""
     run_only = [
         flag
         for flag, given in (
@@ -832,23 +846,21 @@ def cmd_experiment(args: argparse.Namespace) -> None:
         raise CliError(f"experiment {args.action} takes no {', '.join(run_only)} (options of experiment run)")
     if args.action == "list" and args.target is not None:
         raise CliError(f"experiment list takes no argument, got {args.target!r}")
-    if args.action == "list":
-        for name in shipped_specs():
-            print(name)
+    if args.action != "run":
         return
-    if args.action == "report":
-        from sb3_bcqq.experiments.results import write_report
-
-        print(write_report(args.target))
-        return
-    from sb3_bcqq.experiments.runner import run_experiment
-
     if args.out is None:
         raise CliError("experiment run needs --out DIR (the folder of the run's checkpoints and results)")
     if args.workers is not None and args.workers < 1:
         raise CliError(f"--workers must be >= 1, got {args.workers}")
     if not 0 <= args.verbose <= 3:
         raise CliError(f"--verbose must lie in 0..3 (Ray Tune's levels), got {args.verbose}")
+
+
+def _run_experiment(args: argparse.Namespace) -> None:
+    """``experiment run``: the run, then one line on what it did and the failed trials' errors; exit status 1 where a
+    trial failed or is left unfinished."""
+    from sb3_bcqq.experiments.runner import run_experiment
+
     agents = None if args.agents is None else [a for a in args.agents.split(",") if a]
     summary = run_experiment(
         args.target,
