@@ -39,6 +39,7 @@ from __future__ import annotations
 import itertools
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import cast
 
@@ -438,42 +439,13 @@ class StatevectorPath:
         def real(a: np.ndarray) -> th.Tensor:
             return th.as_tensor(np.asarray(a, dtype=np.float64), dtype=dtype, device=device).contiguous()
 
+        active = np.isin(np.arange(self.n_weights), self.idle_weights, invert=True)
         rt = dict(
             cdtype=cdtype,
-            classes=[
-                dict(
-                    n_feat=c["n_feat"],
-                    n_rot=c["n_rot"],
-                    members=len(c["where"]),
-                    feat_map=real(c["feat_map"]),
-                    feat_map_t=real(c["feat_map"].T),
-                    feat_offset=real(c["feat_offset"]),
-                    fit=real(c["fit"]),
-                    # d cos(a) = -sin(a), and the conjugation of the gradients: the imaginary parts change sign
-                    fit_back=real(-c["fit"].T * np.tile([1.0, -1.0], 8)[:, None]),
-                )
-                for c in program["classes"]
-            ],
+            classes=[self._weight_class_constants(c, real) for c in program["classes"]],
             inverse=th.as_tensor(program["inverse"], device=device),
             order=th.as_tensor(np.argsort(program["inverse"]), device=device),
-            size_classes=[
-                dict(
-                    size=c["size"],
-                    groups=c["groups"],
-                    # None: the class holds every qubit in order (one group size), no selection needed
-                    qubits=None
-                    if np.array_equal(c["qubits"], np.arange(self.n_qubits))
-                    else th.as_tensor(c["qubits"], device=device),
-                    enc_map=real(c["enc_map"]),
-                    enc_offset=real(c["enc_offset"]),
-                    to_products=real(c["to_products"]),
-                    layout=th.as_tensor(_choice_layout(c["size"]), device=device, dtype=th.int32),
-                    layout_inverse=th.as_tensor(np.argsort(_choice_layout(c["size"])), device=device, dtype=th.int32),
-                    layout_flat={},  # per row count: the flat gather indices of the layout and of its inverse
-                    main=self._main_entries(program, c),
-                )
-                for c in program["size_classes"]
-            ],
+            size_classes=[self._size_class_constants(program, c, real, device) for c in program["size_classes"]],
             geometry=_geometry([2**g for g in self.groups]),
             perms=[None if p is None else th.as_tensor(p, device=device) for p in program["perms"]],
             inverse_perms=[None if p is None else th.as_tensor(np.argsort(p), device=device) for p in program["perms"]],
@@ -483,15 +455,45 @@ class StatevectorPath:
             signs_real=real(np.repeat(self.plan.observable_signs, 2, 0)),  # (2 D, n_obs): readout on the real view
             signs_obs=real(self.plan.observable_signs),
             signs_back=real(2 * self.plan.observable_signs.T),  # (n_obs, D): the readout's backward
-            active=(
-                th.as_tensor(np.isin(np.arange(self.n_weights), self.idle_weights, invert=True), device=device)
-                if self.idle_weights
-                else None
-            ),
-            active_real=real(np.isin(np.arange(self.n_weights), self.idle_weights, invert=True)),
+            active=th.as_tensor(active, device=device) if self.idle_weights else None,
+            active_real=real(active),
         )
         self._runtimes[key] = rt
         return rt
+
+    @staticmethod
+    def _weight_class_constants(c: dict, real: Callable[[np.ndarray], th.Tensor]) -> dict:
+        """A weight class's fitted map from its angles to the real view of its gates' entries, and its backward."""
+        return dict(
+            n_feat=c["n_feat"],
+            n_rot=c["n_rot"],
+            members=len(c["where"]),
+            feat_map=real(c["feat_map"]),
+            feat_map_t=real(c["feat_map"].T),
+            feat_offset=real(c["feat_offset"]),
+            fit=real(c["fit"]),
+            # d cos(a) = -sin(a), and the conjugation of the gradients: the imaginary parts change sign
+            fit_back=real(-c["fit"].T * np.tile([1.0, -1.0], 8)[:, None]),
+        )
+
+    def _size_class_constants(
+        self, program: dict, c: dict, real: Callable[[np.ndarray], th.Tensor], device: th.device
+    ) -> dict:
+        """A group size class's encoding map, its products' layout and its selection of qubits."""
+        layout = _choice_layout(c["size"])
+        return dict(
+            size=c["size"],
+            groups=c["groups"],
+            # None: the class holds every qubit in order (one group size), no selection needed
+            qubits=None if np.array_equal(c["qubits"], np.arange(self.n_qubits)) else th.as_tensor(c["qubits"], device=device),
+            enc_map=real(c["enc_map"]),
+            enc_offset=real(c["enc_offset"]),
+            to_products=real(c["to_products"]),
+            layout=th.as_tensor(layout, device=device, dtype=th.int32),
+            layout_inverse=th.as_tensor(np.argsort(layout), device=device, dtype=th.int32),
+            layout_flat={},  # per row count: the flat gather indices of the layout and of its inverse
+            main=self._main_entries(program, c),
+        )
 
     # ------------------------------------------------------------------ forward
     def _weight_side(self, program: dict, rt: dict, weights: th.Tensor) -> list[th.Tensor]:
