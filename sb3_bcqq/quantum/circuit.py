@@ -209,6 +209,44 @@ def layer_feature_map(encoding: str, n_qubits: int, layer: int, n_inputs: int | 
     return [k % n_inputs for k in range(n_qubits)]
 
 
+def _checked_sizes(n_qubits: Any, n_layers: Any, n_outputs: Any, n_inputs: Any, entanglement: str) -> int:
+    """Refuse sizes that are not integers or below 1 and an unknown entanglement; returns the number of inputs."""
+    sizes = dict(n_qubits=n_qubits, n_layers=n_layers, n_outputs=n_outputs, n_inputs=n_inputs)
+    for name, value in sizes.items():
+        if value is not None and (isinstance(value, bool) or not isinstance(value, numbers.Integral)):
+            raise ValueError(f"{name} must be an integer, got {value!r}")
+    if n_qubits < 1 or n_layers < 1:
+        raise ValueError(f"n_qubits and n_layers must be >= 1, got {n_qubits} and {n_layers}")
+    if entanglement not in ENTANGLEMENTS:
+        raise ValueError(f"entanglement must be one of {ENTANGLEMENTS}, got {entanglement!r}")
+    n_inputs = n_qubits if n_inputs is None else int(n_inputs)
+    if n_inputs < 1:
+        raise ValueError(f"n_inputs must be >= 1, got {n_inputs}")
+    return n_inputs
+
+
+def _layer_gates(layer: int, n_qubits: int, fmap: list[int] | None, entanglement: str) -> list[Gate]:
+    """One layer of the ansatz: the encoding ``Rx`` of the inputs ``fmap`` (none without encoding), ``Ry`` and ``Rz``
+    on every qubit, then the CZ chain (or ring)."""
+    gates = [] if fmap is None else [Gate("rx", (k,), feature=fmap[k], layer=layer) for k in range(n_qubits)]
+    gates += [Gate("ry", (k,), weight=(layer * n_qubits + k) * 2, layer=layer) for k in range(n_qubits)]
+    gates += [Gate("rz", (k,), weight=(layer * n_qubits + k) * 2 + 1, layer=layer) for k in range(n_qubits)]
+    pairs = [(k, k + 1) for k in range(n_qubits - 1)]
+    if entanglement == "ring" and n_qubits > 2:
+        pairs.append((n_qubits - 1, 0))
+    return gates + [Gate("cz", pair, layer=layer) for pair in pairs]
+
+
+def _checked_observables(observables: list | tuple | None, n_qubits: int, n_outputs: int) -> tuple[tuple[int, ...], ...]:
+    """The readout: :func:`default_observables`, or the given ones, one per output and distinct."""
+    obs = default_observables(n_qubits, n_outputs) if observables is None else parse_observables(observables, n_qubits)
+    if len(obs) != n_outputs:
+        raise ValueError(f"Got {len(obs)} observables for n_outputs={n_outputs}; give one observable per output")
+    if len({frozenset(o) for o in obs}) != len(obs):
+        raise ValueError(f"The observables {obs} are not distinct: two outputs would always be equal")
+    return obs
+
+
 def build_circuit(
     n_qubits: int = 4,
     n_layers: int = 5,
@@ -224,30 +262,14 @@ def build_circuit(
     ``weights[l, k, j]`` is ``(l * n_qubits + k) * 2 + j``. ``n_inputs`` input angles (default ``n_qubits``); every
     input must be uploaded at least once. The readout is :func:`default_observables` unless ``observables`` is given.
     """
-    sizes = dict(n_qubits=n_qubits, n_layers=n_layers, n_outputs=n_outputs, n_inputs=n_inputs)
-    for name, value in sizes.items():
-        if value is not None and (isinstance(value, bool) or not isinstance(value, numbers.Integral)):
-            raise ValueError(f"{name} must be an integer, got {value!r}")
-    if n_qubits < 1 or n_layers < 1:
-        raise ValueError(f"n_qubits and n_layers must be >= 1, got {n_qubits} and {n_layers}")
-    if entanglement not in ENTANGLEMENTS:
-        raise ValueError(f"entanglement must be one of {ENTANGLEMENTS}, got {entanglement!r}")
-    n_inputs = n_qubits if n_inputs is None else int(n_inputs)
-    if n_inputs < 1:
-        raise ValueError(f"n_inputs must be >= 1, got {n_inputs}")
+    n_inputs = _checked_sizes(n_qubits, n_layers, n_outputs, n_inputs, entanglement)
     gates: list[Gate] = []
     uploaded: set[int] = set()
     for layer in range(n_layers):
         fmap = layer_feature_map(encoding, n_qubits, layer, n_inputs)
         if fmap is not None:
-            gates += [Gate("rx", (k,), feature=fmap[k], layer=layer) for k in range(n_qubits)]
             uploaded.update(fmap)
-        gates += [Gate("ry", (k,), weight=(layer * n_qubits + k) * 2, layer=layer) for k in range(n_qubits)]
-        gates += [Gate("rz", (k,), weight=(layer * n_qubits + k) * 2 + 1, layer=layer) for k in range(n_qubits)]
-        pairs = [(k, k + 1) for k in range(n_qubits - 1)]
-        if entanglement == "ring" and n_qubits > 2:
-            pairs.append((n_qubits - 1, 0))
-        gates += [Gate("cz", pair, layer=layer) for pair in pairs]
+        gates += _layer_gates(layer, n_qubits, fmap, entanglement)
     if len(uploaded) < n_inputs:
         missing = sorted(set(range(n_inputs)) - uploaded)
         needed = math.ceil(n_inputs / n_qubits)
@@ -256,11 +278,7 @@ def build_circuit(
             f"inputs {missing[:8]}{'...' if len(missing) > 8 else ''}; use encoding='cyclic' with n_layers >= {needed}, "
             "more qubits (n_qubits=), or a classical input map (input_map='linear')"
         )
-    obs = default_observables(n_qubits, n_outputs) if observables is None else parse_observables(observables, n_qubits)
-    if len(obs) != n_outputs:
-        raise ValueError(f"Got {len(obs)} observables for n_outputs={n_outputs}; give one observable per output")
-    if len({frozenset(o) for o in obs}) != len(obs):
-        raise ValueError(f"The observables {obs} are not distinct: two outputs would always be equal")
+    obs = _checked_observables(observables, n_qubits, n_outputs)
     return Circuit(
         n_qubits=n_qubits,
         gates=tuple(gates),
