@@ -1052,17 +1052,7 @@ class _Circuit(th.autograd.Function):
     def backward(ctx, grad):
         check_first_order()
         path, rt, p = ctx.path, ctx.rt, ctx.p
-        leaves = iter(ctx.saved_tensors)
-        take = lambda k: [next(leaves) for _ in range(k)]  # noqa: E731
-        size_classes = rt["size_classes"]
-        saved = dict(
-            arguments=take(len(rt["classes"])),
-            kept=[(next(leaves), take(1 if c["size"] == 4 else c["size"] - 1)) for c in size_classes],
-        )
-        kept = [tuple(take(2)) for _ in size_classes]
-        tables, mains, columns = take(len(size_classes)), take(len(size_classes)), take(len(size_classes))
-        psi = next(leaves)
-        inputs = [take(len(stage)) for stage in rt["factor_index"][1:]]
+        saved, kept, tables, mains, columns, psi, inputs = _unpack(ctx.saved_tensors, rt)
         n_obs = grad.shape[-1]
         if p > 1:  # (P, B, n_obs) -> (B P, n_obs), input-major like the states
             grad = grad.reshape(p, -1, n_obs).transpose(0, 1)
@@ -1079,40 +1069,71 @@ class _Circuit(th.autograd.Function):
         grad_angles = grad_sets = None
         batch = psi.shape[0] // p
         if ctx.needs_input_grad[3]:
-            # factor = products @ table on the real view: the conjugated gradient of the table from those of the
-            # factors (the first stage's only in its first columns; the entries the readout skips get zero)
-            table_grads = []
-            for c, (_, products), gm, gc, out in zip(
-                size_classes, kept, main_grads, column_grads, space[len(sizes) : -1], strict=True
-            ):
-                (lo, hi), d = c["main"], products.shape[-1]
-                width = 2 * d * d * p  # the table's last dimension
-                out = th.view_as_real(out).view(products.shape[0], d, width)
-                if hi > lo:
-                    th.bmm(products[lo:hi].mT, th.view_as_real(gm).view(hi - lo, batch, width), out=out[lo:hi])
-                out[:lo].zero_()
-                out[hi:].zero_()
-                cols = th.bmm(products[:lo].mT, th.view_as_real(gc).view(lo, batch, width // d))
-                out[:lo].view(lo, d, p, d, d, 2).select(-2, 0).copy_(cols.view(lo, d, p, d, 2))
-                table_grads.append(out)
+            table_grads = _table_grads(rt, kept, main_grads, column_grads, space[len(sizes) : -1], batch, p)
             grad_sets = path._weight_side_backward(path._program, rt, saved, table_grads, p, space[-1])
             grad_sets = grad_sets.view(ctx.weights_shape)
         if ctx.needs_input_grad[2]:
-            for c, (arguments, products), gm, gc, table in zip(
-                size_classes, kept, main_grads, column_grads, tables, strict=True
-            ):
-                (lo, hi), d = c["main"], products.shape[-1]
-                grad_products = th.zeros_like(products)
-                if hi > lo:
-                    g_real = th.view_as_real(gm.conj_physical()).view(hi - lo, batch, table.shape[-1])
-                    th.bmm(g_real, table[lo:hi].mT, out=grad_products[lo:hi])
-                g_real = th.view_as_real(gc.conj_physical()).view(lo, batch, table.shape[-1] // d)
-                th.bmm(g_real, _first_columns(table[:lo], d).mT, out=grad_products[:lo])
-                grad_products = grad_products.transpose(0, 1).reshape(-1, d)
-                grad_feats = (grad_products @ c["to_products"].mT).view(arguments.shape).mul_(th.sin(arguments))
-                term = grad_feats @ c["enc_map"].mT
-                grad_angles = term.neg_() if grad_angles is None else grad_angles.sub_(term)
+            grad_angles = _angle_grads(rt, kept, main_grads, column_grads, tables, batch)
         return None, None, grad_angles, grad_sets, None, None
+
+
+def _unpack(leaves_saved: tuple, rt: dict) -> tuple:
+    """:meth:`_Circuit.forward`'s saved tensors back in their groups: the weight side's ``saved`` (arguments, per size
+    class the groups' entries and partial products), per size class the inputs' arguments and products, the tables,
+    the factors (main and first columns), the final state, the state before every factor."""
+    leaves = iter(leaves_saved)
+    take = lambda k: [next(leaves) for _ in range(k)]  # noqa: E731
+    size_classes = rt["size_classes"]
+    saved = dict(
+        arguments=take(len(rt["classes"])),
+        kept=[(next(leaves), take(1 if c["size"] == 4 else c["size"] - 1)) for c in size_classes],
+    )
+    kept = [tuple(take(2)) for _ in size_classes]
+    tables, mains, columns = take(len(size_classes)), take(len(size_classes)), take(len(size_classes))
+    psi = next(leaves)
+    inputs = [take(len(stage)) for stage in rt["factor_index"][1:]]
+    return saved, kept, tables, mains, columns, psi, inputs
+
+
+def _table_grads(
+    rt: dict, kept: list, main_grads: list, column_grads: list, outs: list, batch: int, p: int
+) -> list[th.Tensor]:
+    """Factor = products @ table on the real view: the conjugated gradient of every size class's table from those of
+    its factors (the first stage's only in its first columns; the entries the readout skips get zero), into ``outs``."""
+    table_grads = []
+    for c, (_, products), gm, gc, out in zip(rt["size_classes"], kept, main_grads, column_grads, outs, strict=True):
+        (lo, hi), d = c["main"], products.shape[-1]
+        width = 2 * d * d * p  # the table's last dimension
+        out = th.view_as_real(out).view(products.shape[0], d, width)
+        if hi > lo:
+            th.bmm(products[lo:hi].mT, th.view_as_real(gm).view(hi - lo, batch, width), out=out[lo:hi])
+        out[:lo].zero_()
+        out[hi:].zero_()
+        cols = th.bmm(products[:lo].mT, th.view_as_real(gc).view(lo, batch, width // d))
+        out[:lo].view(lo, d, p, d, d, 2).select(-2, 0).copy_(cols.view(lo, d, p, d, 2))
+        table_grads.append(out)
+    return table_grads
+
+
+def _angle_grads(rt: dict, kept: list, main_grads: list, column_grads: list, tables: list, batch: int) -> th.Tensor:
+    """The input angles' gradient, through every size class's products of ``cos`` and ``sin`` and its encoding map."""
+    grad_angles = None
+    for c, (arguments, products), gm, gc, table in zip(
+        rt["size_classes"], kept, main_grads, column_grads, tables, strict=True
+    ):
+        (lo, hi), d = c["main"], products.shape[-1]
+        grad_products = th.zeros_like(products)
+        if hi > lo:
+            g_real = th.view_as_real(gm.conj_physical()).view(hi - lo, batch, table.shape[-1])
+            th.bmm(g_real, table[lo:hi].mT, out=grad_products[lo:hi])
+        g_real = th.view_as_real(gc.conj_physical()).view(lo, batch, table.shape[-1] // d)
+        th.bmm(g_real, _first_columns(table[:lo], d).mT, out=grad_products[:lo])
+        grad_products = grad_products.transpose(0, 1).reshape(-1, d)
+        grad_feats = (grad_products @ c["to_products"].mT).view(arguments.shape).mul_(th.sin(arguments))
+        term = grad_feats @ c["enc_map"].mT
+        grad_angles = term.neg_() if grad_angles is None else grad_angles.sub_(term)
+    assert grad_angles is not None
+    return grad_angles
 
 
 def _choice_layout(size: int) -> np.ndarray:
