@@ -558,41 +558,14 @@ class StatevectorPath:
         get an exact zero. ``space``: a complex buffer of at least the tables' size for the gradients in the outer
         products' order."""
         s_count, n = program["n_stages"], self.n_qubits
-        cdtype = rt["cdtype"]
         grad_e = None  # conjugated gradients of every (stage, qubit)'s E0, E1 entries
-        for c, grad, (grouped, partials) in zip(rt["size_classes"], conj_grads, saved["kept"], strict=True):
-            size, count = c["size"], len(c["groups"])
-            rows, dd = p * s_count * count, 4**size
-            g = grad.view(s_count * count, 2**size, p, 2 * dd)
-            if p > 1:
-                g = g.permute(2, 0, 1, 3).contiguous()
-            g = th.view_as_complex(g.view(rows, 2**size * dd, 2))  # the layout's order
-            flat = _flat_indices(rows, c["layout"], c["layout_inverse"], c["layout_flat"])[1]
-            h = th.index_select(g.reshape(-1), 0, flat, out=space[: g.numel()])
-            # table = a (x) b: the conjugated gradients are a^T h of b and h b of a (no conjugate needed)
-            if size == 4:  # a, b: the pairs (0, 1), (2, 3); then each pair's members
-                hv, pairs = h.view(rows, 64, 64), partials[0]
-                # (products into strided views of one buffer, out=, run slower than fresh results stacked)
-                pair_grads = th.stack((_matvec(hv, pairs[:, 1]), th.bmm(pairs[:, 0].unsqueeze(1), hv).squeeze(1)), 1)
-                pair_grads = pair_grads.view(2 * rows, 8, 8)
-                members = grouped.view(2 * rows, 2, 8)
-                per_member = th.stack(
-                    (_matvec(pair_grads, members[:, 1]), th.bmm(members[:, 0].unsqueeze(1), pair_grads).squeeze(1))
-                )
-                per_qubit = per_member.transpose(0, 1).reshape(p, s_count, count * size, 8)
-            else:  # a: the qubits before q, b: qubit q, from the last qubit to the first
-                per_qubit = th.empty(size, rows, 8, dtype=cdtype, device=g.device)
-                for q in range(size - 1, 0, -1):
-                    hv = h.view(rows, -1, 8)
-                    per_qubit[q] = th.bmm(partials[q - 1].unsqueeze(1), hv).squeeze(1)
-                    h = _matvec(hv, grouped[:, q])
-                per_qubit[0] = h.view(rows, 8)
-                per_qubit = per_qubit.transpose(0, 1).reshape(p, s_count, count * size, 8)
+        for c, grad, kept in zip(rt["size_classes"], conj_grads, saved["kept"], strict=True):
+            per_qubit = _entry_grads(c, grad, kept, p, s_count, space, rt["cdtype"])
             if c["qubits"] is None:
                 grad_e = per_qubit
             else:
                 if grad_e is None:
-                    grad_e = th.empty(p, s_count, n, 8, dtype=cdtype, device=g.device)
+                    grad_e = th.empty(p, s_count, n, 8, dtype=rt["cdtype"], device=grad.device)
                 grad_e.index_copy_(2, c["qubits"], per_qubit)
         assert grad_e is not None
         grad_side = th.view_as_real(grad_e).reshape(p, s_count * n, 16)
@@ -999,6 +972,39 @@ def _evolve_backward(
             hj = _matvec(hj, _first_stage_state(firsts[j + 1 :]))
         column_grads[c][i].copy_(hj.view(n, sizes[j]))
     return grads, column_grads
+
+
+def _entry_grads(c: dict, grad: th.Tensor, kept: tuple, p: int, s_count: int, space: th.Tensor, cdtype: th.dtype) -> th.Tensor:
+    """The conjugated gradients ``(P, S, |J| g, 8)`` of the ``E0, E1`` entries of one group size class's qubits, from
+    its table's conjugated gradient ``grad`` (real view): the outer products' backward as batched matrix-vector
+    products (for 4 qubits through the two pairs, else from the last qubit of a group to the first), on the forward's
+    group entries and partial products ``kept``; ``space`` holds the gradient in the outer products' order."""
+    grouped, partials = kept
+    size, count = c["size"], len(c["groups"])
+    rows, dd = p * s_count * count, 4**size
+    g = grad.view(s_count * count, 2**size, p, 2 * dd)
+    if p > 1:
+        g = g.permute(2, 0, 1, 3).contiguous()
+    g = th.view_as_complex(g.view(rows, 2**size * dd, 2))  # the layout's order
+    flat = _flat_indices(rows, c["layout"], c["layout_inverse"], c["layout_flat"])[1]
+    h = th.index_select(g.reshape(-1), 0, flat, out=space[: g.numel()])
+    # table = a (x) b: the conjugated gradients are a^T h of b and h b of a (no conjugate needed)
+    if size == 4:  # a, b: the pairs (0, 1), (2, 3); then each pair's members
+        hv, pairs = h.view(rows, 64, 64), partials[0]
+        # (products into strided views of one buffer, out=, run slower than fresh results stacked)
+        pair_grads = th.stack((_matvec(hv, pairs[:, 1]), th.bmm(pairs[:, 0].unsqueeze(1), hv).squeeze(1)), 1)
+        pair_grads = pair_grads.view(2 * rows, 8, 8)
+        members = grouped.view(2 * rows, 2, 8)
+        per_member = th.stack((_matvec(pair_grads, members[:, 1]), th.bmm(members[:, 0].unsqueeze(1), pair_grads).squeeze(1)))
+        return per_member.transpose(0, 1).reshape(p, s_count, count * size, 8)
+    # a: the qubits before q, b: qubit q, from the last qubit to the first
+    per_qubit = th.empty(size, rows, 8, dtype=cdtype, device=g.device)
+    for q in range(size - 1, 0, -1):
+        hv = h.view(rows, -1, 8)
+        per_qubit[q] = th.bmm(partials[q - 1].unsqueeze(1), hv).squeeze(1)
+        h = _matvec(hv, grouped[:, q])
+    per_qubit[0] = h.view(rows, 8)
+    return per_qubit.transpose(0, 1).reshape(p, s_count, count * size, 8)
 
 
 def _hand_written(angles: th.Tensor, weights: th.Tensor) -> bool:
